@@ -1,0 +1,683 @@
+"""Q-learning via kernel temporal difference, KTD(lambda), in torch.
+
+The paper (``shared/seeds/000_a6a6e67f6923473d.txt``, Sections II-A and IV) approximates each action's value
+function in a reproducing kernel Hilbert space with a Gaussian kernel
+
+    kappa(x, c) = exp(-||x - c||^2 / (2 h^2))                                   (Section IV)
+
+so that, after t - 1 updates, the value of action n at a state x is eq. (3):
+
+    Q_n(x) = eta * sum_j e_TD(j) I_k(j) kappa(x, x(j)) = sum_j alpha_{j,n} kappa(x, c_j).
+
+Every update turns the visited state into a centre c_j whose coefficient for the chosen action is
+eta * e_TD and zero for the other actions. Multi-step trials follow eq. (2) (Q-learning form of eq. (1)):
+the TD error of step t,
+
+    e_TD(t) = r(t+1) + gamma * max_a Q(x(t+1), a) - Q(x(t), a(t)),
+
+is spread back over the trial's states x(k), k <= t, with eligibility lambda^(t-k). As in eq. (1) the value
+function on the right-hand side is the one from before the trial, so the whole trial is one update of f.
+(Eq. (2) prints the inner sum up to t - 1; with that bound a single-step trial would never update, which
+contradicts eq. (3), so the inner sum runs to t as in eq. (1).)
+
+Reading of the paper's adaptive kernel size (Section IV: "from all squared distances between pairs of
+previously seen input states, we can obtain an estimate of the mean distance, and this value is also averaged
+along with past kernel sizes to assign current kernel size"):
+
+    d_n = sqrt( mean_{i<j<=n} ||x_i - x_j||^2 )          the mean distance of the n states seen so far
+    h_n = (h_2 + ... + h_{n-1} + d_n) / (n - 1)          averaged along with the past kernel sizes
+
+h_n is formed as soon as the n-th state has been learned from, and it is the kernel size every evaluation uses
+until the next state is learned from; so a trial's state is decoded with the kernel size of the *previously*
+seen states, and the size is defined from the second state on. Before that, the only centre is the first state
+with a zero coefficient ("the initial error is set to zero, and the first input state vector is assigned as the
+first unit's center"), so every Q value is exactly 0 whatever h is; the decoder then evaluates the h -> 0
+limit of the kernel (1 on an identical state, else 0). The mean pairwise squared distance is kept in O(d) per
+state: sum_{i<j} ||x_i - x_j||^2 = n * sum_i ||x_i - mean||^2, and the latter is a Welford running sum.
+
+Quantization (QKLMS, Chen et al. 2012, used by the lab's later Q-KTD code): with ``quantization > 0`` a state
+whose nearest centre lies within that Euclidean distance does not become a centre; eta * e_TD is added to that
+centre's coefficient instead, which bounds the dictionary. ``quantization = 0`` is the paper's rule.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from os import PathLike
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["QKTD"]
+
+_FORMAT_VERSION = 1
+# Elements of one (states x centres) block in q_values; bounds the temporary memory to ~128 MiB in float64.
+_BLOCK_ELEMENTS = 1 << 24
+
+
+@dataclass
+class _Evaluation:
+    """The kernel sum of one state, kept so that ``update`` after ``act`` on the same state reuses it."""
+
+    state: np.ndarray  # (d,) float64, as validated
+    q: np.ndarray  # (n_actions,) float64
+    nearest: int  # index of the nearest centre, -1 when there is none
+    nearest_sqdist: float
+
+
+class QKTD:
+    """Q-learning via KTD(lambda) with a Gaussian kernel (eqs. (1)-(3) of the paper).
+
+    Hyperparameters (keyword-only, stored as given, as in scikit-learn):
+
+    n_actions:    number of discrete actions (output units), >= 1.
+    step_size:    eta > 0; the paper uses 0.5.
+    discount:     gamma in [0, 1]; the paper uses 1 (single-step trials, where it has no effect).
+    trace_decay:  lambda in [0, 1]; the paper uses 0.
+    kernel_size:  a positive float h (fixed), or ``"adaptive"`` (the paper's rule, see the module docstring).
+    quantization: 0 = every state learned from becomes a centre (the paper); > 0 = QKLMS merge distance, in
+                  the units of the states (Hz for firing rates).
+    epsilon:      exploration rate of ``act``; 0 = greedy (ties go to the lowest action index).
+    seed:         seed of the generator used for exploration (only drawn from when epsilon > 0).
+    dtype:        torch.float64 (default) or torch.float32 for the dictionary and kernel evaluations.
+    device:       "cpu" (default) or a CUDA device where one is present.
+    """
+
+    def __init__(
+        self,
+        *,
+        n_actions: int,
+        step_size: float = 0.5,
+        discount: float = 1.0,
+        trace_decay: float = 0.0,
+        kernel_size: float | str = "adaptive",
+        quantization: float = 0.0,
+        epsilon: float = 0.0,
+        seed: int | None = None,
+        dtype: torch.dtype = torch.float64,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        self.n_actions = _check_int("n_actions", n_actions, low=1)
+        self.step_size = _check_real("step_size", step_size, low=0.0, low_open=True)
+        self.discount = _check_real("discount", discount, low=0.0, high=1.0)
+        self.trace_decay = _check_real("trace_decay", trace_decay, low=0.0, high=1.0)
+        if isinstance(kernel_size, str):
+            if kernel_size != "adaptive":
+                raise ValueError(f"kernel_size must be a positive number or 'adaptive', got {kernel_size!r}")
+            self.kernel_size: float | str = "adaptive"
+        else:
+            self.kernel_size = _check_real("kernel_size", kernel_size, low=0.0, low_open=True)
+        self.quantization = _check_real("quantization", quantization, low=0.0)
+        self.epsilon = _check_real("epsilon", epsilon, low=0.0, high=1.0)
+        if seed is not None:
+            seed = _check_int("seed", seed, low=0)
+        self.seed = seed
+        if dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
+        self.dtype = dtype
+        try:
+            self.device = torch.device(device)
+        except (RuntimeError, TypeError) as error:
+            raise ValueError(f"device {device!r} is not a torch device: {error}") from None
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device {device!r} was asked for, but torch sees no CUDA device here")
+        self._reset()
+
+    # ------------------------------------------------------------------ state
+    def _reset(self) -> None:
+        self._dim: int | None = None
+        self._n = 0
+        self._centers = torch.empty((0, 0), dtype=self.dtype, device=self.device)
+        self._sqnorms = torch.empty(0, dtype=self.dtype, device=self.device)
+        # (n_actions, capacity): one contiguous row per action unit, so Q = coefs[:, :n] @ k is one mv.
+        self._coefs = torch.empty((self.n_actions, 0), dtype=self.dtype, device=self.device)
+        self._views()
+        # Welford sums of every state learned from, in float64 whatever the dtype (they feed the kernel size).
+        self._n_states = 0
+        self._state_mean = np.zeros(0)
+        self._state_m2 = 0.0
+        self._kernel_sizes: list[float] = []
+        self._kernel_size_sum = 0.0
+        self._h = float(self.kernel_size) if isinstance(self.kernel_size, float) else math.nan
+        self._first_error_pending = True
+        self._rng = np.random.Generator(np.random.PCG64(self.seed))
+        self._cache: _Evaluation | None = None
+        # A multi-step trial being learned step by step: states, actions and accumulated coefficients.
+        self._pending_states: list[np.ndarray] = []
+        self._pending_actions: list[int] = []
+        self._pending_coefs: list[float] = []
+
+    @property
+    def n_centers(self) -> int:
+        """Number of centres in the dictionary."""
+        return self._n
+
+    @property
+    def n_features(self) -> int | None:
+        """Dimension d of the states, fixed by the first state seen (None before)."""
+        return self._dim
+
+    @property
+    def centers(self) -> np.ndarray:
+        """The centres c_j, (n_centers, d) float64 copy."""
+        return self._centers[: self._n].double().cpu().numpy().copy()
+
+    @property
+    def coefficients(self) -> np.ndarray:
+        """The coefficients alpha_{j,n}, (n_centers, n_actions) float64 copy."""
+        return self._coefs[:, : self._n].T.double().cpu().numpy().copy()
+
+    @property
+    def kernel_size_(self) -> float:
+        """The kernel size h evaluations use now (NaN while undefined: fewer than two distinct states seen)."""
+        return self._h
+
+    @property
+    def kernel_size_history(self) -> np.ndarray:
+        """Every adaptive kernel size h_2, h_3, ... in the order they were formed (one per state learned from)."""
+        if isinstance(self.kernel_size, float):
+            return np.full(max(self._n_states - 1, 0), self.kernel_size)
+        return np.asarray(self._kernel_sizes, dtype=np.float64)
+
+    @property
+    def n_states_seen(self) -> int:
+        """Number of states the decoder has learned from."""
+        return self._n_states
+
+    @property
+    def in_trial(self) -> bool:
+        """True while a multi-step trial is being learned step by step and has not reached its end."""
+        return bool(self._pending_states)
+
+    def __repr__(self) -> str:
+        return (
+            f"QKTD(n_actions={self.n_actions}, step_size={self.step_size}, discount={self.discount}, "
+            f"trace_decay={self.trace_decay}, kernel_size={self.kernel_size!r}, quantization={self.quantization}, "
+            f"epsilon={self.epsilon}, n_centers={self._n})"
+        )
+
+    # ------------------------------------------------------------- validation
+    def _as_state(self, state: Any, *, name: str = "state") -> np.ndarray:
+        array = _as_float_array(state, name)
+        if array.ndim != 1:
+            raise ValueError(f"{name} must be a 1-D vector, got shape {array.shape}")
+        if self._dim is not None and array.shape[0] != self._dim:
+            raise ValueError(f"{name} has dimension {array.shape[0]}, the decoder's states have {self._dim}")
+        if array.shape[0] == 0:
+            raise ValueError(f"{name} is empty")
+        if not np.isfinite(array).all():
+            raise ValueError(f"{name} contains NaN or infinite values")
+        return array
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(array).to(device=self.device, dtype=self.dtype)
+
+    def _views(self) -> None:
+        """NumPy views of the CPU buffers: writing one centre through them skips torch's per-op dispatch cost."""
+        on_cpu = self.device.type == "cpu"
+        self._centers_np = self._centers.numpy() if on_cpu else None
+        self._sqnorms_np = self._sqnorms.numpy() if on_cpu else None
+        self._coefs_np = self._coefs.numpy() if on_cpu else None
+
+    def _as_states(self, states: Any, *, name: str = "states") -> np.ndarray:
+        array = _as_float_array(states, name)
+        if array.ndim == 1 and self._dim is not None and array.shape[0] == self._dim:
+            array = array[None, :]
+        if array.ndim != 2:
+            raise ValueError(f"{name} must be a (n, d) array, got shape {array.shape}")
+        if self._dim is not None and array.shape[1] != self._dim:
+            raise ValueError(f"{name} have dimension {array.shape[1]}, the decoder's states have {self._dim}")
+        if not np.isfinite(array).all():
+            raise ValueError(f"{name} contain NaN or infinite values")
+        return array
+
+    def _check_action(self, action: Any, *, name: str = "action") -> int:
+        if isinstance(action, bool) or not isinstance(action, int | np.integer):
+            raise ValueError(f"{name} must be an integer in [0, {self.n_actions}), got {action!r}")
+        if not 0 <= int(action) < self.n_actions:
+            raise ValueError(f"{name} {int(action)} is out of range [0, {self.n_actions})")
+        return int(action)
+
+    @staticmethod
+    def _check_reward(reward: Any, *, name: str = "reward") -> float:
+        if isinstance(reward, bool):
+            raise ValueError(f"{name} must be a finite number, got {reward!r}")
+        try:
+            value = float(reward)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name} must be a finite number, got {reward!r}") from None
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be finite, got {value}")
+        return value
+
+    # ------------------------------------------------------------- evaluation
+    def _evaluate(self, state: np.ndarray) -> _Evaluation:
+        """Q(x, .) with the current dictionary; one pass over the centres (norm expansion, cached ||c||^2)."""
+        cache = self._cache
+        if cache is not None and np.array_equal(cache.state, state):
+            return cache
+        n = self._n
+        if n == 0:
+            evaluation = _Evaluation(state, np.zeros(self.n_actions), -1, math.inf)
+        else:
+            x = self._tensor(state)
+            sqnorm_x = float(state @ state)
+            nearest, nearest_sqdist = -1, math.inf
+            if math.isnan(self._h):
+                # h -> 0 limit of the Gaussian: 1 on an identical centre, 0 elsewhere.
+                kernel = (self._centers[:n] == x).all(dim=1).to(self.dtype)
+                exponent = None
+            else:
+                # -||x - c||^2 / 2h^2 = scale * (||c||^2 - 2 c.x + ||x||^2), scale = -1 / 2h^2, in one addmv:
+                # the norm expansion with the ||c||^2 cached at insertion, so the centres are read once.
+                scale = -0.5 / (self._h * self._h)
+                exponent = torch.addmv(self._sqnorms[:n], self._centers[:n], x, beta=scale, alpha=-2.0 * scale)
+                exponent.add_(scale * sqnorm_x)
+                if self.quantization > 0.0:
+                    value, index = torch.max(exponent, dim=0)  # the nearest centre has the largest exponent
+                    nearest, nearest_sqdist = int(index), max(float(value) / scale, 0.0)
+                kernel = exponent.exp_()
+            if self.quantization > 0.0 and exponent is None:
+                sqdist = torch.addmv(self._sqnorms[:n], self._centers[:n], x, alpha=-2.0).add_(sqnorm_x)
+                value, index = torch.min(sqdist, dim=0)
+                nearest, nearest_sqdist = int(index), max(float(value), 0.0)
+            q = torch.mv(self._coefs[:, :n], kernel)
+            q_np = q.numpy() if self.device.type == "cpu" else q.cpu().numpy()
+            evaluation = _Evaluation(state, q_np.astype(np.float64), nearest, nearest_sqdist)
+        self._cache = evaluation
+        return evaluation
+
+    def q_values(self, states: Any) -> np.ndarray:
+        """Q(x, a) for a batch of states: (n, d) array-like -> (n, n_actions) float64. No side effects."""
+        x = self._tensor(self._as_states(states))
+        out = np.zeros((x.shape[0], self.n_actions))
+        n = self._n
+        if n == 0 or x.shape[0] == 0:
+            return out
+        centers, coefs = self._centers[:n], self._coefs[:, :n]
+        block = max(1, _BLOCK_ELEMENTS // n)
+        for start in range(0, x.shape[0], block):
+            xb = x[start : start + block]
+            if math.isnan(self._h):
+                kernel = (xb[:, None, :] == centers[None, :, :]).all(dim=2).to(self.dtype)
+            else:
+                sqnorm_x = (xb * xb).sum(dim=1, keepdim=True)
+                sqdist = torch.addmm(self._sqnorms[None, :n], xb, centers.T, alpha=-2.0).add_(sqnorm_x)
+                kernel = torch.exp(sqdist.mul_(-0.5 / (self._h * self._h)))
+            out[start : start + block] = (kernel @ coefs.T).double().cpu().numpy()
+        return out
+
+    def act(self, state: Any) -> int:
+        """The action for ``state``: greedy on Q (ties to the lowest index), epsilon-greedy when epsilon > 0."""
+        x = self._as_state(state)
+        if self._dim is None:
+            self._dim = x.shape[0]
+        q = self._evaluate(x).q
+        if self.epsilon > 0.0 and self._rng.random() < self.epsilon:
+            return int(self._rng.integers(self.n_actions))
+        return int(np.argmax(q))
+
+    # --------------------------------------------------------------- learning
+    def update(self, state: Any, action: int, reward: float) -> float:
+        """Learn one single-step trial (eq. (3)): e_TD = r - Q_a(x); returns e_TD.
+
+        The state becomes a centre whose coefficient for ``action`` is eta * e_TD (or, with quantization, that
+        amount is added to the nearest centre within the quantization distance).
+        """
+        if self.in_trial:
+            raise ValueError("a multi-step trial is in progress: finish it with learn_step(..., terminal=True)")
+        x = self._as_state(state)
+        action = self._check_action(action)
+        reward = self._check_reward(reward)
+        evaluation = self._evaluate(x)
+        td_error = reward - float(evaluation.q[action])
+        if self._first_error_pending:
+            td_error = 0.0
+            self._first_error_pending = False
+        self._commit(x, action, self.step_size * td_error, evaluation)
+        return td_error
+
+    def learn_step(
+        self,
+        state: Any,
+        action: int,
+        reward: float,
+        *,
+        next_state: Any = None,
+        terminal: bool,
+    ) -> float:
+        """One step of a multi-step trial (eq. (2)); returns its TD error.
+
+        ``reward`` is r(t+1), received after ``action`` in ``state``. When ``terminal`` is False the TD error
+        bootstraps on gamma * max_a Q(next_state, a); when True the trial ends (next_state, if given, is then
+        the state the trial was truncated at and is bootstrapped on too; omit it for a true terminal state).
+        Values come from the decoder as it was when the trial began; the trial's states enter the dictionary
+        when it ends, with coefficients eta * sum_{t>=k} lambda^(t-k) e_TD(t).
+        """
+        x = self._as_state(state)
+        action = self._check_action(action)
+        reward = self._check_reward(reward)
+        if not isinstance(terminal, bool | np.bool_):
+            raise ValueError(f"terminal must be a bool, got {terminal!r}")
+        if next_state is None and not terminal:
+            raise ValueError("next_state is required unless terminal=True")
+        x_next = self._as_state(next_state, name="next_state") if next_state is not None else None
+        if x_next is not None and x_next.shape != x.shape:
+            raise ValueError(f"next_state has dimension {x_next.shape[0]}, state has {x.shape[0]}")
+        if self._dim is None:
+            self._dim = x.shape[0]
+        # x first: after act(x) its kernel sum is cached; x_next's stays cached for the next step's act.
+        value = float(self._evaluate(x).q[action])
+        bootstrap = 0.0
+        if x_next is not None:
+            bootstrap = self.discount * float(np.max(self._evaluate(x_next).q))
+        td_error = reward + bootstrap - value
+        if self._first_error_pending:
+            td_error = 0.0
+            self._first_error_pending = False
+        self._pending_states.append(x)
+        self._pending_actions.append(action)
+        self._pending_coefs.append(0.0)
+        # Eligibility lambda^(t-k) of every earlier state k of this trial (eq. (2)).
+        trace = 1.0
+        for k in range(len(self._pending_coefs) - 1, -1, -1):
+            self._pending_coefs[k] += self.step_size * trace * td_error
+            trace *= self.trace_decay
+            if trace == 0.0:
+                break
+        if terminal:
+            states, actions, coefs = self._pending_states, self._pending_actions, self._pending_coefs
+            self._pending_states, self._pending_actions, self._pending_coefs = [], [], []
+            for xk, ak, ck in zip(states, actions, coefs, strict=True):
+                self._commit(xk, ak, ck, None)
+        return td_error
+
+    def fit_trial(
+        self,
+        states: Any,
+        actions: Sequence[int] | np.ndarray,
+        rewards: Sequence[float] | np.ndarray,
+        *,
+        final_state: Any = None,
+    ) -> np.ndarray:
+        """Learn a whole multi-step trial at once (eq. (2)); returns its TD errors, one per step.
+
+        ``states[t]`` is x(t+1)'s predecessor: the state where ``actions[t]`` was taken and ``rewards[t]`` was
+        received. The step after the last is terminal unless ``final_state`` (a truncated trial's last state)
+        is given. Gives the same result as ``learn_step`` called step by step.
+        """
+        if self.in_trial:
+            raise ValueError("a multi-step trial is in progress: finish it with learn_step(..., terminal=True)")
+        x = self._as_states(states)
+        m = x.shape[0]
+        if m == 0:
+            raise ValueError("states is empty: a trial has at least one step")
+        actions_list = list(actions)
+        rewards_list = list(rewards)
+        if len(actions_list) != m or len(rewards_list) != m:
+            raise ValueError(
+                f"a trial needs one action and one reward per state: {m} states, "
+                f"{len(actions_list)} actions, {len(rewards_list)} rewards"
+            )
+        acts = [self._check_action(a, name=f"actions[{t}]") for t, a in enumerate(actions_list)]
+        rews = np.array([self._check_reward(r, name=f"rewards[{t}]") for t, r in enumerate(rewards_list)])
+        x_final = self._as_state(final_state, name="final_state") if final_state is not None else None
+        if x_final is not None and x_final.shape[0] != x.shape[1]:
+            raise ValueError(f"final_state has dimension {x_final.shape[0]}, states have {x.shape[1]}")
+        if self._dim is None:
+            self._dim = x.shape[1]
+        # One batch evaluation with the value function from before the trial (eq. (1)).
+        q = self.q_values(x if x_final is None else np.concatenate([x, x_final[None, :]]))
+        q_next = np.zeros(m)
+        q_next[: m - 1] = q[1:m].max(axis=1)
+        if x_final is not None:
+            q_next[m - 1] = q[m].max()
+        td_errors = rews + self.discount * q_next - q[np.arange(m), acts]
+        if self._first_error_pending:
+            td_errors[0] = 0.0
+            self._first_error_pending = False
+        # Coefficient of state k: eta * sum_{t>=k} lambda^(t-k) e(t), by the recursion G_k = e_k + lambda G_{k+1}.
+        returns = np.zeros(m)
+        running = 0.0
+        for t in range(m - 1, -1, -1):
+            running = td_errors[t] + self.trace_decay * running
+            returns[t] = running
+        self._cache = None
+        for t in range(m):
+            self._commit(x[t], acts[t], self.step_size * float(returns[t]), None)
+        return td_errors
+
+    def _commit(self, x: np.ndarray, action: int, amount: float, evaluation: _Evaluation | None) -> None:
+        """Add ``amount`` to unit ``action`` at state ``x`` (a new centre, or the nearest one under quantization)."""
+        if self._dim is None:
+            self._dim = x.shape[0]
+        merged = False
+        if self.quantization > 0.0 and self._n > 0:
+            if evaluation is None or not np.array_equal(evaluation.state, x):
+                xt = self._tensor(x)
+                sqdist = torch.addmv(self._sqnorms[: self._n], self._centers[: self._n], xt, alpha=-2.0)
+                sqdist.add_(torch.dot(xt, xt))
+                value, index = torch.min(sqdist, dim=0)
+                nearest, nearest_sqdist = int(index), max(float(value), 0.0)
+            else:
+                nearest, nearest_sqdist = evaluation.nearest, evaluation.nearest_sqdist
+            if nearest_sqdist <= self.quantization * self.quantization:
+                if self._coefs_np is not None:
+                    self._coefs_np[action, nearest] += amount
+                else:
+                    self._coefs[action, nearest] += amount
+                merged = True
+        if not merged:
+            self._append(x, action, amount)
+        self._observe(x)
+        self._cache = None
+
+    def _append(self, x: np.ndarray, action: int, amount: float) -> None:
+        n = self._n
+        if n == self._centers.shape[0]:
+            self._grow(max(64, 2 * n))
+        if self._centers_np is not None:
+            self._centers_np[n] = x
+            stored = self._centers_np[n]  # in the buffer's dtype, so ||c||^2 is that of the stored centre
+            self._sqnorms_np[n] = stored @ stored
+            self._coefs_np[:, n] = 0.0
+            self._coefs_np[action, n] = amount
+        else:
+            xt = self._tensor(x)
+            self._centers[n] = xt
+            self._sqnorms[n] = torch.dot(xt, xt)
+            self._coefs[:, n] = 0.0
+            self._coefs[action, n] = amount
+        self._n = n + 1
+
+    def _grow(self, capacity: int) -> None:
+        """Double the buffers: amortised O(d) per appended centre."""
+        d = self._dim
+        centers = torch.empty((capacity, d), dtype=self.dtype, device=self.device)
+        sqnorms = torch.empty(capacity, dtype=self.dtype, device=self.device)
+        coefs = torch.empty((self.n_actions, capacity), dtype=self.dtype, device=self.device)
+        n = self._n
+        if n:
+            centers[:n] = self._centers[:n]
+            sqnorms[:n] = self._sqnorms[:n]
+            coefs[:, :n] = self._coefs[:, :n]
+        self._centers, self._sqnorms, self._coefs = centers, sqnorms, coefs
+        self._views()
+
+    def _observe(self, value: np.ndarray) -> None:
+        """Welford update of the state statistics, then the paper's adaptive kernel size (module docstring)."""
+        self._n_states += 1
+        if self._n_states == 1:
+            self._state_mean = value.copy()
+            self._state_m2 = 0.0
+        else:
+            delta = value - self._state_mean
+            self._state_mean = self._state_mean + delta / self._n_states
+            self._state_m2 += float(delta @ (value - self._state_mean))
+        if self.kernel_size != "adaptive" or self._n_states < 2:
+            return
+        # mean over pairs of ||x_i - x_j||^2 = n * M2 / (n (n-1) / 2) = 2 M2 / (n - 1).
+        mean_distance = math.sqrt(max(2.0 * self._state_m2 / (self._n_states - 1), 0.0))
+        if mean_distance == 0.0 and not self._kernel_sizes:
+            return  # every state so far identical: no distance to estimate a size from yet
+        h = (self._kernel_size_sum + mean_distance) / (len(self._kernel_sizes) + 1)
+        self._kernel_sizes.append(h)
+        self._kernel_size_sum += h
+        self._h = h
+
+    # ----------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to resume with identical results (hyperparameters, dictionary, statistics, rng)."""
+        if self.in_trial:
+            raise ValueError("cannot checkpoint in the middle of a multi-step trial: finish the trial first")
+        n = self._n
+        return {
+            "format_version": _FORMAT_VERSION,
+            "hyperparameters": self.get_params(),
+            "dim": self._dim,
+            "centers": self._centers[:n].cpu().clone(),
+            "coefficients": self._coefs[:, :n].cpu().clone(),
+            # Kept, not recomputed on load: a different summation order would change the last bit.
+            "sqnorms": self._sqnorms[:n].cpu().clone(),
+            "n_states": self._n_states,
+            "state_mean": torch.from_numpy(np.asarray(self._state_mean, dtype=np.float64).copy()),
+            "state_m2": self._state_m2,
+            "kernel_sizes": list(self._kernel_sizes),
+            "kernel_size_sum": self._kernel_size_sum,
+            "h": self._h,
+            "first_error_pending": self._first_error_pending,
+            "rng_state": _rng_state_to_strings(self._rng.bit_generator.state),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> QKTD:
+        """Restore a ``state_dict``; hyperparameters must match this decoder's. Returns self."""
+        try:
+            if state["format_version"] != _FORMAT_VERSION:
+                raise ValueError(f"checkpoint format {state['format_version']} is not {_FORMAT_VERSION}")
+            params = dict(state["hyperparameters"])
+            mine = self.get_params()
+            differing = sorted(k for k in mine if k not in ("dtype", "device") and params.get(k) != mine[k])
+            if differing:
+                raise ValueError(f"checkpoint hyperparameters differ from this decoder's: {', '.join(differing)}")
+            centers = torch.as_tensor(state["centers"])
+            coefs = torch.as_tensor(state["coefficients"])
+            dim = state["dim"]
+            n = centers.shape[0]
+            if coefs.shape != (self.n_actions, n) or (n and centers.shape[1] != dim):
+                raise ValueError(
+                    f"checkpoint arrays have inconsistent shapes {tuple(centers.shape)}, {tuple(coefs.shape)}"
+                )
+            rng = np.random.Generator(np.random.PCG64())
+            rng.bit_generator.state = _rng_state_from_strings(state["rng_state"])
+        except KeyError as error:
+            raise ValueError(f"checkpoint lacks the entry {error}") from None
+        self._reset()
+        self._dim = dim
+        if dim is not None:
+            self._centers = torch.empty((0, dim), dtype=self.dtype, device=self.device)
+            self._grow(max(64, 2 * n))  # room to go on learning without an immediate copy
+            self._centers[:n] = centers.to(device=self.device, dtype=self.dtype)
+            self._sqnorms[:n] = torch.as_tensor(state["sqnorms"]).to(device=self.device, dtype=self.dtype)
+            self._coefs[:, :n] = coefs.to(device=self.device, dtype=self.dtype)
+        self._n = n
+        self._n_states = int(state["n_states"])
+        self._state_mean = torch.as_tensor(state["state_mean"]).double().numpy().copy()
+        self._state_m2 = float(state["state_m2"])
+        self._kernel_sizes = [float(h) for h in state["kernel_sizes"]]
+        self._kernel_size_sum = float(state["kernel_size_sum"])
+        self._h = float(state["h"])
+        self._first_error_pending = bool(state["first_error_pending"])
+        self._rng = rng
+        return self
+
+    def save(self, path: str | PathLike[str]) -> None:
+        """Write a checkpoint (torch's format) to ``path``."""
+        torch.save(self.state_dict(), path)
+
+    @classmethod
+    def load(cls, path: str | PathLike[str], *, device: str | torch.device | None = None) -> QKTD:
+        """A decoder restored from a checkpoint written by ``save``."""
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except FileNotFoundError:
+            raise ValueError(f"checkpoint {path} does not exist") from None
+        except Exception as error:  # torch raises many types for a corrupt file
+            raise ValueError(f"checkpoint {path} could not be read: {error}") from None
+        params = dict(state["hyperparameters"])
+        params["dtype"] = getattr(torch, params["dtype"])
+        if device is not None:
+            params["device"] = device
+        return cls(**params).load_state_dict(state)
+
+    def get_params(self) -> dict[str, Any]:
+        """The hyperparameters, as keyword arguments of the constructor (dtype by name)."""
+        return {
+            "n_actions": self.n_actions,
+            "step_size": self.step_size,
+            "discount": self.discount,
+            "trace_decay": self.trace_decay,
+            "kernel_size": self.kernel_size,
+            "quantization": self.quantization,
+            "epsilon": self.epsilon,
+            "seed": self.seed,
+            "dtype": str(self.dtype).removeprefix("torch."),
+            "device": str(self.device),
+        }
+
+
+# ------------------------------------------------------------------ helpers
+def _check_real(
+    name: str, value: Any, *, low: float | None = None, high: float | None = None, low_open: bool = False
+) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
+    if low is not None and (value < low or (low_open and value == low)):
+        raise ValueError(f"{name} must be {'>' if low_open else '>='} {low:g}, got {value:g}")
+    if high is not None and value > high:
+        raise ValueError(f"{name} must be <= {high:g}, got {value:g}")
+    return value
+
+
+def _check_int(name: str, value: Any, *, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if value < low:
+        raise ValueError(f"{name} must be >= {low}, got {value}")
+    return int(value)
+
+
+def _as_float_array(value: Any, name: str) -> np.ndarray:
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu().numpy()
+    try:
+        array = np.array(value, dtype=np.float64, copy=True)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be an array of numbers, got {type(value).__name__}") from None
+    return array
+
+
+def _rng_state_to_strings(state: dict[str, Any]) -> dict[str, Any]:
+    """PCG64's 128-bit integers as strings, so the checkpoint loads with torch.load(weights_only=True)."""
+    inner = state["state"]
+    return {
+        "bit_generator": state["bit_generator"],
+        "state": str(inner["state"]),
+        "inc": str(inner["inc"]),
+        "has_uint32": int(state["has_uint32"]),
+        "uinteger": int(state["uinteger"]),
+    }
+
+
+def _rng_state_from_strings(state: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "bit_generator": state["bit_generator"],
+        "state": {"state": int(state["state"]), "inc": int(state["inc"])},
+        "has_uint32": int(state["has_uint32"]),
+        "uinteger": int(state["uinteger"]),
+    }
