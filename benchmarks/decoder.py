@@ -118,5 +118,6 @@ def main() -> None:
             f" {cached_s * 1e6:>13.2f} {step_s / cached_s:>6.2f}"
         )
 
+
 if __name__ == "__main__":
     main()

@@ -1,0 +1,185 @@
+"""The ``rlbmi`` command line: list scenarios, run one in closed loop and write its metrics table.
+
+Usage errors (an unknown scenario, a value out of range, an unwritable output) exit with code 2 and one line
+on stderr; nothing is written then.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import NoReturn
+
+from app.scenarios import SCENARIOS, Scenario, get_scenario
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """A problem with what the user asked for: reported in one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (``rlbmi run: error: ...``), not the usage block."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+# ------------------------------------------------------------- value types
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def seed_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    value = _finite(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def nonnegative_float(text: str) -> float:
+    value = _finite(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+def unit_float(text: str) -> float:
+    value = _finite(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
+
+
+def kernel_size_arg(text: str) -> float | str:
+    if text == "adaptive":
+        return text
+    try:
+        return positive_float(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"must be a number > 0 or 'adaptive', got {text!r}") from None
+
+
+def scenario_name(text: str) -> str:
+    if text not in SCENARIOS:
+        raise argparse.ArgumentTypeError(f"unknown scenario {text!r}; choose one of: {', '.join(SCENARIOS)}")
+    return text
+
+
+# ---------------------------------------------------------------- parsers
+def add_decoder_args(parser: argparse.ArgumentParser) -> None:
+    """Decoder flags, named as the decoder's hyperparameters; unset ones take the scenario's values."""
+    group = parser.add_argument_group("decoder (Q-KTD); defaults are the scenario's, the paper's by default")
+    group.add_argument("--step-size", type=positive_float, help="eta, > 0 (paper: 0.5)")
+    group.add_argument("--discount", type=unit_float, help="gamma in [0, 1] (paper: 1)")
+    group.add_argument("--trace-decay", type=unit_float, help="lambda in [0, 1] (paper: 0)")
+    group.add_argument("--kernel-size", type=kernel_size_arg, help="h > 0, or 'adaptive' (paper's rule; default)")
+    group.add_argument("--quantization", type=nonnegative_float, help="QKLMS merge distance in Hz; 0 = off (paper)")
+    group.add_argument("--epsilon", type=unit_float, help="exploration rate; 0 = greedy (paper)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="rlbmi", description="A closed-loop RLBMI workbench (Q-KTD decoder, simulated subject).")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    commands.add_parser("scenarios", help="list the scenario presets, one line each")
+
+    run = commands.add_parser("run", help="run a scenario in closed loop")
+    run.add_argument("--scenario", type=scenario_name, default="paper-exp2", help="preset name (rlbmi scenarios)")
+    run.add_argument("--seed", type=seed_int, default=0, help="seed of every random draw (default 0)")
+    run.add_argument("--trials", type=positive_int, help="number of trials (default: the scenario's)")
+    add_decoder_args(run)
+    run.add_argument("--metrics", type=Path, help="write the per-trial table to this CSV file")
+    run.add_argument("--headless", action="store_true", help="record nothing unless --save is given")
+    return parser
+
+
+def _check_output_path(path: Path, what: str) -> None:
+    """Fail before any work if ``path`` cannot be written, so a bad path costs no run and writes nothing."""
+    folder = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise UsageError(f"{what} {path} is a folder, not a file")
+    if not folder.is_dir():
+        raise UsageError(f"{what} folder {folder} does not exist")
+    if not os.access(folder, os.W_OK):
+        raise UsageError(f"{what} folder {folder} is not writable")
+
+
+def _decoder_overrides(args: argparse.Namespace) -> dict[str, object]:
+    names = ("step_size", "discount", "trace_decay", "kernel_size", "quantization", "epsilon")
+    return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
+
+
+def cmd_scenarios() -> int:
+    width = max(len(name) for name in SCENARIOS)
+    for scenario in SCENARIOS.values():
+        print(f"{scenario.name:<{width}}  {scenario.summary}")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from app.loop import run_session, write_metrics
+
+    scenario: Scenario = get_scenario(args.scenario)
+    if args.metrics is not None:
+        _check_output_path(args.metrics, "--metrics")
+    try:
+        scenario = scenario.with_overrides(n_trials=args.trials, decoder=_decoder_overrides(args))
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    session = run_session(scenario, seed=args.seed)
+    if args.metrics is not None:
+        write_metrics(session, args.metrics)
+        print(f"metrics: {args.metrics} ({len(session.trials)} trials)")
+    print(session.summary_line())
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.command == "scenarios":
+            return cmd_scenarios()
+        if args.command == "run":
+            return cmd_run(args)
+        parser.print_help()
+        return 0
+    except UsageError as error:
+        print(f"rlbmi {args.command}: error: {error}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

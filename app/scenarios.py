@@ -1,0 +1,135 @@
+"""Scenario presets: a task, a simulated subject and the decoder's settings, each with its purpose.
+
+The decoder settings of the paper scenarios are the paper's (Section IV: eta = 0.5, gamma = 1, lambda = 0,
+adaptive kernel size, no normalization). Only the *subject* is calibrated to reproduce the paper's outcomes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from sim import CoadaptationConfig, LapseConfig, PopulationConfig, ReorganizationConfig, SubjectConfig
+
+PAPER_DECODER: dict[str, Any] = {
+    "step_size": 0.5,
+    "discount": 1.0,
+    "trace_decay": 0.0,
+    "kernel_size": "adaptive",
+    "quantization": 0.0,
+    "epsilon": 0.0,
+}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One preset."""
+
+    name: str
+    """Command-line name."""
+    summary: str
+    """One line for ``rlbmi scenarios``."""
+    purpose: str
+    """What the scenario is for and what to look at (shown in the recording's description)."""
+    task: str = "two-target"
+    """"two-target" (single-step trials, the paper's task) or "center-out" (multi-step, N targets)."""
+    n_trials: int = 20
+    """Trials in the session."""
+    target_counts: tuple[int, ...] | None = None
+    """Trials per target (two-target: (A, B)); shuffled with the seed. None: balanced over n_trials."""
+    n_targets: int = 2
+    """Targets (2 for the two-target task; N on a circle for center-out)."""
+    max_steps: int = 12
+    """Center-out only: step limit of a trial."""
+    subject: SubjectConfig = field(default_factory=SubjectConfig)
+    """The simulated subject."""
+    decoder: dict[str, Any] = field(default_factory=lambda: dict(PAPER_DECODER))
+    """Keyword arguments of decoder.QKTD (besides n_actions)."""
+
+    def with_overrides(self, *, n_trials: int | None = None, decoder: dict[str, Any] | None = None) -> Scenario:
+        """A copy with a different length and/or decoder settings (a length change drops fixed target counts)."""
+        changes: dict[str, Any] = {}
+        if n_trials is not None and n_trials != self.n_trials:
+            if n_trials <= 0:
+                raise ValueError(f"trials must be > 0, got {n_trials}")
+            changes.update(n_trials=n_trials, target_counts=None)
+        if decoder:
+            changes["decoder"] = {**self.decoder, **decoder}
+        return dataclasses.replace(self, **changes) if changes else self
+
+
+# The paper's subject: a trained marmoset, well tuned (its two classes are separable in Fig. 3), who co-adapts.
+_PAPER_POPULATION = PopulationConfig(
+    n_neurons=14, baseline_rate_hz=10.0, modulation_depth_hz=14.0, untuned_share=0.25, fano_factor=1.3
+)
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario(
+            name="paper-exp1",
+            summary="the paper's experiment 1: 20 trials (10 A, 10 B), an engaged subject (paper: 90% success)",
+            purpose=(
+                "Experiment 1 of the paper (Fig. 2 left, Fig. 3 a-c): the decoder learns a state-to-action map "
+                "from scratch; only the first trial of each target should fail."
+            ),
+            n_trials=20,
+            target_counts=(10, 10),
+            subject=SubjectConfig(population=_PAPER_POPULATION, lapses=LapseConfig(rate=0.0)),
+        ),
+        Scenario(
+            name="paper-exp2",
+            summary="the paper's experiment 2: 53 trials (27 A, 26 B), a subject who gets distracted (paper: 77%)",
+            purpose=(
+                "Experiment 2 of the paper (Fig. 2 right, Fig. 3 d-f): most failures come on trials where the "
+                "subject is distracted (the ground-truth lapse), whose states lie near the other target's."
+            ),
+            n_trials=53,
+            target_counts=(27, 26),
+            subject=SubjectConfig(
+                population=_PAPER_POPULATION,
+                lapses=LapseConfig(rate=0.2, mean_run_trials=2.0, wrong_target_share=0.7, engaged_from_start=3),
+            ),
+        ),
+        Scenario(
+            name="reorganization",
+            summary="120 trials; half the neurons drop out at trial 60 (Pohlmeyer et al. 2014); the decoder re-adapts",
+            purpose=(
+                "A perturbation of the inputs as in Pohlmeyer et al. 2014: at trial 60 half of the channels go "
+                "silent and others swap tuning; watch success dip and the Q contours re-form."
+            ),
+            n_trials=120,
+            subject=SubjectConfig(
+                population=_PAPER_POPULATION,
+                lapses=LapseConfig(rate=0.05, mean_run_trials=1.5, engaged_from_start=3),
+                reorganization=ReorganizationConfig(at_trial=60, drop_share=0.5, permute_share=0.2),
+            ),
+        ),
+        Scenario(
+            name="center-out-4",
+            summary="multi-step center-out reaching to 4 targets; KTD with gamma < 1 and lambda > 0",
+            purpose=(
+                "The general case of eq. (2): each trial takes several steps, TD errors bootstrap on the next "
+                "state (gamma = 0.9) and eligibility traces (lambda = 0.5) spread them over the trial."
+            ),
+            task="center-out",
+            n_trials=150,
+            n_targets=4,
+            max_steps=12,
+            subject=SubjectConfig(
+                population=_PAPER_POPULATION,
+                coadaptation=CoadaptationConfig(initial_gain=0.8),
+                lapses=LapseConfig(rate=0.05, mean_run_trials=1.5, engaged_from_start=3),
+            ),
+            decoder={**PAPER_DECODER, "discount": 0.9, "trace_decay": 0.5, "epsilon": 0.05},
+        ),
+    )
+}
+
+
+def get_scenario(name: str) -> Scenario:
+    try:
+        return SCENARIOS[name]
+    except KeyError:
+        raise ValueError(f"unknown scenario {name!r}; choose one of: {', '.join(SCENARIOS)}") from None
