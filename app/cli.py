@@ -121,8 +121,28 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--trials", type=positive_int, help="number of trials (default: the scenario's)")
     add_decoder_args(run)
     run.add_argument("--metrics", type=Path, help="write the per-trial table to this CSV file")
-    run.add_argument("--headless", action="store_true", help="record nothing unless --save is given")
+    add_recording_args(run)
     return parser
+
+
+def add_recording_args(parser: argparse.ArgumentParser) -> None:
+    """Rerun's standard flags, plus the analysis options of the recorded views."""
+    group = parser.add_argument_group("recording (Rerun)")
+    group.add_argument("--save", type=Path, metavar="PATH", help="save the recording to this .rrd file")
+    group.add_argument(
+        "--serve",
+        nargs="?",
+        const="127.0.0.1",
+        metavar="ADDR",
+        help="serve a web viewer; binds 127.0.0.1 unless another address is given",
+    )
+    group.add_argument("--connect", nargs="?", const="", metavar="URL", help="stream to a running viewer")
+    group.add_argument("--headless", action="store_true", help="open no viewer; record only with --save")
+    group.add_argument("--projection", choices=("pca", "kernel-pca"), default="pca", help="the plane of Fig. 3")
+    group.add_argument("--grid-size", type=positive_int, default=128, help="Q image grid nodes per axis (128)")
+    group.add_argument(
+        "--frame-every", type=positive_int, help="log the heavy frames (Q images) every K trials (default: 1)"
+    )
 
 
 def _check_output_path(path: Path, what: str) -> None:
@@ -149,20 +169,40 @@ def cmd_scenarios() -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from app.loop import run_session, write_metrics
+    from app.driver import RunOptions, run_recorded
 
     scenario: Scenario = get_scenario(args.scenario)
-    if args.metrics is not None:
-        _check_output_path(args.metrics, "--metrics")
+    for path, flag in ((args.metrics, "--metrics"), (args.save, "--save")):
+        if path is not None:
+            _check_output_path(path, flag)
     try:
         scenario = scenario.with_overrides(n_trials=args.trials, decoder=_decoder_overrides(args))
     except ValueError as error:
         raise UsageError(str(error)) from None
-    session = run_session(scenario, seed=args.seed)
-    if args.metrics is not None:
-        write_metrics(session, args.metrics)
-        print(f"metrics: {args.metrics} ({len(session.trials)} trials)")
+    options = RunOptions(
+        save=args.save,
+        serve=args.serve,
+        connect=args.connect,
+        headless=args.headless,
+        projection=args.projection.replace("-", "_"),
+        grid_size=args.grid_size,
+        frame_every=args.frame_every,
+        metrics=args.metrics,
+    )
+    session = run_recorded(scenario, seed=args.seed, options=options)
     print(session.summary_line())
+    return 0
+
+
+def cmd_default() -> int:
+    """``rlbmi`` alone: record paper-exp2 to recordings/ and open it in the viewer where a display exists."""
+    from app.driver import RunOptions, open_in_viewer, run_recorded
+
+    path = Path("recordings") / "paper-exp2.rrd"
+    path.parent.mkdir(exist_ok=True)
+    session = run_recorded(get_scenario("paper-exp2"), seed=0, options=RunOptions(save=path, headless=True))
+    print(session.summary_line())
+    open_in_viewer(path)
     return 0
 
 
@@ -174,8 +214,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_scenarios()
         if args.command == "run":
             return cmd_run(args)
-        parser.print_help()
-        return 0
+        return cmd_default()
     except UsageError as error:
         print(f"rlbmi {args.command}: error: {error}", file=sys.stderr)
         return EXIT_USAGE

@@ -88,6 +88,8 @@ class Session:
     decoder: QKTD
     trials: list[TrialRecord] = field(default_factory=list)
     interrupted: bool = False
+    arm_scene: Any = None
+    """What the recording needs of the arm (app.recording.ArmScene fields), or None."""
 
     @property
     def success_rate(self) -> float:
@@ -143,13 +145,26 @@ def trials(
     try:
         names = tuple(env.action_names)
         dec = decoder if decoder is not None else make_decoder(scenario, seed, len(names))
-        session = Session(scenario, seed, names, tuple(env.target_labels), dec)
+        session = Session(scenario, seed, names, tuple(env.target_labels), dec, arm_scene=_arm_scene(env))
         for number in range(1, scenario.n_trials + 1):
             record = _run_trial(env, dec, number, seeded=seed if number == 1 else None)
             session.trials.append(record)
             yield record, dec, session
     finally:
         env.close()
+
+
+def _arm_scene(env: TwoTargetEnv | CenterOutEnv) -> Any:
+    from app.recording import ArmScene  # the recording's view of the arm; plain data
+
+    arm = env.arm
+    return ArmScene(
+        urdf_path=arm.urdf_path,
+        joint_names=tuple(arm.joint_names),
+        home_xyz_m=np.asarray(arm.home_xyz_m).copy(),
+        target_xyz_m=np.asarray(arm.target_xyz_m).copy(),
+        home_joint_angles_rad=np.asarray(arm.home_joint_angles_rad).copy(),
+    )
 
 
 def _run_trial(env: TwoTargetEnv | CenterOutEnv, dec: QKTD, number: int, *, seeded: int | None) -> TrialRecord:

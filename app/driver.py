@@ -1,0 +1,166 @@
+"""One run end to end: the closed loop, the per-trial analysis, the Rerun recording and the metrics table.
+
+The loop (``app.loop``) knows nothing of Rerun; this module feeds each finished trial to the analysis
+(``app.analysis``) and the recorder (``app.recording``) and writes the metrics row as soon as the trial ends.
+When nothing is recorded (``--headless`` without ``--save``, or ``RERUN=off``) no analysis frame is computed and
+no Rerun call is made.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from tqdm import tqdm
+
+from app.analysis import ProjectionTracker
+from app.loop import MetricsWriter, Session, trials
+from app.recording import (
+    SessionRecorder,
+    build_blueprint,
+    has_display,
+    open_stream,
+    recording_disabled_by_env,
+)
+from app.scenarios import Scenario
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a run is recorded and what it writes."""
+
+    save: Path | None = None
+    """Save the recording to this .rrd file."""
+    serve: str | None = None
+    """Serve a web viewer bound to this address."""
+    connect: str | None = None
+    """Stream to a running viewer at this URL ("" = the default address)."""
+    headless: bool = False
+    """Open no viewer."""
+    projection: str = "pca"
+    """"pca" or "kernel_pca": the plane of Fig. 3."""
+    grid_size: int = 128
+    """Q image grid nodes per axis."""
+    frame_every: int | None = None
+    """Heavy frames every K trials (None: every trial)."""
+    metrics: Path | None = None
+    """Write the per-trial table here."""
+    progress: bool = True
+    """Show a progress bar on runs longer than a few seconds."""
+
+
+def describe(scenario: Scenario, seed: int) -> str:
+    settings = ", ".join(f"{k} = {v}" for k, v in scenario.decoder.items())
+    return f"""# RLBMI closed loop: `{scenario.name}`, seed {seed}
+
+{scenario.purpose}
+
+- **Task**: {scenario.task}, {scenario.n_trials} trials. A = left (red LED, food), B = right (green LED, bead).
+- **Decoder**: Q-learning via KTD(lambda) with a Gaussian kernel; {settings}.
+- **Subject**: simulated; lapses (distraction) are ground truth the decoder never sees.
+
+## Reading the views
+- **Q per action** (Fig. 3 a/b, d/e): the decoder after its update at the selected trial, evaluated on a grid of
+  the plane of the first two principal components of the states seen so far, through pre-images
+  x = mean + W y. White lines are its contours.
+- **Policy** (Fig. 3 c/f): argmax over actions, coloured by action. Points are the states seen so far, by
+  target; **red stars** are missed A trials, **green dots** missed B trials; the ringed point is this trial.
+- **Series** (Fig. 2): success index (+1/-1), TD error, Q values of the decoded state, running success rate,
+  kernel size and dictionary size.
+- **Arm**: the KUKA arm moving to the decoded target; the target LEDs light per trial.
+- Scrub the `trial` timeline (or `time`, simulated seconds) to watch the decoder and the subject learn.
+"""
+
+
+def run_recorded(scenario: Scenario, *, seed: int, options: RunOptions) -> Session:
+    """Run ``scenario`` with ``seed``; record and write what ``options`` ask for."""
+    save = options.save
+    spawn = False
+    wants_viewer = not options.headless and options.serve is None and options.connect is None
+    if wants_viewer and save is None:
+        if has_display() and shutil.which("rerun") is not None:
+            spawn = True
+        else:
+            save = Path("recordings") / f"{scenario.name}-seed{seed}.rrd"
+            save.parent.mkdir(exist_ok=True)
+            print(f"no display for the viewer here: saving the recording to {save} instead", file=sys.stderr)
+    if recording_disabled_by_env() and (save or options.serve or options.connect or spawn):
+        print("RERUN=off: nothing is recorded", file=sys.stderr)
+    frame_every = options.frame_every or 1
+    from app.loop import derived_seed
+
+    names = _action_names(scenario)
+    stream = open_stream(
+        recording_id=f"{scenario.name}-seed{seed}-{derived_seed(seed, 99):08x}",
+        blueprint=build_blueprint(names),
+        save=None if save is None else str(save),
+        serve=options.serve,
+        connect=options.connect,
+        spawn=spawn,
+    )
+    recording = stream.enabled
+    tracker = ProjectionTracker(options.projection, grid_size=options.grid_size) if recording else None
+    writer = MetricsWriter(options.metrics, names) if options.metrics is not None else None
+    recorder: SessionRecorder | None = None
+    session: Session | None = None
+    bar = tqdm(total=scenario.n_trials, unit="trial", delay=2.0, disable=not options.progress, leave=False)
+    try:
+        for record, decoder, session in trials(scenario, seed):
+            if recorder is None and recording:
+                recorder = SessionRecorder(
+                    stream.rec,
+                    action_names=session.action_names,
+                    target_labels=session.target_labels,
+                    arm=session.arm_scene,
+                    description=describe(scenario, seed),
+                    frame_every=frame_every,
+                )
+            if writer is not None:
+                writer.write(record)
+            if recorder is not None and tracker is not None:
+                tracker.observe(record.state, target=record.target, success=record.success)
+                frame = None
+                if recorder.wants_frame(record.trial, scenario.n_trials):
+                    frame = tracker.frame(decoder, trial=record.trial)
+                recorder.log_trial(record, frame)
+                stream.rec.flush()
+            bar.update(1)
+    finally:
+        bar.close()
+        if writer is not None:
+            writer.close()
+        stream.close()
+    assert session is not None
+    if options.metrics is not None:
+        print(f"metrics: {options.metrics} ({len(session.trials)} trials)")
+    if recording and save is not None:
+        print(f"recording: {save}")
+    if stream.served_at is not None:
+        print(f"web viewer: {stream.served_at} (Ctrl-C to stop serving)")
+        try:
+            stream.server.wait()
+        except KeyboardInterrupt:
+            stream.server.terminate()
+    return session
+
+
+def _action_names(scenario: Scenario) -> tuple[str, ...]:
+    if scenario.task == "two-target":
+        return ("left", "right")
+    from sim import center_out_targets
+
+    return tuple(spec.action_name for spec in center_out_targets(scenario.n_targets))
+
+
+def open_in_viewer(path: Path) -> None:
+    """Open a saved recording in the native viewer where a display exists; otherwise say how to open it."""
+    binary = shutil.which("rerun")
+    if has_display() and binary is not None:
+        subprocess.Popen([binary, str(path)], start_new_session=True, env=dict(os.environ))
+        print(f"opened {path} in the Rerun viewer")
+    else:
+        print(f"no display here: open the recording with `rerun {path}` (or `rerun --web-viewer {path}`)")

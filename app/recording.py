@@ -1,0 +1,467 @@
+"""Everything the app logs to Rerun, on two timelines: ``trial`` (sequence, from 1) and ``time`` (simulated s).
+
+Entity paths mirror the views:
+
+- ``world/...``: the PyBullet arm (``arm/...``: URDF meshes from Rerun's loader, joint transforms per motion frame
+  under ``arm/joints/<joint>``), the targets with their LEDs, the end-effector path;
+- ``projection/...``: the paper's Fig. 3 at every trial, in image pixel coordinates: ``projection/q/<action>``
+  (Q^(t) heatmap as a DepthImage with a colormap, and its ``contours``), ``projection/policy`` (the partition
+  as a SegmentationImage coloured by the action annotation context), ``projection/states`` (every state seen,
+  by target), ``projection/failures/...`` (red stars = missed A, green dots = missed B), ``projection/current``;
+- ``metrics/...``: the paper's Fig. 2 series (success +1/-1, TD error, Q per action) plus running success rate,
+  kernel size and dictionary size;
+- ``events``: a text log of each trial (go cue, LED, decoded action, reward; the ground-truth lapse marked);
+- ``description``: a markdown text about the recording.
+
+Constants and styles are logged once, statically. Every per-trial method returns at once when the stream is
+disabled, before any conversion (a disabled ``rr.log`` still converts its arguments).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+import rerun.urdf as rru
+
+from app.analysis import AnalysisFrame, Marker
+
+APP_ID = "rlbmi"
+TRIAL = "trial"
+TIME = "time"
+
+# Action colours: left = A = red LED, right = B = green LED (Section II-B); others for center-out.
+_ACTION_COLORS = [(220, 50, 47), (38, 160, 60), (38, 110, 220), (230, 160, 20), (150, 80, 200), (20, 170, 170)]
+_LED_DIM = 0.18  # brightness of an LED that is off
+_STAR = np.array(
+    [
+        (
+            math.cos(math.pi / 2 + k * math.pi / 5) * (1.0 if k % 2 == 0 else 0.45),
+            math.sin(math.pi / 2 + k * math.pi / 5) * (1.0 if k % 2 == 0 else 0.45),
+        )
+        for k in range(11)
+    ]
+)
+
+
+def action_color(k: int) -> tuple[int, int, int]:
+    return _ACTION_COLORS[k % len(_ACTION_COLORS)]
+
+
+@dataclass(frozen=True)
+class ArmScene:
+    """What the recording needs of the arm (plain data, so the physics client can be closed)."""
+
+    urdf_path: str
+    joint_names: tuple[str, ...]
+    home_xyz_m: np.ndarray
+    target_xyz_m: np.ndarray
+    home_joint_angles_rad: np.ndarray
+
+
+def build_blueprint(action_names: Sequence[str]) -> rrb.Blueprint:
+    """The default layout: arm and events left; Fig. 3 per action and the policy, and Fig. 2 series right."""
+    q_views = [
+        rrb.Spatial2DView(
+            name=f"Q {name}",
+            origin="projection",
+            contents=[
+                f"+ projection/q/{name}/**",
+                "+ projection/states/**",
+                "+ projection/failures/**",
+                "+ projection/current/**",
+            ],
+        )
+        for name in action_names
+    ]
+    policy = rrb.Spatial2DView(
+        name="Policy",
+        origin="projection",
+        contents=[
+            "+ projection/policy/**",
+            "+ projection/states/**",
+            "+ projection/failures/**",
+            "+ projection/current/**",
+        ],
+    )
+    series = rrb.Vertical(
+        rrb.TimeSeriesView(name="Success (+1 / -1)", origin="metrics/success"),
+        rrb.TimeSeriesView(name="TD error", origin="metrics/td_error"),
+        rrb.TimeSeriesView(name="Q values", origin="metrics/q"),
+    )
+    learning = rrb.Vertical(
+        rrb.TimeSeriesView(name="Success rate", origin="metrics/success_rate"),
+        rrb.TimeSeriesView(name="Kernel size", origin="metrics/kernel_size"),
+        rrb.TimeSeriesView(name="Dictionary size", origin="metrics/n_centers"),
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(name="Arm", origin="/", contents=["+ world/**", "+ arm/**"]),
+                rrb.Tabs(
+                    rrb.TextLogView(name="Events", origin="events"),
+                    rrb.TextDocumentView(name="About", origin="description"),
+                ),
+                row_shares=[3, 2],
+            ),
+            rrb.Vertical(
+                rrb.Grid(*q_views, policy),
+                rrb.Horizontal(series, learning),
+                row_shares=[3, 2],
+            ),
+            column_shares=[2, 3],
+        ),
+        rrb.TimePanel(timeline=TRIAL, expanded=False),
+        rrb.BlueprintPanel(expanded=False),
+        rrb.SelectionPanel(expanded=False),
+        collapse_panels=False,
+    )
+
+
+class SessionRecorder:
+    """Logs one session to a recording stream, trial by trial."""
+
+    def __init__(
+        self,
+        rec: rr.RecordingStream,
+        *,
+        action_names: Sequence[str],
+        target_labels: Sequence[str],
+        arm: ArmScene | None,
+        description: str,
+        frame_every: int = 1,
+    ) -> None:
+        self.rec = rec
+        self.action_names = tuple(action_names)
+        self.target_labels = tuple(target_labels)
+        self.arm = arm
+        self.frame_every = max(1, int(frame_every))
+        self._successes = 0
+        self._urdf: rru.UrdfTree | None = None
+        if rec.is_enabled():
+            self._log_static(description)
+
+    # ------------------------------------------------------------ static
+    def _log_static(self, description: str) -> None:
+        rec = self.rec
+        rec.log("description", rr.TextDocument(description, media_type=rr.MediaType.MARKDOWN), static=True)
+        infos = [
+            rr.AnnotationInfo(id=k + 1, label=name, color=action_color(k)) for k, name in enumerate(self.action_names)
+        ]
+        # Policy classes are action + 1 (class 0 is the background); states use the target's action's colour.
+        rec.log("projection", rr.AnnotationContext(infos), static=True)
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log(
+            "metrics/success",
+            rr.SeriesPoints(colors=[(60, 60, 60)], markers=["circle"], marker_sizes=[4.0], names=["success index"]),
+            static=True,
+        )
+        rec.log("metrics/td_error", rr.SeriesLines(colors=[(90, 90, 200)], names=["TD error"]), static=True)
+        for k, name in enumerate(self.action_names):
+            rec.log(f"metrics/q/{name}", rr.SeriesLines(colors=[action_color(k)], names=[f"Q {name}"]), static=True)
+        rec.log(
+            "metrics/success_rate", rr.SeriesLines(colors=[(30, 30, 30)], names=["running success rate"]), static=True
+        )
+        rec.log("metrics/kernel_size", rr.SeriesLines(colors=[(120, 60, 160)], names=["kernel size h"]), static=True)
+        rec.log("metrics/n_centers", rr.SeriesLines(colors=[(160, 100, 30)], names=["centres"]), static=True)
+        if self.arm is not None:
+            self._log_arm_static()
+
+    def _log_arm_static(self) -> None:
+        rec, arm = self.rec, self.arm
+        assert arm is not None
+        rec.log_file_from_path(arm.urdf_path, entity_path_prefix="arm", static=True)
+        self._urdf = rru.UrdfTree.from_file_path(arm.urdf_path, entity_path_prefix="arm")
+        # Ties the URDF's named frames to the entity tree, so the arm and the world entities share one view.
+        rec.log("arm", rr.Transform3D(parent_frame="tf#/", child_frame=self._urdf.root_link().name), static=True)
+        for k, xyz in enumerate(arm.target_xyz_m):
+            label = f"{self.target_labels[k]} ({self.action_names[k]})"
+            rec.log(
+                f"world/targets/{self.target_labels[k]}",
+                rr.Points3D([xyz], radii=[0.03], labels=[label], colors=[self._led_color(k, 1.0)]),
+                static=True,
+            )
+            self._log_led(k, lit=False, static=True)
+        rec.log(
+            "world/home",
+            rr.Points3D([arm.home_xyz_m], radii=[0.012], colors=[(200, 200, 200)], labels=["home"]),
+            static=True,
+        )
+        # The home posture before the first trial (temporal: the URDF loader owns the static joint frames).
+        self._log_joints(arm.home_joint_angles_rad[None, :], times_secs=np.zeros(1), trial=0)
+
+    def _led_color(self, k: int, brightness: float) -> tuple[int, int, int]:
+        r, g, b = action_color(k)
+        return (int(r * brightness), int(g * brightness), int(b * brightness))
+
+    def _log_led(self, k: int, *, lit: bool, static: bool = False) -> None:
+        label = self.target_labels[k]
+        brightness = 1.0 if lit else _LED_DIM
+        self.rec.log(
+            f"world/leds/{label}",
+            rr.Ellipsoids3D(
+                centers=[self.arm.target_xyz_m[k] + np.array([0.0, 0.0, 0.06])],
+                half_sizes=[[0.02] * 3],
+                colors=[self._led_color(k, brightness)],
+                fill_mode="solid",
+            ),
+            static=static,
+        )
+
+    def _log_joints(self, angles_rad: np.ndarray, *, times_secs: np.ndarray, trial: int) -> None:
+        assert self.arm is not None and self._urdf is not None
+        for j, name in enumerate(self.arm.joint_names):
+            joint = self._urdf.get_joint_by_name(name)
+            self.rec.send_columns(
+                f"arm/joints/{name}",
+                indexes=[
+                    rr.TimeColumn(TIME, duration=times_secs),
+                    rr.TimeColumn(TRIAL, sequence=[trial] * len(times_secs)),
+                ],
+                columns=joint.compute_transform_columns(angles_rad[:, j]),
+            )
+
+    # --------------------------------------------------------- per trial
+    def log_trial(self, record: Any, frame: AnalysisFrame | None) -> None:
+        """One trial: its events and arm motion on ``time``, its frame and series on ``trial``."""
+        if not self.rec.is_enabled():
+            return
+        self._successes += int(record.success)
+        self._log_events_and_arm(record)
+        self.rec.set_time(TRIAL, sequence=record.trial)
+        self._log_series(record)
+        if frame is not None and frame.ready:
+            self._log_frame(frame, record)
+
+    def wants_frame(self, trial: int, n_trials: int) -> bool:
+        """Heavy frames (Q images, projections) every ``frame_every`` trials, and always on the last one."""
+        return self.rec.is_enabled() and (trial % self.frame_every == 0 or trial == n_trials or self.frame_every == 1)
+
+    def _log_events_and_arm(self, record: Any) -> None:
+        rec = self.rec
+        info = record.infos[-1]
+        events = info.get("events")
+        target = self.action_names[record.target]
+        label = self.target_labels[record.target]
+        first = record.infos[0]
+        lines: list[tuple[float, str, str]] = []
+        if events is not None and hasattr(events, "go_secs"):
+            lines.append((events.trial_start_secs, f"trial {record.trial}: hold on the touchpad", "INFO"))
+            lines.append(
+                (
+                    events.go_secs,
+                    f"trial {record.trial}: go beep; target {label} LED on ({first.get('led', '')})",
+                    "INFO",
+                )
+            )
+        if record.lapse:
+            t0 = events.go_secs if events is not None and hasattr(events, "go_secs") else 0.0
+            lines.append(
+                (t0, f"trial {record.trial}: ground truth: subject distracted (lapse, {record.lapse_kind})", "WARN")
+            )
+        decided_secs = None
+        for step_info in record.infos:
+            trajectory = step_info.get("trajectory")
+            if trajectory is not None:
+                decided_secs = float(trajectory.start_secs) if decided_secs is None else decided_secs
+        actions = ", ".join(self.action_names[a] for a in record.actions)
+        if decided_secs is not None:
+            lines.append((decided_secs, f"trial {record.trial}: decoded {actions} (target {target})", "INFO"))
+        outcome_secs = getattr(events, "outcome_secs", None) if events is not None else None
+        if outcome_secs is None and decided_secs is not None:
+            outcome_secs = decided_secs + 1.0
+        if outcome_secs is not None:
+            what = "reached: reward +1" if record.success else "missed: reward -1"
+            lines.append(
+                (
+                    outcome_secs,
+                    f"trial {record.trial}: {what} (TD error {record.td_error:+.3f})",
+                    "INFO" if record.success else "ERROR",
+                )
+            )
+        for secs, text, level in lines:
+            rec.set_time(TRIAL, sequence=record.trial)
+            rec.set_time(TIME, duration=secs)
+            rec.log("events", rr.TextLog(text, level=level))
+        if self.arm is None:
+            return
+        for intervals_info in info.get("led_intervals") or ():
+            on, off = intervals_info
+            rec.set_time(TIME, duration=on)
+            self._log_led(record.target, lit=True)
+            rec.set_time(TIME, duration=off)
+            self._log_led(record.target, lit=False)
+        path = []
+        for step_info in record.infos:
+            trajectory = step_info.get("trajectory")
+            if trajectory is None:
+                continue
+            self._log_joints(
+                np.asarray(trajectory.joint_angles_rad), times_secs=trajectory.session_times_secs, trial=record.trial
+            )
+            path.append(np.asarray(trajectory.ee_xyz_m))
+        if path:
+            rec.set_time(TIME, duration=float(trajectory.session_times_secs[-1]))
+            color = action_color(record.target) if record.success else (90, 90, 90)
+            rec.log("world/end_effector_path", rr.LineStrips3D([np.concatenate(path)], colors=[color], radii=[0.004]))
+            if events is not None and getattr(events, "iti_end_secs", None) is not None:
+                # Back home for the next trial, at the end of the inter-trial interval.
+                self._log_joints(
+                    self.arm.home_joint_angles_rad[None, :],
+                    times_secs=np.array([float(events.iti_end_secs) - 1e-3]),
+                    trial=record.trial,
+                )
+
+    def _log_series(self, record: Any) -> None:
+        rec = self.rec
+        rec.log("metrics/success", rr.Scalars(1.0 if record.success else -1.0))
+        rec.log("metrics/td_error", rr.Scalars(record.td_error))
+        for k, name in enumerate(self.action_names):
+            rec.log(f"metrics/q/{name}", rr.Scalars(float(record.q[k])))
+        rec.log("metrics/success_rate", rr.Scalars(self._successes / record.trial))
+        if not math.isnan(record.kernel_size):
+            rec.log("metrics/kernel_size", rr.Scalars(record.kernel_size))
+        rec.log("metrics/n_centers", rr.Scalars(float(record.n_centers)))
+
+    def _log_frame(self, frame: AnalysisFrame, record: Any) -> None:
+        rec = self.rec
+        gy, gx = frame.policy.shape
+        x0, x1, y0, y1 = frame.extent
+
+        def to_pixels(points: np.ndarray) -> np.ndarray:
+            points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+            px = (points[:, 0] - x0) / (x1 - x0) * (gx - 1) + 0.5
+            py = (y1 - points[:, 1]) / (y1 - y0) * (gy - 1) + 0.5  # image row 0 is the top: the largest y
+            return np.stack([px, py], axis=1)
+
+        lo, hi = float(frame.q_images.min()), float(frame.q_images.max())
+        if hi <= lo:
+            lo, hi = lo - 1.0, hi + 1.0
+        for k, name in enumerate(self.action_names):
+            image = np.ascontiguousarray(frame.q_images[k][::-1], dtype=np.float32)
+            rec.log(
+                f"projection/q/{name}/image",
+                rr.DepthImage(image, meter=1.0, colormap="viridis", depth_range=[lo, hi], draw_order=0.0),
+            )
+            strips = [to_pixels(line.points) for line in frame.contours[k] if len(line.points) > 1]
+            rec.log(
+                f"projection/q/{name}/contours",
+                rr.LineStrips2D(strips, colors=[(255, 255, 255)], radii=[0.6], draw_order=1.0),
+            )
+        rec.log(
+            "projection/policy",
+            rr.SegmentationImage(
+                np.ascontiguousarray(frame.policy[::-1] + 1, dtype=np.uint8), opacity=0.55, draw_order=0.0
+            ),
+        )
+        pixels = to_pixels(frame.projected_states)
+        rec.log("projection/states", rr.Points2D(pixels, class_ids=frame.targets + 1, radii=[2.5], draw_order=2.0))
+        missed_a = pixels[frame.markers == Marker.MISSED_A]
+        stars = [p + _STAR * 7.0 for p in missed_a]
+        rec.log(
+            "projection/failures/missed_a", rr.LineStrips2D(stars, colors=[(255, 0, 0)], radii=[1.0], draw_order=3.0)
+        )
+        missed_b = pixels[frame.markers == Marker.MISSED_B]
+        rec.log(
+            "projection/failures/missed_b", rr.Points2D(missed_b, colors=[(0, 160, 0)], radii=[5.0], draw_order=3.0)
+        )
+        current = pixels[-1:]
+        rec.log(
+            "projection/current",
+            rr.Points2D(
+                current, radii=[7.0], colors=[(255, 255, 255, 90)], labels=[f"trial {record.trial}"], draw_order=4.0
+            ),
+        )
+
+
+# ------------------------------------------------------------------ sinks
+def has_display() -> bool:
+    """Whether a native viewer window could open here."""
+    import os
+
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def recording_disabled_by_env() -> bool:
+    import os
+
+    return os.environ.get("RERUN", "").strip().lower() in ("off", "0", "false", "no")
+
+
+@dataclass
+class Stream:
+    """An open recording stream and what to do when the session ends."""
+
+    rec: rr.RecordingStream | None
+    """None when nothing is recorded (no stream is even made: a disabled one still warns at exit)."""
+    saved_to: str | None = None
+    served_at: str | None = None
+    server: Any = None  # a `rerun --serve-web` process to keep alive, then stop
+
+    @property
+    def enabled(self) -> bool:
+        return self.rec is not None and self.rec.is_enabled()
+
+    def close(self) -> None:
+        if not self.enabled:
+            return
+        self.rec.flush()
+        if self.saved_to is not None:
+            self.rec.disconnect()
+
+
+def open_stream(
+    *,
+    recording_id: str,
+    blueprint: rrb.Blueprint,
+    save: str | None = None,
+    connect: str | None = None,
+    serve: str | None = None,
+    spawn: bool = False,
+    grpc_port: int = 9876,
+    web_port: int = 9090,
+) -> Stream:
+    """A recording stream with the sinks asked for (any combination); disabled when there is none."""
+    import shutil
+    import subprocess
+    import time
+
+    if recording_disabled_by_env():
+        return Stream(None)
+    sinks: list[Any] = []
+    stream = Stream(None)
+    if save is not None:
+        sinks.append(rr.FileSink(save))
+        stream.saved_to = save
+    if serve is not None:
+        # The rerun binary binds where it is told (the SDK's own server has no bind option): loopback by default.
+        binary = shutil.which("rerun")
+        if binary is None:
+            raise RuntimeError("the rerun viewer binary is not on PATH (it ships with rerun-sdk)")
+        stream.server = subprocess.Popen(
+            [binary, "--serve-web", "--bind", serve, "--port", str(grpc_port), "--web-viewer-port", str(web_port)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        time.sleep(1.0)
+        if stream.server.poll() is not None:
+            raise RuntimeError(f"rerun --serve-web could not bind {serve}:{grpc_port} (is the port in use?)")
+        host = f"[{serve}]" if ":" in serve else serve
+        url = f"rerun+http://{host}:{grpc_port}/proxy"
+        sinks.append(rr.GrpcSink(url))
+        stream.served_at = f"http://{host}:{web_port}/?url={url}"
+    if connect is not None:
+        sinks.append(rr.GrpcSink(connect) if connect else rr.GrpcSink())
+    if spawn:
+        rr.spawn(port=grpc_port, connect=False, hide_welcome_screen=True)
+        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{grpc_port}/proxy"))
+    if not sinks:
+        return stream
+    stream.rec = rr.RecordingStream(APP_ID, recording_id=recording_id, default_enabled=True)
+    stream.rec.set_sinks(*sinks, default_blueprint=blueprint)
+    return stream

@@ -1,0 +1,383 @@
+"""Tests of app.analysis: the paper's Section III picture (PCA / kernel PCA plane, Q images, policy, markers)."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+from scipy.ndimage import map_coordinates
+from sklearn.decomposition import PCA, KernelPCA
+
+from app.analysis import (
+    FAILURE_MARKER_STYLES,
+    TARGET_A,
+    TARGET_B,
+    BasisAligner,
+    ExpandingExtent,
+    Marker,
+    ProjectionTracker,
+    contour_lines,
+    failure_markers,
+    gaussian_q_image,
+    grid_points,
+    policy_image,
+    q_image,
+    q_image_preimage,
+)
+from decoder import QKTD
+
+D = 14
+
+
+def two_class_states(n: int, *, seed: int, d: int = D) -> tuple[np.ndarray, np.ndarray]:
+    """n firing-rate-like states of two targets (A, B), each a noisy class mean."""
+    rng = np.random.default_rng(seed)
+    means = rng.uniform(5.0, 20.0, size=(2, d))
+    targets = rng.integers(0, 2, size=n)
+    states = np.maximum(means[targets] + rng.normal(0.0, 3.0, size=(n, d)), 0.0)
+    return states, targets
+
+
+def run_closed_loop(states: np.ndarray, targets: np.ndarray, tracker: ProjectionTracker | None = None):
+    """Trials of the single-step task with the real decoder (action 0 = left = A, 1 = right = B)."""
+    dec = QKTD(n_actions=2, step_size=0.5, discount=1.0, trace_decay=0.0, kernel_size="adaptive", seed=0)
+    frames = []
+    for t, (x, target) in enumerate(zip(states, targets, strict=True)):
+        action = dec.act(x)
+        reward = 1.0 if action == target else -1.0
+        dec.update(x, action, reward)
+        if tracker is not None:
+            frames.append(tracker.step(x, target=int(target), success=reward > 0, decoder=dec, trial=t))
+    return dec, frames
+
+
+def direct_q(dec: QKTD, preimages: np.ndarray, coefs: np.ndarray | None = None) -> np.ndarray:
+    """Q at preimages by the definition, (points x centres x d) differences, no norm expansion."""
+    centers, h = dec.centers, dec.kernel_size_
+    coefs = dec.coefficients if coefs is None else coefs
+    out = np.empty((preimages.shape[0], dec.n_actions))
+    for start in range(0, preimages.shape[0], 512):
+        diff = preimages[start : start + 512, None, :] - centers[None, :, :]
+        out[start : start + 512] = np.exp(-np.sum(diff * diff, axis=2) / (2.0 * h * h)) @ coefs
+    return out
+
+
+def assert_close_relative(actual: np.ndarray, expected: np.ndarray, rtol: float = 1e-9) -> None:
+    np.testing.assert_allclose(actual, expected, rtol=rtol, atol=rtol * float(np.abs(expected).max()))
+
+
+@pytest.fixture(scope="module")
+def trained():
+    states, targets = two_class_states(40, seed=1)
+    tracker = ProjectionTracker("pca", grid_size=(48, 40))
+    dec, frames = run_closed_loop(states, targets, tracker)
+    return states, targets, dec, frames
+
+
+# ------------------------------------------------------------------ Q images
+def test_pca_q_images_equal_decoder_q_values_at_preimages(trained):
+    states, _, dec, frames = trained
+    frame = frames[-1]
+    assert frame.ready and frame.q_images.shape == (2, 40, 48) and frame.policy.shape == (40, 48)
+    np.testing.assert_allclose(frame.mean, states.mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(frame.basis.T @ frame.basis, np.eye(2), atol=1e-12)
+    # Pre-images by hand: x_hat = mean + W y for each node, image [row = y, col = x].
+    i, j = 7, 31
+    x_hat = frame.mean + frame.basis @ np.array([frame.xs[j], frame.ys[i]])
+    assert_close_relative(frame.q_images[:, i, j], dec.q_values(x_hat[None, :])[0])
+    preimages = frame.mean + grid_points(frame.xs, frame.ys) @ frame.basis.T
+    expected = dec.q_values(preimages).T.reshape(2, frame.ys.size, frame.xs.size)
+    assert np.abs(expected).max() > 0.1  # a trained decoder: the comparison is not between zeros
+    assert_close_relative(frame.q_images, expected)
+    assert_close_relative(q_image_preimage(dec, frame.mean, frame.basis, frame.xs, frame.ys), expected)
+    assert_close_relative(q_image(dec, frame.mean, frame.basis, frame.xs, frame.ys), expected)  # read-only inputs
+
+
+def test_fast_image_equals_direct_evaluation_for_any_plane(trained):
+    _, _, dec, _ = trained
+    rng = np.random.default_rng(2)
+    basis, _ = np.linalg.qr(rng.normal(size=(D, 2)))
+    mean = dec.centers.mean(axis=0) + rng.normal(0.0, 2.0, size=D)
+    # A wide grid: far corners make most kernel values underflow to 0 (no inf * 0, no NaN).
+    xs, ys = np.linspace(-60.0, 40.0, 37), np.linspace(-30.0, 90.0, 23)
+    fast = q_image(dec, mean, basis, xs, ys)
+    direct = direct_q(dec, mean + grid_points(xs, ys) @ basis.T).T.reshape(2, ys.size, xs.size)
+    assert np.isfinite(fast).all() and np.abs(direct).max() > 0.1
+    assert_close_relative(fast, direct)
+    # The same from torch inputs, and in float32 to float32 accuracy.
+    from_torch = gaussian_q_image(
+        torch.from_numpy(dec.centers), torch.from_numpy(dec.coefficients), dec.kernel_size_, mean, basis, xs, ys
+    )
+    assert_close_relative(from_torch, direct)
+    single = q_image(dec, mean, basis, xs, ys, dtype=torch.float32)
+    np.testing.assert_allclose(single, direct, atol=1e-4 * np.abs(direct).max())
+    # The decoder's coefficients are sparse (one action per centre, eq. (3)); dense ones take the stacked GEMM.
+    assert np.all(np.count_nonzero(dec.coefficients, axis=1) <= 1)
+    dense = dec.coefficients + np.linspace(-0.3, 0.2, dec.n_centers)[:, None]
+    stacked = gaussian_q_image(dec.centers, dense, dec.kernel_size_, mean, basis, xs, ys)
+    assert_close_relative(stacked, direct_q(dec, mean + grid_points(xs, ys) @ basis.T, dense).T.reshape(2, 23, 37))
+    for split in (True, False):  # both contractions, forced, on both kinds of coefficients
+        assert_close_relative(q_image(dec, mean, basis, xs, ys, split_actions=split), direct)
+        forced = gaussian_q_image(dec.centers, dense, dec.kernel_size_, mean, basis, xs, ys, split_actions=split)
+        assert_close_relative(forced, stacked)
+
+
+def test_fast_image_in_blocks_of_centres(monkeypatch):
+    import app.analysis
+
+    states, targets = two_class_states(300, seed=8)
+    dec, _ = run_closed_loop(states, targets)
+    monkeypatch.setattr(app.analysis, "_CHUNK_ELEMENTS", 1)  # the smallest block, 256 centres: two blocks
+    basis, _ = np.linalg.qr(np.random.default_rng(9).normal(size=(D, 2)))
+    mean, xs, ys = states.mean(axis=0), np.linspace(-30.0, 30.0, 9), np.linspace(-20.0, 25.0, 6)
+    direct = direct_q(dec, mean + grid_points(xs, ys) @ basis.T).T.reshape(2, 6, 9)
+    assert_close_relative(q_image(dec, mean, basis, xs, ys), direct)
+    dense = dec.coefficients + 0.05
+    expected = direct_q(dec, mean + grid_points(xs, ys) @ basis.T, dense).T.reshape(2, 6, 9)
+    assert_close_relative(gaussian_q_image(dec.centers, dense, dec.kernel_size_, mean, basis, xs, ys), expected)
+
+
+def test_fast_image_prunes_only_exact_zeros(trained):
+    _, _, dec, _ = trained
+    frame_basis = np.eye(D)[:, :2]
+    # Centres far from a small grid: their contributions are below the smallest subnormal, the image is 0.
+    mean = dec.centers.mean(axis=0) + 1e4
+    image = q_image(dec, mean, frame_basis, np.linspace(-1, 1, 5), np.linspace(-1, 1, 4))
+    assert image.shape == (2, 4, 5) and np.all(image == 0.0)
+
+
+def test_non_orthonormal_basis_is_refused(trained):
+    _, _, dec, _ = trained
+    with pytest.raises(ValueError, match="orthonormal"):
+        q_image(dec, np.zeros(D), 2.0 * np.eye(D)[:, :2], np.linspace(0, 1, 3), np.linspace(0, 1, 3))
+
+
+def test_kernel_pca_q_images_equal_decoder_at_its_preimages():
+    states, targets = two_class_states(30, seed=3)
+    tracker = ProjectionTracker("kernel_pca", grid_size=24)
+    dec, frames = run_closed_loop(states, targets, tracker)
+    assert frames[-1].ready and frames[-1].basis is None and frames[-1].q_images.shape == (2, 24, 24)
+    # An independent fit of the same kernel PCA (standardised states) gives the raw coordinates.
+    mean = states.mean(axis=0)
+    scale = np.sqrt(np.mean(np.sum((states - mean) ** 2, axis=1)))
+    kpca = KernelPCA(2, kernel="rbf", gamma=0.5, fit_inverse_transform=True, alpha=1e-3, eigen_solver="dense")
+    raw = kpca.fit_transform((states - mean) / scale)
+    # Point the aligner's reference at raw @ S for a swap with one sign flip (S != S^T): the frame must then
+    # show the plane turned by S, and its pre-images must undo S by its transpose.
+    turn = np.array([[0.0, 1.0], [-1.0, 0.0]])
+    tracker._aligner._previous = raw @ turn
+    frame = tracker.frame(dec)
+    np.testing.assert_allclose(frame.projected_states, raw @ turn, atol=1e-9)
+    nodes = grid_points(frame.xs, frame.ys)
+    preimages = mean + scale * kpca.inverse_transform(nodes @ turn.T)
+    np.testing.assert_allclose(tracker.preimages(nodes), preimages, rtol=1e-9, atol=1e-9)
+    expected = dec.q_values(preimages).T.reshape(2, 24, 24)
+    assert np.abs(expected).max() > 0.1
+    assert_close_relative(frame.q_images, expected)
+    # Orientation kept between frames: the common states' coordinates correlate positively, axis by axis.
+    for before, after in itertools.pairwise(f for f in frames if f.ready):  # the frames before the turn
+        dots = np.sum(before.projected_states * after.projected_states[: before.n_states], axis=0)
+        assert np.all(dots > 0.0)
+
+
+# ------------------------------------------------------------------ orientation and extent
+def test_consecutive_bases_keep_their_orientation(trained):
+    frames = [f for f in trained[3] if f.ready]
+    assert len(frames) >= 30
+    for before, after in itertools.pairwise(frames):
+        assert np.all(np.diag(before.basis.T @ after.basis) > 0.0)
+
+
+def test_aligner_undoes_sign_flips_and_swaps():
+    rng = np.random.default_rng(4)
+    basis, _ = np.linalg.qr(rng.normal(size=(D, 2)))
+    aligner = BasisAligner()
+    aligner.align(basis)
+    for flipped in (-basis, basis * [1.0, -1.0], basis[:, ::-1], -basis[:, ::-1]):
+        aligned, s = aligner.align(flipped)
+        np.testing.assert_array_equal(aligned, basis)
+        assert np.abs(np.linalg.det(s)) == 1.0
+
+
+def rotating_line(n: int, *, seed: int) -> np.ndarray:
+    """States along a direction turning from -30 to -60 degrees in the (e0, e1) plane, spread growing."""
+    rng = np.random.default_rng(seed)
+    angles = np.deg2rad(np.linspace(-30.0, -60.0, n))
+    spread = np.linspace(1.0, 3.0, n) * rng.choice([-1.0, 1.0], size=n) * rng.uniform(0.5, 1.0, size=n)
+    states = 0.05 * rng.normal(size=(n, D))
+    states[:, 0] += spread * np.cos(angles)
+    states[:, 1] += spread * np.sin(angles)
+    states[:, 2] += 0.3 * rng.normal(size=n)  # a second component, so the plane is well defined
+    return states
+
+
+def test_sklearn_sign_flip_is_undone():
+    states = rotating_line(60, seed=5)
+    raw = [PCA(n_components=2, svd_solver="full").fit(states[:t]).components_.T for t in range(3, 61)]
+    raw_dots = [float(a[:, 0] @ b[:, 0]) for a, b in itertools.pairwise(raw)]
+    assert min(raw_dots) < -0.5  # the construction does make scikit-learn flip the first component's sign
+    tracker = ProjectionTracker("pca", grid_size=8)
+    dec = QKTD(n_actions=2)
+    frames = [tracker.step(x, target=0, success=True, decoder=dec) for x in states][2:]
+    for before, after in itertools.pairwise(frames):
+        assert np.all(np.diag(before.basis.T @ after.basis) > 0.0)
+
+
+def test_swapped_components_are_matched_or_kept_in_order():
+    rng = np.random.default_rng(6)
+    # First the variance lies mostly along e0, then new states spread more along e1: PC1 changes axis.
+    early = rng.normal(size=(20, D)) * np.r_[3.0, 2.0, np.full(D - 2, 0.1)]
+    late = rng.normal(size=(40, D)) * np.r_[1.0, 6.0, np.full(D - 2, 0.1)]
+    states = np.vstack([early, late])
+    first = PCA(2).fit(states[:20]).components_[0]
+    last = PCA(2).fit(states).components_[0]
+    assert abs(first[0]) > 0.9 and abs(last[1]) > 0.9  # scikit-learn's order swapped
+    dec = QKTD(n_actions=2)
+    matched, ordered = ProjectionTracker("pca", grid_size=8), ProjectionTracker("pca", grid_size=8, reorder_axes=False)
+    for x in states:
+        f_matched = matched.step(x, target=0, success=True, decoder=dec)
+        f_ordered = ordered.step(x, target=0, success=True, decoder=dec)
+    assert abs(f_matched.basis[0, 0]) > 0.9 and f_matched.basis[0, 0] > 0.0  # x stays on e0
+    assert f_matched.explained_variance_ratio[0] < f_matched.explained_variance_ratio[1]
+    assert abs(f_ordered.basis[1, 0]) > 0.9  # x follows the first component
+    assert f_ordered.explained_variance_ratio[0] > f_ordered.explained_variance_ratio[1]
+
+
+def test_extent_only_expands_and_covers_the_states(trained):
+    frames = [f for f in trained[3] if f.ready]
+    margin = 0.15
+    previous = None
+    for frame in frames:
+        x0, x1, y0, y1 = frame.extent
+        assert (frame.xs[0], frame.xs[-1], frame.ys[0], frame.ys[-1]) == frame.extent
+        assert np.all(np.diff(frame.xs) > 0) and np.all(np.diff(frame.ys) > 0)
+        pts = frame.projected_states
+        low, high = pts.min(axis=0), pts.max(axis=0)
+        pad = margin * np.max(high - low)
+        box = (low[0] - pad, high[0] + pad, low[1] - pad, high[1] + pad)
+        if previous is None:
+            np.testing.assert_allclose(frame.extent, box)
+        else:
+            assert x0 <= previous[0] and x1 >= previous[1] and y0 <= previous[2] and y1 >= previous[3]
+            union = (
+                min(previous[0], box[0]),
+                max(previous[1], box[1]),
+                min(previous[2], box[2]),
+                max(previous[3], box[3]),
+            )
+            np.testing.assert_allclose(frame.extent, union)
+        previous = frame.extent
+    # After the first states it settles: late frames move it by little.
+    late = np.array([f.extent for f in frames[-10:]])
+    assert np.all(np.ptp(late, axis=0) < 0.2 * (late[-1, 1] - late[-1, 0]))
+
+
+def test_rank_one_cloud_gets_a_two_dimensional_grid():
+    extent = ExpandingExtent(margin=0.1)
+    x0, x1, y0, y1 = extent.update(np.array([[0.0, 0.0], [2.0, 0.0], [4.0, 0.0]]))
+    assert (x0, x1) == pytest.approx((-0.4, 4.4)) and (y0, y1) == pytest.approx((-0.4, 0.4))
+    line = np.outer(np.arange(5.0), np.r_[1.0, 2.0, np.zeros(D - 2)])
+    tracker = ProjectionTracker("pca", grid_size=16)
+    dec, _ = run_closed_loop(line, np.array([0, 1, 0, 1, 0]))
+    for x in line:
+        frame = tracker.step(x, target=0, success=True, decoder=dec)
+    assert frame.ready and np.isfinite(frame.q_images).all()
+    assert frame.extent[3] > frame.extent[2] and frame.explained_variance_ratio[1] == pytest.approx(0.0, abs=1e-12)
+
+
+# ------------------------------------------------------------------ policy, contours, markers
+def test_policy_is_the_argmax_with_ties_to_the_lowest_index(trained):
+    frame = trained[3][-1]
+    np.testing.assert_array_equal(frame.policy, np.argmax(frame.q_images, axis=0))
+    assert set(np.unique(frame.policy)) == {0, 1}  # both actions own part of the plane
+    q = np.zeros((3, 2, 2))
+    q[1, 0, 0] = q[2, 0, 0] = 1.0
+    q[2, 1, 1] = 0.5
+    np.testing.assert_array_equal(policy_image(q), [[1, 0], [0, 2]])
+
+
+def test_contours_lie_at_their_levels(trained):
+    frame = trained[3][-1]
+    dx, dy = frame.xs[1] - frame.xs[0], frame.ys[1] - frame.ys[0]
+    for action, lines in enumerate(frame.contours):
+        image = frame.q_images[action]
+        assert {line.level for line in lines} == set(np.linspace(image.min(), image.max(), 7)[1:-1])
+        for line in lines:
+            cols, rows = (line.points[:, 0] - frame.xs[0]) / dx, (line.points[:, 1] - frame.ys[0]) / dy
+            values = map_coordinates(image, [rows, cols], order=1, mode="nearest")
+            np.testing.assert_allclose(values, line.level, atol=1e-9 * np.ptp(image))
+    # Explicit levels: those outside the image's range are skipped; a constant image has none.
+    image = frame.q_images[0]
+    lines = contour_lines(image, frame.xs, frame.ys, levels=[image.min() - 1.0, 0.0, image.max() + 1.0])
+    assert lines and {line.level for line in lines} == {0.0}
+    assert contour_lines(np.zeros((4, 4)), np.arange(4.0), np.arange(4.0)) == ()
+
+
+def test_failure_markers_follow_the_paper():
+    targets = np.array([TARGET_A, TARGET_A, TARGET_B, TARGET_B, 2])
+    success = np.array([True, False, True, False, False])
+    expected = [Marker.NONE, Marker.MISSED_A, Marker.NONE, Marker.MISSED_B, Marker.MISSED_OTHER]
+    np.testing.assert_array_equal(failure_markers(targets, success), expected)
+    assert FAILURE_MARKER_STYLES[Marker.MISSED_A].shape == "star"
+    assert FAILURE_MARKER_STYLES[Marker.MISSED_A].color == (255, 0, 0)  # red stars: missed A
+    assert FAILURE_MARKER_STYLES[Marker.MISSED_B].shape == "dot"
+    red, green, blue = FAILURE_MARKER_STYLES[Marker.MISSED_B].color  # green dots: missed B
+    assert green > 0 and red == 0 and blue == 0
+
+
+def test_frame_carries_each_states_target_and_outcome(trained):
+    states, targets, _, frames = trained
+    frame = frames[-1]
+    np.testing.assert_array_equal(frame.targets, targets)
+    np.testing.assert_array_equal(frame.markers, failure_markers(frame.targets, frame.success))
+    np.testing.assert_allclose(frame.projected_states, (states - frame.mean) @ frame.basis, atol=1e-9)
+    assert frame.trial == 39 and frame.n_states == 40 and frame.n_centers == 40
+    assert not frame.success.all()  # the first trials fail: markers are exercised
+    with pytest.raises(ValueError):
+        frame.q_images[0, 0, 0] = 1.0  # frames are read-only
+
+
+# ------------------------------------------------------------------ degenerate cases
+@pytest.mark.parametrize("projection", ["pca", "kernel_pca"])
+def test_too_few_states_and_zero_variance_are_not_ready(projection):
+    dec = QKTD(n_actions=2)
+    tracker = ProjectionTracker(projection, grid_size=8)
+    x = np.full(D, 3.0)
+    for t in range(2):
+        frame = tracker.step(x, target=0, success=False, decoder=dec)
+        assert not frame.ready and "not enough states" in frame.status and frame.n_states == t + 1
+        assert frame.q_images.shape == (2, 0, 0) and frame.projected_states.shape == (0, 2)
+    frame = tracker.step(x, target=1, success=True, decoder=dec)
+    assert not frame.ready and "zero variance" in frame.status
+    with pytest.raises(ValueError, match="no ready frame"):
+        tracker.preimages([[0.0, 0.0]])
+
+
+@pytest.mark.parametrize("projection", ["pca", "kernel_pca"])
+def test_empty_and_single_centre_decoders_give_zero_images(projection):
+    states, targets = two_class_states(6, seed=7)
+    empty = QKTD(n_actions=2)
+    single = QKTD(n_actions=2)
+    single.update(states[0], 0, 1.0)
+    assert single.n_centers == 1 and np.isnan(single.kernel_size_)
+    for dec in (empty, single):
+        tracker = ProjectionTracker(projection, grid_size=12)
+        for x, target in zip(states, targets, strict=True):
+            frame = tracker.step(x, target=int(target), success=False, decoder=dec)
+        assert frame.ready and frame.q_images.shape == (2, 12, 12)
+        assert np.all(frame.q_images == 0.0) and np.all(frame.policy == 0)
+        assert frame.contours == ((), ())
+        preimages = tracker.preimages(grid_points(frame.xs, frame.ys))
+        np.testing.assert_array_equal(dec.q_values(preimages), 0.0)
+
+
+def test_kernel_size_nan_or_no_centres_in_the_fast_image():
+    mean, basis = np.zeros(3), np.eye(3)[:, :2]
+    xs = ys = np.linspace(-1.0, 1.0, 5)
+    centers, coefs = np.ones((2, 3)), np.array([[1.0, -1.0], [0.5, 0.0]])
+    assert np.all(gaussian_q_image(centers, coefs, float("nan"), mean, basis, xs, ys) == 0.0)
+    assert gaussian_q_image(np.empty((0, 3)), np.empty((0, 2)), 1.0, mean, basis, xs, ys).shape == (2, 5, 5)
+    everywhere = gaussian_q_image(centers, coefs, float("inf"), mean, basis, xs, ys)
+    np.testing.assert_array_equal(everywhere, np.broadcast_to([[[1.5]], [[-1.0]]], (2, 5, 5)))
