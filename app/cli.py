@@ -191,6 +191,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     session = run_recorded(scenario, seed=args.seed, options=options)
     print(session.summary_line())
+    if session.stop_signal is not None:
+        print(f"stopped early after {len(session.trials)} of {scenario.n_trials} trials", file=sys.stderr)
+        return 128 + session.stop_signal  # the shell's convention: 130 for SIGINT, 143 for SIGTERM
     return 0
 
 
@@ -218,6 +221,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as error:
         print(f"rlbmi {args.command}: error: {error}", file=sys.stderr)
         return EXIT_USAGE
+    except KeyboardInterrupt:  # outside the trial loop (which stops cleanly on its own): nothing half-written
+        print("interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -8,12 +8,16 @@ no Rerun call is made.
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
+from types import FrameType
 
 from tqdm import tqdm
 
@@ -27,6 +31,9 @@ from app.recording import (
     recording_disabled_by_env,
 )
 from app.scenarios import Scenario
+
+AUTO_FRAMES = 500
+"""Longer runs log their heavy frames (Q images, projections) on about this many trials unless told otherwise."""
 
 
 @dataclass(frozen=True)
@@ -91,6 +98,14 @@ def run_recorded(scenario: Scenario, *, seed: int, options: RunOptions) -> Sessi
     if recording_disabled_by_env() and (save or options.serve or options.connect or spawn):
         print("RERUN=off: nothing is recorded", file=sys.stderr)
     frame_every = options.frame_every or 1
+    if options.frame_every is None and scenario.n_trials > AUTO_FRAMES:
+        frame_every = math.ceil(scenario.n_trials / AUTO_FRAMES)
+        if save is not None or options.serve or options.connect or spawn:
+            print(
+                f"{scenario.n_trials} trials: logging the Q images and projections every {frame_every} trials "
+                f"(--frame-every to choose)",
+                file=sys.stderr,
+            )
     from app.loop import derived_seed
 
     names = _action_names(scenario)
@@ -108,28 +123,36 @@ def run_recorded(scenario: Scenario, *, seed: int, options: RunOptions) -> Sessi
     recorder: SessionRecorder | None = None
     session: Session | None = None
     bar = tqdm(total=scenario.n_trials, unit="trial", delay=2.0, disable=not options.progress, leave=False)
+    loop = trials(scenario, seed)
     try:
-        for record, decoder, session in trials(scenario, seed):
-            if recorder is None and recording:
-                recorder = SessionRecorder(
-                    stream.rec,
-                    action_names=session.action_names,
-                    target_labels=session.target_labels,
-                    arm=session.arm_scene,
-                    description=describe(scenario, seed),
-                    frame_every=frame_every,
-                )
-            if writer is not None:
-                writer.write(record)
-            if recorder is not None and tracker is not None:
-                tracker.observe(record.state, target=record.target, success=record.success)
-                frame = None
-                if recorder.wants_frame(record.trial, scenario.n_trials):
-                    frame = tracker.frame(decoder, trial=record.trial)
-                recorder.log_trial(record, frame)
-                stream.rec.flush()
-            bar.update(1)
+        with StopOnSignal() as stop:
+            for record, decoder, session in loop:
+                if recorder is None and recording:
+                    recorder = SessionRecorder(
+                        stream.rec,
+                        action_names=session.action_names,
+                        target_labels=session.target_labels,
+                        arm=session.arm_scene,
+                        description=describe(scenario, seed),
+                        frame_every=frame_every,
+                    )
+                if writer is not None:
+                    writer.write(record)
+                if recorder is not None and tracker is not None:
+                    tracker.observe(record.state, target=record.target, success=record.success)
+                    frame = None
+                    if recorder.wants_frame(record.trial, scenario.n_trials):
+                        frame = tracker.frame(decoder, trial=record.trial)
+                    recorder.log_trial(record, frame)
+                    stream.rec.flush()  # a killed run keeps every trial up to here
+                bar.update(1)
+                if stop.signum is not None:
+                    # The trial in progress has ended and is written: stop here, close everything below.
+                    session.interrupted = True
+                    session.stop_signal = stop.signum
+                    break
     finally:
+        loop.close()
         bar.close()
         if writer is not None:
             writer.close()
@@ -146,6 +169,36 @@ def run_recorded(scenario: Scenario, *, seed: int, options: RunOptions) -> Sessi
         except KeyboardInterrupt:
             stream.server.terminate()
     return session
+
+
+class StopOnSignal:
+    """SIGINT / SIGTERM ask the run to stop at the end of the current trial instead of killing it mid-write.
+
+    A second signal of the same kind while stopping falls back to the default behaviour (a hard stop).
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.signum is not None:
+            signal.signal(signum, signal.SIG_DFL)
+            os.kill(os.getpid(), signum)
+            return
+        self.signum = signum
+        name = signal.Signals(signum).name
+        print(f"\n{name}: stopping at the end of this trial (again to stop at once)", file=sys.stderr)
+
+    def __enter__(self) -> StopOnSignal:
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
 
 
 def _action_names(scenario: Scenario) -> tuple[str, ...]:

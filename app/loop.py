@@ -88,6 +88,8 @@ class Session:
     decoder: QKTD
     trials: list[TrialRecord] = field(default_factory=list)
     interrupted: bool = False
+    stop_signal: int | None = None
+    """The signal (SIGINT, SIGTERM) that stopped the run early, if one did."""
     arm_scene: Any = None
     """What the recording needs of the arm (app.recording.ArmScene fields), or None."""
 
@@ -170,7 +172,7 @@ def _arm_scene(env: TwoTargetEnv | CenterOutEnv) -> Any:
 def _run_trial(env: TwoTargetEnv | CenterOutEnv, dec: QKTD, number: int, *, seeded: int | None) -> TrialRecord:
     state, info = env.reset(seed=seeded)
     states, actions, td_errors, infos = [], [], [], []
-    q0 = dec.q_values(state[None, :])[0]
+    q0 = dec.q_of(state)  # the decoded state's Q values, before the update (Fig. 2); act reuses the sum
     while True:
         action = dec.act(state)
         next_state, reward, terminated, truncated, step_info = env.step(action)

@@ -10,7 +10,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from sim import CoadaptationConfig, LapseConfig, PopulationConfig, ReorganizationConfig, SubjectConfig
+from sim import CoadaptationConfig, DriftConfig, LapseConfig, PopulationConfig, ReorganizationConfig, SubjectConfig
 
 PAPER_DECODER: dict[str, Any] = {
     "step_size": 0.5,
@@ -107,6 +107,20 @@ SCENARIOS: dict[str, Scenario] = {
             ),
         ),
         Scenario(
+            name="lapses",
+            summary="100 trials, ~15% lapses in runs of ~2 (wrong-target, baseline): who failed, subject or decoder?",
+            purpose=(
+                "Ground truth for the attribution of failures (app.attribution): about 15% of trials are lapses "
+                "(half tuned to the other target, half untuned baseline), in runs of about 2; the first failures "
+                "are the decoder's, while it learns. Compare the attribution column with the lapse column."
+            ),
+            n_trials=100,
+            subject=SubjectConfig(
+                population=_PAPER_POPULATION,
+                lapses=LapseConfig(rate=0.15, mean_run_trials=2.0, wrong_target_share=0.5, engaged_from_start=3),
+            ),
+        ),
+        Scenario(
             name="center-out-4",
             summary="multi-step center-out reaching to 4 targets; KTD with gamma < 1 and lambda > 0",
             purpose=(
@@ -123,6 +137,21 @@ SCENARIOS: dict[str, Scenario] = {
                 lapses=LapseConfig(rate=0.05, mean_run_trials=1.5, engaged_from_start=3),
             ),
             decoder={**PAPER_DECODER, "discount": 0.9, "trace_decay": 0.5, "epsilon": 0.05},
+        ),
+        Scenario(
+            name="long-session",
+            summary="10,000 trials with QKLMS quantization (10 Hz): a bounded dictionary over a long, drifting session",
+            purpose=(
+                "Scale: ten thousand trials of a subject who drifts and lapses now and then. Quantization (QKLMS, "
+                "merge distance 10 Hz) keeps the dictionary bounded; heavy frames are logged every k-th trial."
+            ),
+            n_trials=10_000,
+            subject=SubjectConfig(
+                population=_PAPER_POPULATION,
+                lapses=LapseConfig(rate=0.1, mean_run_trials=2.0, engaged_from_start=3),
+                drift=DriftConfig(sd_hz_per_trial=0.05, reversion_trials=1000.0),
+            ),
+            decoder={**PAPER_DECODER, "quantization": 10.0},
         ),
     )
 }

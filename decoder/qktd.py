@@ -310,6 +310,11 @@ class QKTD:
             out[start : start + block] = (kernel @ coefs.T).double().cpu().numpy()
         return out
 
+    def q_of(self, state: Any) -> np.ndarray:
+        """Q(x, .) of one state, (n_actions,) float64; kept so that ``act`` / ``update`` on it reuse the sum."""
+        x = self._as_state(state)
+        return self._evaluate(x).q.copy()
+
     def act(self, state: Any) -> int:
         """The action for ``state``: greedy on Q (ties to the lowest index), epsilon-greedy when epsilon > 0."""
         x = self._as_state(state)

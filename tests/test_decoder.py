@@ -401,3 +401,34 @@ def test_cuda_matches_cpu() -> None:
         assert gpu.act(x) == a
         assert gpu.update(x, a, r) == pytest.approx(cpu.update(x, a, r))
     np.testing.assert_allclose(gpu.q_values(states), cpu.q_values(states), rtol=1e-9)
+
+
+def test_q_of_one_state_matches_the_batch_and_is_reused_by_act_and_update(monkeypatch: pytest.MonkeyPatch) -> None:
+    dec = QKTD(n_actions=2)
+    rng = np.random.default_rng(14)
+    for _ in range(10):
+        x = rng.normal(size=4)
+        dec.update(x, dec.act(x), 1.0)
+    x = rng.normal(size=4)
+    calls = []
+    real = torch.addmv
+    monkeypatch.setattr(torch, "addmv", lambda *a, **k: calls.append(1) or real(*a, **k))
+    q = dec.q_of(x)
+    dec.update(x, dec.act(x), -1.0)
+    assert len(calls) == 1
+    monkeypatch.undo()
+    np.testing.assert_allclose(q, QKTD(n_actions=2).load_state_dict(_before_last(dec)).q_values(x[None])[0])
+
+
+def _before_last(dec: QKTD) -> dict:
+    """The checkpoint of ``dec`` without its last centre (to evaluate as it was before the last update)."""
+    state = dec.state_dict()
+    n = dec.n_centers - 1
+    h_before = state["kernel_sizes"][-2]
+    return {
+        **state,
+        "centers": state["centers"][:n],
+        "coefficients": state["coefficients"][:, :n],
+        "sqnorms": state["sqnorms"][:n],
+        "h": h_before,
+    }
