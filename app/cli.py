@@ -7,13 +7,16 @@ on stderr; nothing is written then.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
+from app.driver import RunOptions
 from app.scenarios import SCENARIOS, Scenario, get_scenario
 
 EXIT_USAGE = 2
@@ -122,6 +125,17 @@ def build_parser() -> argparse.ArgumentParser:
     add_decoder_args(run)
     run.add_argument("--metrics", type=Path, help="write the per-trial table to this CSV file")
     add_recording_args(run)
+
+    replay = commands.add_parser("replay", help="replay a recorded session (NWB, NPZ or CSV) through the decoder")
+    replay.add_argument("file", type=Path, metavar="FILE", help="the recording: .nwb, .npz or .csv")
+    replay.add_argument("--window-secs", type=positive_float, default=2.0, help="firing-rate window after the go cue")
+    replay.add_argument("--go-cue-column", default="go_cue_time", help="NWB trials column of the go cue times")
+    replay.add_argument("--target-column", default="target", help="trials column of the targets")
+    replay.add_argument("--outcome-column", help="column of the recorded outcomes (default: outcome or success)")
+    replay.add_argument("--seed", type=seed_int, default=0, help="seed of the decoder's exploration (default 0)")
+    add_decoder_args(replay)
+    replay.add_argument("--metrics", type=Path, help="write the per-trial table to this CSV file")
+    add_recording_args(replay)
     return parser
 
 
@@ -154,6 +168,11 @@ def _check_output_path(path: Path, what: str) -> None:
         raise UsageError(f"{what} folder {folder} does not exist")
     if not os.access(folder, os.W_OK):
         raise UsageError(f"{what} folder {folder} is not writable")
+    try:  # the real test (root passes os.access everywhere; some file systems refuse new files anyway)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as error:
+        raise UsageError(f"{what} folder {folder} is not writable ({error.strerror})") from None
 
 
 def _decoder_overrides(args: argparse.Namespace) -> dict[str, object]:
@@ -169,17 +188,27 @@ def cmd_scenarios() -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from app.driver import RunOptions, run_recorded
+    from app.driver import run_recorded
 
     scenario: Scenario = get_scenario(args.scenario)
-    for path, flag in ((args.metrics, "--metrics"), (args.save, "--save")):
-        if path is not None:
-            _check_output_path(path, flag)
+    options = _run_options(args)
     try:
         scenario = scenario.with_overrides(n_trials=args.trials, decoder=_decoder_overrides(args))
     except ValueError as error:
         raise UsageError(str(error)) from None
-    options = RunOptions(
+    session = run_recorded(scenario, seed=args.seed, options=options)
+    print(session.summary_line())
+    if session.stop_signal is not None:
+        print(f"stopped early after {len(session.trials)} of {scenario.n_trials} trials", file=sys.stderr)
+        return 128 + session.stop_signal  # the shell's convention: 130 for SIGINT, 143 for SIGTERM
+    return 0
+
+
+def _run_options(args: argparse.Namespace) -> RunOptions:
+    for path, flag in ((args.metrics, "--metrics"), (args.save, "--save")):
+        if path is not None:
+            _check_output_path(path, flag)
+    return RunOptions(
         save=args.save,
         serve=args.serve,
         connect=args.connect,
@@ -189,17 +218,60 @@ def cmd_run(args: argparse.Namespace) -> int:
         frame_every=args.frame_every,
         metrics=args.metrics,
     )
-    session = run_recorded(scenario, seed=args.seed, options=options)
-    print(session.summary_line())
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from app.driver import run_recorded
+    from app.replay import RecordingError, load_recording, replay_loop, replay_scenario, replay_summary_line
+
+    options = _run_options(args)
+    try:
+        recording = load_recording(
+            args.file,
+            window_secs=args.window_secs,
+            go_cue_column=args.go_cue_column,
+            target_column=args.target_column,
+            outcome_column=args.outcome_column,
+        )
+    except RecordingError as error:
+        raise UsageError(str(error)) from None
+    overrides = _decoder_overrides(args)
+    scenario = replay_scenario(recording, decoder=overrides)
+    if recording.outcomes is not None:
+        options = dataclasses.replace(options, recorded_outcomes=True)
+    session = run_recorded(
+        scenario,
+        seed=args.seed,
+        options=options,
+        loop=replay_loop(recording, seed=args.seed, decoder_settings=overrides),
+        action_names=recording.action_names,
+        description=describe_replay(recording, scenario),
+    )
+    print(replay_summary_line(session))
     if session.stop_signal is not None:
-        print(f"stopped early after {len(session.trials)} of {scenario.n_trials} trials", file=sys.stderr)
-        return 128 + session.stop_signal  # the shell's convention: 130 for SIGINT, 143 for SIGTERM
+        return 128 + session.stop_signal
     return 0
+
+
+def describe_replay(recording, scenario: Scenario) -> str:
+    settings = ", ".join(f"{k} = {v}" for k, v in scenario.decoder.items())
+    outcomes = "with its recorded outcomes beside the replayed ones" if recording.outcomes is not None else ""
+    return f"""# Replay of `{recording.source.name}` ({recording.format.upper()})
+
+{recording.n_trials} recorded trials of {recording.n_units} units, targets {", ".join(recording.target_labels)},
+replayed through the decoder as if in closed loop (reward +1 when the decoded action is the recorded target)
+{outcomes}. The state of a trial is each unit's firing rate over the window after its go cue.
+
+- **Decoder**: Q-learning via KTD(lambda); {settings}.
+- There is no ground-truth lapse for real data; no arm is simulated.
+
+The Q, policy and series views read as for a simulated run (see `rlbmi run`).
+"""
 
 
 def cmd_default() -> int:
     """``rlbmi`` alone: record paper-exp2 to recordings/ and open it in the viewer where a display exists."""
-    from app.driver import RunOptions, open_in_viewer, run_recorded
+    from app.driver import open_in_viewer, run_recorded
 
     path = Path("recordings") / "paper-exp2.rrd"
     path.parent.mkdir(exist_ok=True)
@@ -217,6 +289,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_scenarios()
         if args.command == "run":
             return cmd_run(args)
+        if args.command == "replay":
+            return cmd_replay(args)
         return cmd_default()
     except UsageError as error:
         print(f"rlbmi {args.command}: error: {error}", file=sys.stderr)

@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
@@ -22,15 +23,16 @@ from types import FrameType
 from tqdm import tqdm
 
 from app.analysis import ProjectionTracker
-from app.loop import MetricsWriter, Session, trials
+from app.loop import MetricsWriter, Session, TrialRecord, trials
 from app.recording import (
-    SessionRecorder,
+    RecorderProcess,
     build_blueprint,
     has_display,
     open_stream,
     recording_disabled_by_env,
 )
 from app.scenarios import Scenario
+from decoder import QKTD
 
 AUTO_FRAMES = 500
 """Longer runs log their heavy frames (Q images, projections) on about this many trials unless told otherwise."""
@@ -58,6 +60,8 @@ class RunOptions:
     """Write the per-trial table here."""
     progress: bool = True
     """Show a progress bar on runs longer than a few seconds."""
+    recorded_outcomes: bool = False
+    """The trials carry recorded outcomes (a replay): the table gains ``recorded_success``."""
 
 
 def describe(scenario: Scenario, seed: int) -> str:
@@ -83,8 +87,19 @@ def describe(scenario: Scenario, seed: int) -> str:
 """
 
 
-def run_recorded(scenario: Scenario, *, seed: int, options: RunOptions) -> Session:
-    """Run ``scenario`` with ``seed``; record and write what ``options`` ask for."""
+def run_recorded(
+    scenario: Scenario,
+    *,
+    seed: int,
+    options: RunOptions,
+    loop: Iterator[tuple[TrialRecord, QKTD, Session]] | None = None,
+    action_names: tuple[str, ...] | None = None,
+    description: str | None = None,
+) -> Session:
+    """Run ``scenario`` with ``seed``; record and write what ``options`` ask for.
+
+    ``loop`` replaces the simulated closed loop (a replay of a recorded session yields the same triples).
+    """
     save = options.save
     spawn = False
     wants_viewer = not options.headless and options.serve is None and options.connect is None
@@ -108,10 +123,10 @@ def run_recorded(scenario: Scenario, *, seed: int, options: RunOptions) -> Sessi
             )
     from app.loop import derived_seed
 
-    names = _action_names(scenario)
+    names = action_names or _action_names(scenario)
     stream = open_stream(
         recording_id=f"{scenario.name}-seed{seed}-{derived_seed(seed, 99):08x}",
-        blueprint=build_blueprint(names),
+        blueprint=build_blueprint(names, arm=scenario.task != "replay"),
         save=None if save is None else str(save),
         serve=options.serve,
         connect=options.connect,
@@ -119,32 +134,32 @@ def run_recorded(scenario: Scenario, *, seed: int, options: RunOptions) -> Sessi
     )
     recording = stream.enabled
     tracker = ProjectionTracker(options.projection, grid_size=options.grid_size) if recording else None
-    writer = MetricsWriter(options.metrics, names) if options.metrics is not None else None
-    recorder: SessionRecorder | None = None
+    writer = None
+    if options.metrics is not None:
+        writer = MetricsWriter(options.metrics, names, recorded=options.recorded_outcomes)
+    recorder: RecorderProcess | None = None
     session: Session | None = None
     bar = tqdm(total=scenario.n_trials, unit="trial", delay=2.0, disable=not options.progress, leave=False)
-    loop = trials(scenario, seed)
+    loop = loop if loop is not None else trials(scenario, seed)
     try:
         with StopOnSignal() as stop:
             for record, decoder, session in loop:
                 if recorder is None and recording:
-                    recorder = SessionRecorder(
-                        stream.rec,
+                    recorder = RecorderProcess(
+                        stream,
                         action_names=session.action_names,
                         target_labels=session.target_labels,
                         arm=session.arm_scene,
-                        description=describe(scenario, seed),
-                        frame_every=frame_every,
+                        description=description or describe(scenario, seed),
                     )
                 if writer is not None:
                     writer.write(record)
                 if recorder is not None and tracker is not None:
                     tracker.observe(record.state, target=record.target, success=record.success)
                     frame = None
-                    if recorder.wants_frame(record.trial, scenario.n_trials):
+                    if record.trial % frame_every == 0 or record.trial == scenario.n_trials:
                         frame = tracker.frame(decoder, trial=record.trial)
                     recorder.log_trial(record, frame)
-                    stream.rec.flush()  # a killed run keeps every trial up to here
                 bar.update(1)
                 if stop.signum is not None:
                     # The trial in progress has ended and is written: stop here, close everything below.
@@ -156,7 +171,8 @@ def run_recorded(scenario: Scenario, *, seed: int, options: RunOptions) -> Sessi
         bar.close()
         if writer is not None:
             writer.close()
-        stream.close()
+        if recorder is not None:
+            recorder.close()
     assert session is not None
     if options.metrics is not None:
         print(f"metrics: {options.metrics} ({len(session.trials)} trials)")
@@ -167,7 +183,9 @@ def run_recorded(scenario: Scenario, *, seed: int, options: RunOptions) -> Sessi
         try:
             stream.server.wait()
         except KeyboardInterrupt:
-            stream.server.terminate()
+            pass
+        finally:
+            stream.close()
     return session
 
 

@@ -23,6 +23,9 @@ from app.scenarios import Scenario
 from decoder import QKTD
 from sim import CenterOutConfig, CenterOutEnv, TwoTargetEnv
 
+NO_GROUND_TRUTH = ""
+"""``lapse_kind`` of a trial whose lapse is unknown (a real recording): the table leaves its lapse cells empty."""
+
 # Independent streams of one session seed: the environment (subject, holds), the target order, the decoder.
 _STREAM_TARGETS, _STREAM_DECODER = 1, 2
 
@@ -224,7 +227,8 @@ def run_session(
 
 
 # ---------------------------------------------------------------- metrics
-def metrics_columns(action_names: tuple[str, ...]) -> list[str]:
+def metrics_columns(action_names: tuple[str, ...], *, recorded: bool = False) -> list[str]:
+    """The table's columns; ``recorded`` adds ``recorded_success`` (a replay of a file with outcomes)."""
     return [
         "trial",
         "target",
@@ -238,6 +242,7 @@ def metrics_columns(action_names: tuple[str, ...]) -> list[str]:
         "lapse",
         "lapse_kind",
         "steps",
+        *(["recorded_success"] if recorded else []),
     ]
 
 
@@ -246,7 +251,9 @@ def _number(value: float) -> str:
     return "" if math.isnan(value) else repr(float(value))
 
 
-def metrics_row(record: TrialRecord, action_names: tuple[str, ...]) -> list[str]:
+def metrics_row(record: TrialRecord, action_names: tuple[str, ...], *, recorded: bool = False) -> list[str]:
+    known = record.lapse_kind != NO_GROUND_TRUTH
+    recorded_success = getattr(record, "recorded_success", None)
     return [
         str(record.trial),
         action_names[record.target],
@@ -257,25 +264,27 @@ def metrics_row(record: TrialRecord, action_names: tuple[str, ...]) -> list[str]
         *(_number(q) for q in record.q),
         _number(record.kernel_size),
         str(record.n_centers),
-        str(int(record.lapse)),
+        str(int(record.lapse)) if known else "",
         record.lapse_kind,
         str(record.steps),
+        *([("" if recorded_success is None else str(int(recorded_success)))] if recorded else []),
     ]
 
 
 class MetricsWriter:
     """The per-trial table as CSV, one whole row per trial, flushed as it is written."""
 
-    def __init__(self, path: Path, action_names: tuple[str, ...]) -> None:
+    def __init__(self, path: Path, action_names: tuple[str, ...], *, recorded: bool = False) -> None:
         self.path = path
         self.action_names = action_names
+        self.recorded = recorded
         self._file: TextIO = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115 (closed in close())
         self._writer = csv.writer(self._file, lineterminator="\n")
-        self._writer.writerow(metrics_columns(action_names))
+        self._writer.writerow(metrics_columns(action_names, recorded=recorded))
         self._file.flush()
 
     def write(self, record: TrialRecord) -> None:
-        self._writer.writerow(metrics_row(record, self.action_names))
+        self._writer.writerow(metrics_row(record, self.action_names, recorded=self.recorded))
         self._file.flush()
 
     def close(self) -> None:
@@ -283,7 +292,8 @@ class MetricsWriter:
 
 
 def write_metrics(session: Session, path: Path) -> None:
-    writer = MetricsWriter(path, session.action_names)
+    recorded = any(getattr(t, "recorded_success", None) is not None for t in session.trials)
+    writer = MetricsWriter(path, session.action_names, recorded=recorded)
     try:
         for record in session.trials:
             writer.write(record)

@@ -19,6 +19,7 @@ disabled, before any conversion (a disabled ``rr.log`` still converts its argume
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -64,8 +65,11 @@ class ArmScene:
     home_joint_angles_rad: np.ndarray
 
 
-def build_blueprint(action_names: Sequence[str]) -> rrb.Blueprint:
-    """The default layout: arm and events left; Fig. 3 per action and the policy, and Fig. 2 series right."""
+def build_blueprint(action_names: Sequence[str], *, arm: bool = True) -> rrb.Blueprint:
+    """The default layout: arm and events left; Fig. 3 per action and the policy, and Fig. 2 series right.
+
+    Without an arm (a replayed recording) the events take the left column alone.
+    """
     q_views = [
         rrb.Spatial2DView(
             name=f"Q {name}",
@@ -90,7 +94,9 @@ def build_blueprint(action_names: Sequence[str]) -> rrb.Blueprint:
         ],
     )
     series = rrb.Vertical(
-        rrb.TimeSeriesView(name="Success (+1 / -1)", origin="metrics/success"),
+        rrb.TimeSeriesView(
+            name="Success (+1 / -1)", origin="metrics", contents=["+ metrics/success", "+ metrics/recorded_success"]
+        ),
         rrb.TimeSeriesView(name="TD error", origin="metrics/td_error"),
         rrb.TimeSeriesView(name="Q values", origin="metrics/q"),
     )
@@ -102,12 +108,12 @@ def build_blueprint(action_names: Sequence[str]) -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(name="Arm", origin="/", contents=["+ world/**", "+ arm/**"]),
+                *([rrb.Spatial3DView(name="Arm", origin="/", contents=["+ world/**", "+ arm/**"])] if arm else []),
                 rrb.Tabs(
                     rrb.TextLogView(name="Events", origin="events"),
                     rrb.TextDocumentView(name="About", origin="description"),
                 ),
-                row_shares=[3, 2],
+                row_shares=[3, 2] if arm else None,
             ),
             rrb.Vertical(
                 rrb.Grid(*q_views, policy),
@@ -134,13 +140,11 @@ class SessionRecorder:
         target_labels: Sequence[str],
         arm: ArmScene | None,
         description: str,
-        frame_every: int = 1,
     ) -> None:
         self.rec = rec
         self.action_names = tuple(action_names)
         self.target_labels = tuple(target_labels)
         self.arm = arm
-        self.frame_every = max(1, int(frame_every))
         self._successes = 0
         self._urdf: rru.UrdfTree | None = None
         if rec.is_enabled():
@@ -159,6 +163,11 @@ class SessionRecorder:
         rec.log(
             "metrics/success",
             rr.SeriesPoints(colors=[(60, 60, 60)], markers=["circle"], marker_sizes=[4.0], names=["success index"]),
+            static=True,
+        )
+        rec.log(
+            "metrics/recorded_success",
+            rr.SeriesPoints(colors=[(230, 120, 0)], markers=["cross"], marker_sizes=[5.0], names=["recorded outcome"]),
             static=True,
         )
         rec.log("metrics/td_error", rr.SeriesLines(colors=[(90, 90, 200)], names=["TD error"]), static=True)
@@ -238,10 +247,6 @@ class SessionRecorder:
         if frame is not None and frame.ready:
             self._log_frame(frame, record)
 
-    def wants_frame(self, trial: int, n_trials: int) -> bool:
-        """Heavy frames (Q images, projections) every ``frame_every`` trials, and always on the last one."""
-        return self.rec.is_enabled() and (trial % self.frame_every == 0 or trial == n_trials or self.frame_every == 1)
-
     def _log_events_and_arm(self, record: Any) -> None:
         rec = self.rec
         info = record.infos[-1]
@@ -250,6 +255,18 @@ class SessionRecorder:
         label = self.target_labels[record.target]
         first = record.infos[0]
         lines: list[tuple[float, str, str]] = []
+        if events is None:  # a replayed recording: no protocol events, one line at the go cue when known
+            secs = first.get("go_cue_secs") or 0.0
+            recorded = getattr(record, "recorded_success", None)
+            extra = "" if recorded is None else f"; recorded: {'reached' if recorded else 'missed'}"
+            lines.append(
+                (
+                    secs,
+                    f"trial {record.trial}: target {label}, decoded {self.action_names[record.action]}: "
+                    f"reward {record.reward:+.0f}{extra}",
+                    "INFO" if record.success else "ERROR",
+                )
+            )
         if events is not None and hasattr(events, "go_secs"):
             lines.append((events.trial_start_secs, f"trial {record.trial}: hold on the touchpad", "INFO"))
             lines.append(
@@ -320,6 +337,9 @@ class SessionRecorder:
     def _log_series(self, record: Any) -> None:
         rec = self.rec
         rec.log("metrics/success", rr.Scalars(1.0 if record.success else -1.0))
+        recorded = getattr(record, "recorded_success", None)
+        if recorded is not None:  # a replay: the outcome the file recorded, beside the replayed one
+            rec.log("metrics/recorded_success", rr.Scalars(1.0 if recorded else -1.0))
         rec.log("metrics/td_error", rr.Scalars(record.td_error))
         for k, name in enumerate(self.action_names):
             rec.log(f"metrics/q/{name}", rr.Scalars(float(record.q[k])))
@@ -360,7 +380,10 @@ class SessionRecorder:
             ),
         )
         pixels = to_pixels(frame.projected_states)
-        rec.log("projection/states", rr.Points2D(pixels, class_ids=frame.targets + 1, radii=[2.5], draw_order=2.0))
+        rec.log(
+            "projection/states",
+            rr.Points2D(pixels, class_ids=frame.targets + 1, radii=[2.5], draw_order=2.0, show_labels=False),
+        )
         missed_a = pixels[frame.markers == Marker.MISSED_A]
         stars = [p + _STAR * 7.0 for p in missed_a]
         rec.log(
@@ -395,24 +418,37 @@ def recording_disabled_by_env() -> bool:
 
 @dataclass
 class Stream:
-    """An open recording stream and what to do when the session ends."""
+    """Where a recording goes: its sinks (made in the recorder process) and a ``--serve`` server to keep alive."""
 
-    rec: rr.RecordingStream | None
-    """None when nothing is recorded (no stream is even made: a disabled one still warns at exit)."""
+    recording_id: str
+    sinks: list[tuple[str, str]]
+    """("file", path) and ("grpc", url) sinks; empty: nothing is recorded."""
+    blueprint: rrb.Blueprint | None = None
+    spawn_viewer: bool = False
     saved_to: str | None = None
     served_at: str | None = None
     server: Any = None  # a `rerun --serve-web` process to keep alive, then stop
+    grpc_port: int = 9876
 
     @property
     def enabled(self) -> bool:
-        return self.rec is not None and self.rec.is_enabled()
+        return bool(self.sinks) or self.spawn_viewer
+
+    def open(self) -> rr.RecordingStream:
+        """The recording stream itself, with its sinks (called in the process that logs)."""
+        if self.spawn_viewer:
+            rr.spawn(port=self.grpc_port, connect=False, hide_welcome_screen=True)
+        sinks = [rr.FileSink(where) if kind == "file" else rr.GrpcSink(where or None) for kind, where in self.sinks]
+        if self.spawn_viewer:
+            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{self.grpc_port}/proxy"))
+        rec = rr.RecordingStream(APP_ID, recording_id=self.recording_id, default_enabled=True)
+        rec.set_sinks(*sinks, default_blueprint=self.blueprint)
+        return rec
 
     def close(self) -> None:
-        if not self.enabled:
-            return
-        self.rec.flush()
-        if self.saved_to is not None:
-            self.rec.disconnect()
+        if self.server is not None and self.server.poll() is None:
+            self.server.terminate()
+            self.server.wait(timeout=30)
 
 
 def open_stream(
@@ -426,18 +462,17 @@ def open_stream(
     grpc_port: int = 9876,
     web_port: int = 9090,
 ) -> Stream:
-    """A recording stream with the sinks asked for (any combination); disabled when there is none."""
+    """Plan the sinks asked for (any combination); starts the web server of ``serve`` right away."""
     import shutil
     import subprocess
     import time
 
+    stream = Stream(recording_id, [], blueprint, grpc_port=grpc_port)
     if recording_disabled_by_env():
-        return Stream(None)
-    sinks: list[Any] = []
-    stream = Stream(None)
+        return stream
     if save is not None:
-        sinks.append(rr.FileSink(save))
-        stream.saved_to = save
+        stream.sinks.append(("file", str(save)))
+        stream.saved_to = str(save)
     if serve is not None:
         # The rerun binary binds where it is told (the SDK's own server has no bind option): loopback by default.
         binary = shutil.which("rerun")
@@ -453,15 +488,70 @@ def open_stream(
             raise RuntimeError(f"rerun --serve-web could not bind {serve}:{grpc_port} (is the port in use?)")
         host = f"[{serve}]" if ":" in serve else serve
         url = f"rerun+http://{host}:{grpc_port}/proxy"
-        sinks.append(rr.GrpcSink(url))
+        stream.sinks.append(("grpc", url))
         stream.served_at = f"http://{host}:{web_port}/?url={url}"
     if connect is not None:
-        sinks.append(rr.GrpcSink(connect) if connect else rr.GrpcSink())
-    if spawn:
-        rr.spawn(port=grpc_port, connect=False, hide_welcome_screen=True)
-        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{grpc_port}/proxy"))
-    if not sinks:
-        return stream
-    stream.rec = rr.RecordingStream(APP_ID, recording_id=recording_id, default_enabled=True)
-    stream.rec.set_sinks(*sinks, default_blueprint=blueprint)
+        stream.sinks.append(("grpc", connect))
+    stream.spawn_viewer = spawn
     return stream
+
+
+# ---------------------------------------------------------- recorder process
+class RecorderProcess:
+    """A child process that owns the recording stream and logs the trials it is sent.
+
+    Why a process: an .rrd gets its footer only when its stream is closed, so a run killed with SIGKILL would
+    leave a file that ``rerun rrd verify`` rejects. The child sees the pipe close when its parent dies, logs what
+    it was sent, flushes and closes the file properly. It ignores SIGINT and SIGTERM (Ctrl-C reaches the whole
+    process group): the parent decides when the run ends. Logging also runs beside the loop, on another core.
+    """
+
+    def __init__(self, stream: Stream, **recorder_kwargs: Any) -> None:
+        import multiprocessing
+
+        # fork: the child starts at once with the modules already loaded; it touches no torch or pybullet state.
+        context = multiprocessing.get_context("fork")
+        reader, self._writer = context.Pipe(duplex=False)
+        self._process = context.Process(
+            target=_recorder_main, args=(reader, self._writer, stream, recorder_kwargs), name="rlbmi-recorder"
+        )
+        self._process.start()
+        reader.close()
+
+    def log_trial(self, record: Any, frame: AnalysisFrame | None) -> None:
+        try:
+            self._writer.send(("trial", record, frame))
+        except (BrokenPipeError, ConnectionResetError, EOFError):
+            raise RuntimeError(f"the recorder process has stopped (exit code {self._process.exitcode})") from None
+
+    def close(self) -> None:
+        """Finish: the child logs what is queued, closes the recording and exits."""
+        with contextlib.suppress(BrokenPipeError, ConnectionResetError, EOFError):  # a dead child has logged all
+            self._writer.send(("close",))
+        self._writer.close()
+        self._process.join(timeout=600)
+        if self._process.exitcode not in (0, None):
+            raise RuntimeError(f"the recorder process failed (exit code {self._process.exitcode})")
+
+
+def _recorder_main(reader: Any, writer: Any, stream: Stream, recorder_kwargs: dict[str, Any]) -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    writer.close()  # the parent's end: without closing it here, the pipe would never report the parent's death
+    rec = stream.open()
+    recorder = SessionRecorder(rec, **recorder_kwargs)
+    try:
+        while True:
+            try:
+                message = reader.recv()
+            except (EOFError, OSError):
+                break  # the parent is gone (killed): keep what was sent
+            if message[0] == "close":
+                break
+            recorder.log_trial(message[1], message[2])
+            rec.flush()  # at least once per trial
+    finally:
+        rec.flush()
+        rec.disconnect()  # closes the file sink: writes the .rrd footer

@@ -140,10 +140,10 @@ SCENARIOS: dict[str, Scenario] = {
         ),
         Scenario(
             name="long-session",
-            summary="10,000 trials with QKLMS quantization (10 Hz): a bounded dictionary over a long, drifting session",
+            summary="10,000 trials with QKLMS quantization (14 Hz): a bounded dictionary over a long, drifting session",
             purpose=(
                 "Scale: ten thousand trials of a subject who drifts and lapses now and then. Quantization (QKLMS, "
-                "merge distance 10 Hz) keeps the dictionary bounded; heavy frames are logged every k-th trial."
+                "merge distance 14 Hz) keeps the dictionary bounded; heavy frames are logged every k-th trial."
             ),
             n_trials=10_000,
             subject=SubjectConfig(
@@ -151,7 +151,7 @@ SCENARIOS: dict[str, Scenario] = {
                 lapses=LapseConfig(rate=0.1, mean_run_trials=2.0, engaged_from_start=3),
                 drift=DriftConfig(sd_hz_per_trial=0.05, reversion_trials=1000.0),
             ),
-            decoder={**PAPER_DECODER, "quantization": 10.0},
+            decoder={**PAPER_DECODER, "quantization": 14.0},
         ),
     )
 }

@@ -27,7 +27,8 @@ def test_the_loop_couples_env_and_decoder_as_the_paper_says() -> None:
     fresh = QKTD(n_actions=2)
     for record in session.trials:
         x = record.state
-        np.testing.assert_array_equal(fresh.q_values(x[None])[0], record.q)
+        np.testing.assert_array_equal(fresh.q_of(x), record.q)
+        np.testing.assert_allclose(fresh.q_values(x[None])[0], record.q, rtol=1e-12, atol=1e-15)
         action = fresh.act(x)
         assert action == record.action
         # Reward +1 exactly when the arm went to the assigned target (left = A, right = B).
