@@ -38,6 +38,10 @@ AUTO_FRAMES = 500
 """Longer runs log their heavy frames (Q images, projections) on about this many trials unless told otherwise."""
 
 
+LIGHT_MOTION_STRIDE = 6
+"""Every k-th frame of the arm's motion on the trials of a long run that get no heavy frame."""
+
+
 @dataclass(frozen=True)
 class RunOptions:
     """How a run is recorded and what it writes."""
@@ -156,10 +160,10 @@ def run_recorded(
                     writer.write(record)
                 if recorder is not None and tracker is not None:
                     tracker.observe(record.state, target=record.target, success=record.success)
-                    frame = None
-                    if record.trial % frame_every == 0 or record.trial == scenario.n_trials:
-                        frame = tracker.frame(decoder, trial=record.trial)
-                    recorder.log_trial(record, frame)
+                    heavy = record.trial % frame_every == 0 or record.trial == scenario.n_trials
+                    frame = tracker.frame(decoder, trial=record.trial) if heavy else None
+                    # Light trials of a long run show the arm's motion at a few frames only.
+                    recorder.log_trial(record, frame, motion_stride=1 if heavy else LIGHT_MOTION_STRIDE)
                 bar.update(1)
                 if stop.signum is not None:
                     # The trial in progress has ended and is written: stop here, close everything below.

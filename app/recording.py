@@ -147,6 +147,7 @@ class SessionRecorder:
         self.arm = arm
         self._successes = 0
         self._urdf: rru.UrdfTree | None = None
+        self._joint_cache: dict[tuple[int, bytes], Any] = {}
         if rec.is_enabled():
             self._log_static(description)
 
@@ -195,7 +196,16 @@ class SessionRecorder:
                 rr.Points3D([xyz], radii=[0.03], labels=[label], colors=[self._led_color(k, 1.0)]),
                 static=True,
             )
-            self._log_led(k, lit=False, static=True)
+            self.rec.log(
+                f"world/leds/{self.target_labels[k]}",
+                rr.Ellipsoids3D(
+                    centers=[arm.target_xyz_m[k] + np.array([0.0, 0.0, 0.06])],
+                    half_sizes=[[0.02] * 3],
+                    colors=[self._led_color(k, _LED_DIM)],
+                    fill_mode="solid",
+                ),
+                static=True,
+            )
         rec.log(
             "world/home",
             rr.Points3D([arm.home_xyz_m], radii=[0.012], colors=[(200, 200, 200)], labels=["home"]),
@@ -208,46 +218,55 @@ class SessionRecorder:
         r, g, b = action_color(k)
         return (int(r * brightness), int(g * brightness), int(b * brightness))
 
-    def _log_led(self, k: int, *, lit: bool, static: bool = False) -> None:
-        label = self.target_labels[k]
-        brightness = 1.0 if lit else _LED_DIM
-        self.rec.log(
-            f"world/leds/{label}",
-            rr.Ellipsoids3D(
-                centers=[self.arm.target_xyz_m[k] + np.array([0.0, 0.0, 0.06])],
-                half_sizes=[[0.02] * 3],
-                colors=[self._led_color(k, brightness)],
-                fill_mode="solid",
-            ),
-            static=static,
+    def _log_led(self, k: int, intervals: Sequence[tuple[float, float]], *, trial: int) -> None:
+        """The LED of target ``k`` lit over each (on, off) interval: one batch of colours on the time line."""
+        if not intervals:
+            return
+        times = np.array([t for interval in intervals for t in interval], dtype=np.float64)
+        colors = [self._led_color(k, 1.0), self._led_color(k, _LED_DIM)] * len(intervals)
+        self.rec.send_columns(
+            f"world/leds/{self.target_labels[k]}",
+            indexes=[rr.TimeColumn(TIME, duration=times), rr.TimeColumn(TRIAL, sequence=[trial] * len(times))],
+            columns=rr.Ellipsoids3D.columns(colors=colors),
         )
 
     def _log_joints(self, angles_rad: np.ndarray, *, times_secs: np.ndarray, trial: int) -> None:
+        """Every joint's transform at every frame: one column batch per joint, on both timelines."""
         assert self.arm is not None and self._urdf is not None
+        indexes = [rr.TimeColumn(TIME, duration=times_secs), rr.TimeColumn(TRIAL, sequence=[trial] * len(times_secs))]
         for j, name in enumerate(self.arm.joint_names):
-            joint = self._urdf.get_joint_by_name(name)
             self.rec.send_columns(
-                f"arm/joints/{name}",
-                indexes=[
-                    rr.TimeColumn(TIME, duration=times_secs),
-                    rr.TimeColumn(TRIAL, sequence=[trial] * len(times_secs)),
-                ],
-                columns=joint.compute_transform_columns(angles_rad[:, j]),
+                f"arm/joints/{name}", indexes=indexes, columns=self._joint_columns(j, angles_rad[:, j])
             )
 
+    def _joint_columns(self, j: int, angles_rad: np.ndarray) -> Any:
+        # The two-target task repeats the same two cached reaches: their transform columns are computed once.
+        key = (j, angles_rad.tobytes())
+        columns = self._joint_cache.get(key)
+        if columns is None:
+            joint = self._urdf.get_joint_by_name(self.arm.joint_names[j])
+            columns = joint.compute_transform_columns(angles_rad)
+            if len(self._joint_cache) >= 256:  # center-out moves differ every step: keep the cache small
+                self._joint_cache.clear()
+            self._joint_cache[key] = columns
+        return columns
+
     # --------------------------------------------------------- per trial
-    def log_trial(self, record: Any, frame: AnalysisFrame | None) -> None:
-        """One trial: its events and arm motion on ``time``, its frame and series on ``trial``."""
+    def log_trial(self, record: Any, frame: AnalysisFrame | None, *, motion_stride: int = 1) -> None:
+        """One trial: its events and arm motion on ``time``, its frame and series on ``trial``.
+
+        ``motion_stride`` > 1 logs every k-th frame of the arm's motion (and its last): light trials of a long run.
+        """
         if not self.rec.is_enabled():
             return
         self._successes += int(record.success)
-        self._log_events_and_arm(record)
+        self._log_events_and_arm(record, motion_stride=motion_stride)
         self.rec.set_time(TRIAL, sequence=record.trial)
         self._log_series(record)
         if frame is not None and frame.ready:
             self._log_frame(frame, record)
 
-    def _log_events_and_arm(self, record: Any) -> None:
+    def _log_events_and_arm(self, record: Any, *, motion_stride: int) -> None:
         rec = self.rec
         info = record.infos[-1]
         events = info.get("events")
@@ -301,38 +320,36 @@ class SessionRecorder:
                     "INFO" if record.success else "ERROR",
                 )
             )
-        for secs, text, level in lines:
-            rec.set_time(TRIAL, sequence=record.trial)
-            rec.set_time(TIME, duration=secs)
-            rec.log("events", rr.TextLog(text, level=level))
+        lines.sort(key=lambda line: line[0])
+        rec.send_columns(
+            "events",
+            indexes=[
+                rr.TimeColumn(TIME, duration=[line[0] for line in lines]),
+                rr.TimeColumn(TRIAL, sequence=[record.trial] * len(lines)),
+            ],
+            columns=rr.TextLog.columns(text=[line[1] for line in lines], level=[line[2] for line in lines]),
+        )
         if self.arm is None:
             return
-        for intervals_info in info.get("led_intervals") or ():
-            on, off = intervals_info
-            rec.set_time(TIME, duration=on)
-            self._log_led(record.target, lit=True)
-            rec.set_time(TIME, duration=off)
-            self._log_led(record.target, lit=False)
-        path = []
-        for step_info in record.infos:
-            trajectory = step_info.get("trajectory")
-            if trajectory is None:
-                continue
-            self._log_joints(
-                np.asarray(trajectory.joint_angles_rad), times_secs=trajectory.session_times_secs, trial=record.trial
-            )
-            path.append(np.asarray(trajectory.ee_xyz_m))
-        if path:
-            rec.set_time(TIME, duration=float(trajectory.session_times_secs[-1]))
-            color = action_color(record.target) if record.success else (90, 90, 90)
-            rec.log("world/end_effector_path", rr.LineStrips3D([np.concatenate(path)], colors=[color], radii=[0.004]))
-            if events is not None and getattr(events, "iti_end_secs", None) is not None:
-                # Back home for the next trial, at the end of the inter-trial interval.
-                self._log_joints(
-                    self.arm.home_joint_angles_rad[None, :],
-                    times_secs=np.array([float(events.iti_end_secs) - 1e-3]),
-                    trial=record.trial,
-                )
+        self._log_led(record.target, info.get("led_intervals") or (), trial=record.trial)
+        motions = [step["trajectory"] for step in record.infos if step.get("trajectory") is not None]
+        if not motions:
+            return
+        angles = np.concatenate([np.asarray(m.joint_angles_rad)[::motion_stride] for m in motions])
+        times = np.concatenate([np.asarray(m.session_times_secs)[::motion_stride] for m in motions])
+        if motion_stride > 1:  # keep the end of each motion: where the arm arrived
+            angles = np.concatenate([angles, motions[-1].joint_angles_rad[-1:]])
+            times = np.concatenate([times, motions[-1].session_times_secs[-1:]])
+        if events is not None and getattr(events, "iti_end_secs", None) is not None:
+            # Back home for the next trial, at the end of the inter-trial interval.
+            angles = np.concatenate([angles, self.arm.home_joint_angles_rad[None, :]])
+            times = np.concatenate([times, [float(events.iti_end_secs) - 1e-3]])
+        self._log_joints(angles, times_secs=times, trial=record.trial)
+        rec.set_time(TIME, duration=float(motions[-1].session_times_secs[-1]))
+        rec.set_time(TRIAL, sequence=record.trial)
+        color = action_color(record.target) if record.success else (90, 90, 90)
+        path = np.concatenate([np.asarray(m.ee_xyz_m) for m in motions])
+        rec.log("world/end_effector_path", rr.LineStrips3D([path], colors=[color], radii=[0.004]))
 
     def _log_series(self, record: Any) -> None:
         rec = self.rec
@@ -518,9 +535,9 @@ class RecorderProcess:
         self._process.start()
         reader.close()
 
-    def log_trial(self, record: Any, frame: AnalysisFrame | None) -> None:
+    def log_trial(self, record: Any, frame: AnalysisFrame | None, *, motion_stride: int = 1) -> None:
         try:
-            self._writer.send(("trial", record, frame))
+            self._writer.send(("trial", record, frame, motion_stride))
         except (BrokenPipeError, ConnectionResetError, EOFError):
             raise RuntimeError(f"the recorder process has stopped (exit code {self._process.exitcode})") from None
 
@@ -550,7 +567,7 @@ def _recorder_main(reader: Any, writer: Any, stream: Stream, recorder_kwargs: di
                 break  # the parent is gone (killed): keep what was sent
             if message[0] == "close":
                 break
-            recorder.log_trial(message[1], message[2])
+            recorder.log_trial(message[1], message[2], motion_stride=message[3])
             rec.flush()  # at least once per trial
     finally:
         rec.flush()
