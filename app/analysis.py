@@ -22,9 +22,11 @@ p_c = W^T (c - mean),
 
     ||mean + W y - c||^2 = ||y - p_c||^2 + (||c - mean||^2 - ||p_c||^2),
 
-so Q_a(y) = sum_c alpha_{c,a} exp(-r_c / 2h^2) exp(-(y_1 - p_c1)^2 / 2h^2) exp(-(y_2 - p_c2)^2 / 2h^2): a 2-D
-Gaussian sum whose cost does not depend on d, and because it factorises over the two grid axes,
-Q_a = Gy diag(alpha_a * exp(-r_c / 2h^2)) Gx^T, one matrix product for all actions at once.
+so Q_a(y) = sum_c alpha_{c,a} exp(-r_c / 2h^2) exp(-(y_1 - p_c1)^2 / 2h^2) exp(-(y_2 - p_c2)^2 / 2h^2), with
+r_c = ||c - mean||^2 - ||p_c||^2: a 2-D Gaussian sum whose cost does not depend on d, and because it factorises
+over the two grid axes, Q_a = Gy diag(alpha_a * exp(-r_c / 2h^2)) Gx^T, a matrix product; the actions' weighted
+Gy stack into one operand (one GEMM for all), or, when each centre has one nonzero coefficient as eq. (3) makes
+it, each action is contracted over its own centres only (half the work for two actions).
 """
 
 from __future__ import annotations

@@ -34,21 +34,22 @@ class _Parser(argparse.ArgumentParser):
 
 
 # ------------------------------------------------------------- value types
-def positive_int(text: str) -> int:
+def _whole(text: str) -> int:
     try:
-        value = int(text)
+        return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+
+
+def positive_int(text: str) -> int:
+    value = _whole(text)
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
     return value
 
 
 def seed_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    value = _whole(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
     return value
@@ -136,6 +137,17 @@ def build_parser() -> argparse.ArgumentParser:
     add_decoder_args(replay)
     replay.add_argument("--metrics", type=Path, help="write the per-trial table to this CSV file")
     add_recording_args(replay)
+
+    report = commands.add_parser("report", help="the paper's Figs. 2 and 3 as PNG files, and who failed (a table)")
+    report.add_argument("--scenario", type=scenario_name, help="preset to re-run (default paper-exp2)")
+    report.add_argument("--seed", type=seed_int, help="seed of the session (default 0)")
+    report.add_argument("--trials", type=positive_int, help="number of trials (default: the scenario's)")
+    add_decoder_args(report)
+    report.add_argument("--metrics", type=Path, help="draw Fig. 2 from this table of rlbmi run --metrics instead")
+    report.add_argument("--trial", type=positive_int, help="the trial Fig. 3 shows (default: the last)")
+    report.add_argument("--out", type=Path, default=Path("reports"), help="folder of the PNG files (default reports)")
+    report.add_argument("--projection", choices=("pca", "kernel-pca"), default="pca", help="the plane of Fig. 3")
+    report.add_argument("--grid-size", type=positive_int, default=128, help="Q image grid nodes per axis (128)")
     return parser
 
 
@@ -269,6 +281,43 @@ The Q, policy and series views read as for a simulated run (see `rlbmi run`).
 """
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from app.report import write_report
+
+    rerun = [args.scenario, args.seed, args.trials, args.trial, *_decoder_overrides(args).values()]
+    if args.metrics is not None and any(value is not None for value in rerun):
+        raise UsageError(
+            "--metrics draws Fig. 2 from a table; --scenario, --seed, --trials, --trial and the decoder flags "
+            "re-run a session: give one or the other"
+        )
+    scenario = None
+    if args.metrics is None:
+        try:
+            scenario = get_scenario(args.scenario or "paper-exp2").with_overrides(
+                n_trials=args.trials, decoder=_decoder_overrides(args)
+            )
+        except ValueError as error:
+            raise UsageError(str(error)) from None
+    try:
+        report = write_report(
+            out_dir=args.out,
+            scenario=scenario,
+            seed=0 if args.seed is None else args.seed,
+            metrics=args.metrics,
+            trial=args.trial,
+            projection=args.projection.replace("-", "_"),
+            grid_size=args.grid_size,
+        )
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    print(report.summary)
+    for path in report.paths:
+        print(f"figure: {path}")
+    for message in report.messages:
+        print(message)
+    return 0
+
+
 def cmd_default() -> int:
     """``rlbmi`` alone: record paper-exp2 to recordings/ and open it in the viewer where a display exists."""
     from app.driver import open_in_viewer, run_recorded
@@ -291,6 +340,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_run(args)
         if args.command == "replay":
             return cmd_replay(args)
+        if args.command == "report":
+            return cmd_report(args)
         return cmd_default()
     except UsageError as error:
         print(f"rlbmi {args.command}: error: {error}", file=sys.stderr)

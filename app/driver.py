@@ -20,10 +20,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
 
+import numpy as np
 from tqdm import tqdm
 
 from app.analysis import ProjectionTracker
-from app.loop import MetricsWriter, Session, TrialRecord, trials
+from app.attribution import (
+    USER,
+    CausalAttributor,
+    SessionAttribution,
+    attribute_failures,
+    separability,
+    session_arrays,
+)
+from app.loop import MetricsWriter, Session, TrialRecord, trials, write_metrics
 from app.recording import (
     RecorderProcess,
     build_blueprint,
@@ -145,6 +154,7 @@ def run_recorded(
     session: Session | None = None
     bar = tqdm(total=scenario.n_trials, unit="trial", delay=2.0, disable=not options.progress, leave=False)
     loop = loop if loop is not None else trials(scenario, seed)
+    who = LiveAttribution()
     try:
         with StopOnSignal() as stop:
             for record, decoder, session in loop:
@@ -156,20 +166,34 @@ def run_recorded(
                         arm=session.arm_scene,
                         description=description or describe(scenario, seed),
                     )
+                causal = who.observe(record)
                 if writer is not None:
-                    writer.write(record)
+                    writer.write(record, attribution=("", causal or ""))  # hindsight comes at the end
                 if recorder is not None and tracker is not None:
                     tracker.observe(record.state, target=record.target, success=record.success)
                     heavy = record.trial % frame_every == 0 or record.trial == scenario.n_trials
                     frame = tracker.frame(decoder, trial=record.trial) if heavy else None
                     # Light trials of a long run show the arm's motion at a few frames only.
-                    recorder.log_trial(record, frame, motion_stride=1 if heavy else LIGHT_MOTION_STRIDE)
+                    recorder.log_trial(
+                        record,
+                        frame,
+                        motion_stride=1 if heavy else LIGHT_MOTION_STRIDE,
+                        attribution=who.live(with_separability=heavy),
+                    )
                 bar.update(1)
                 if stop.signum is not None:
                     # The trial in progress has ended and is written: stop here, close everything below.
                     session.interrupted = True
                     session.stop_signal = stop.signum
                     break
+        if session is not None and session.trials:
+            # Hindsight needs the whole session: the table is rewritten with both columns once it has ended.
+            attribution = who.session_attribution(session)
+            if writer is not None:
+                writer.close()
+                write_metrics(session, writer.path, attribution=attribution)
+            if recorder is not None:
+                recorder.log_summary(summary_markdown(session, attribution), trial=session.trials[-1].trial)
     finally:
         loop.close()
         bar.close()
@@ -191,6 +215,91 @@ def run_recorded(
         finally:
             stream.close()
     return session
+
+
+SEPARABILITY_WINDOW_TRIALS = 1000
+"""The live separability is cross-validated on at most this many most recent states (bounded cost)."""
+
+
+class LiveAttribution:
+    """Who failed, as the run goes: the causal attribution of each failed trial and the performance series."""
+
+    def __init__(self) -> None:
+        self._attributor = CausalAttributor()
+        self.causal: dict[int, object] = {}
+        self._labels: list[int] = []  # per trial: 0 success, 1 user, 2 decoder
+        self._states: list[np.ndarray] = []
+        self._targets: list[int] = []
+        self._successes = 0
+        self._separability = math.nan
+
+    def observe(self, record: TrialRecord) -> str | None:
+        """The trial's causal label ("user" / "decoder"), or None when it succeeded."""
+        result = self._attributor.observe(
+            record.state, target=record.target, success=record.success, trial=record.trial
+        )
+        self._states.append(record.state)
+        self._targets.append(record.target)
+        self._successes += int(record.success)
+        if result is None:
+            self._labels.append(0)
+            return None
+        self.causal[record.trial] = result
+        self._labels.append(1 if result.attribution == USER else 2)
+        return result.attribution
+
+    def live(self, *, with_separability: bool) -> dict[str, object]:
+        """What the recording shows at this trial: labels of every trial so far and the series' values."""
+        if with_separability:
+            window = slice(-SEPARABILITY_WINDOW_TRIALS, None)
+            self._separability = separability(np.stack(self._states[window]), np.asarray(self._targets[window]))
+        labels = np.asarray(self._labels, dtype=np.int8)
+        user, decoder = int(np.sum(labels == 1)), int(np.sum(labels == 2))
+        judged = self._successes + decoder
+        return {
+            "labels": labels,
+            "user_failures": user,
+            "decoder_failures": decoder,
+            "decoder_success": self._successes / judged if judged else math.nan,
+            "separability": self._separability,
+        }
+
+    def session_attribution(self, session: Session) -> SessionAttribution:
+        """Both forms for the whole session: the causal ones kept from the run, the hindsight ones now."""
+        states, targets, success, numbers = session_arrays(session)
+        hindsight = attribute_failures(states, targets, success, form="hindsight", trials=numbers)
+        return SessionAttribution(trials=numbers, hindsight={a.trial: a for a in hindsight}, causal=dict(self.causal))
+
+
+def summary_markdown(session: Session, attribution: SessionAttribution) -> str:
+    """The recording's closing text: outcome, and who failed (hindsight and causal, and the ground truth)."""
+    n = len(session.trials)
+    wins = sum(t.success for t in session.trials)
+    rows = []
+    for record in session.trials:
+        if record.success:
+            continue
+        cells = []
+        for form in (attribution.hindsight, attribution.causal):
+            judged = form.get(record.trial)
+            cells.append(f"{judged.attribution} ({judged.confidence:.2f})" if judged else "")
+        truth = "" if record.lapse_kind == "" else ("lapse" if record.lapse else "engaged")
+        rows.append(f"| {record.trial} | {session.target_labels[record.target]} | {cells[0]} | {cells[1]} | {truth} |")
+    (user_h, decoder_h), (user_c, decoder_c) = attribution.counts("hindsight"), attribution.counts("causal")
+    return "\n".join(
+        [
+            f"# Summary: {session.scenario.name}, seed {session.seed}",
+            "",
+            f"- **Success**: {wins}/{n} ({wins / n:.0%}); {n - wins} failed trials.",
+            f"- **Who failed** (hindsight): the user {user_h}, the decoder {decoder_h}; "
+            f"causal (live): the user {user_c}, the decoder {decoder_c}.",
+            f"- **Decoder**: {session.decoder.n_centers} centres, kernel size {session.decoder.kernel_size_:.3g}.",
+            "",
+            "| trial | target | hindsight (confidence) | causal (confidence) | ground truth |",
+            "|---|---|---|---|---|",
+            *rows,
+        ]
+    )
 
 
 class StopOnSignal:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -242,6 +243,8 @@ def metrics_columns(action_names: tuple[str, ...], *, recorded: bool = False) ->
         "lapse",
         "lapse_kind",
         "steps",
+        "attribution",
+        "attribution_causal",
         *(["recorded_success"] if recorded else []),
     ]
 
@@ -251,7 +254,14 @@ def _number(value: float) -> str:
     return "" if math.isnan(value) else repr(float(value))
 
 
-def metrics_row(record: TrialRecord, action_names: tuple[str, ...], *, recorded: bool = False) -> list[str]:
+def metrics_row(
+    record: TrialRecord,
+    action_names: tuple[str, ...],
+    *,
+    recorded: bool = False,
+    attribution: tuple[str, str] = ("", ""),
+) -> list[str]:
+    """One row; ``attribution`` = (hindsight, causal) labels of a failed trial (app.attribution), else empty."""
     known = record.lapse_kind != NO_GROUND_TRUTH
     recorded_success = getattr(record, "recorded_success", None)
     return [
@@ -267,6 +277,7 @@ def metrics_row(record: TrialRecord, action_names: tuple[str, ...], *, recorded:
         str(int(record.lapse)) if known else "",
         record.lapse_kind,
         str(record.steps),
+        *attribution,
         *([("" if recorded_success is None else str(int(recorded_success)))] if recorded else []),
     ]
 
@@ -283,19 +294,26 @@ class MetricsWriter:
         self._writer.writerow(metrics_columns(action_names, recorded=recorded))
         self._file.flush()
 
-    def write(self, record: TrialRecord) -> None:
-        self._writer.writerow(metrics_row(record, self.action_names, recorded=self.recorded))
+    def write(self, record: TrialRecord, *, attribution: tuple[str, str] = ("", "")) -> None:
+        self._writer.writerow(metrics_row(record, self.action_names, recorded=self.recorded, attribution=attribution))
         self._file.flush()
 
     def close(self) -> None:
         self._file.close()
 
 
-def write_metrics(session: Session, path: Path) -> None:
+def write_metrics(session: Session, path: Path, *, attribution: Any = None) -> None:
+    """The whole table at once, written to a temporary file beside ``path`` and renamed over it (a reader never
+    sees half a table). ``attribution``: an ``app.attribution.SessionAttribution`` (default: computed here)."""
+    from app.attribution import attribute_session  # the loop's table carries the analysis' attribution
+
+    cells = attribution if attribution is not None else attribute_session(session)
     recorded = any(getattr(t, "recorded_success", None) is not None for t in session.trials)
-    writer = MetricsWriter(path, session.action_names, recorded=recorded)
+    partial = path.with_name(f".{path.name}.partial")
+    writer = MetricsWriter(partial, session.action_names, recorded=recorded)
     try:
         for record in session.trials:
-            writer.write(record)
+            writer.write(record, attribution=cells.cells(record.trial))
     finally:
         writer.close()
+    os.replace(partial, path)

@@ -39,6 +39,7 @@ TIME = "time"
 # Action colours: left = A = red LED, right = B = green LED (Section II-B); others for center-out.
 _ACTION_COLORS = [(220, 50, 47), (38, 160, 60), (38, 110, 220), (230, 160, 20), (150, 80, 200), (20, 170, 170)]
 _LED_DIM = 0.18  # brightness of an LED that is off
+_ATTRIBUTION_COLORS = {"user": (255, 150, 0, 200), "decoder": (70, 140, 255, 200)}  # orange: user; blue: decoder
 _STAR = np.array(
     [
         (
@@ -78,6 +79,7 @@ def build_blueprint(action_names: Sequence[str], *, arm: bool = True) -> rrb.Blu
                 f"+ projection/q/{name}/**",
                 "+ projection/states/**",
                 "+ projection/failures/**",
+                "+ projection/attribution/**",
                 "+ projection/current/**",
             ],
         )
@@ -90,6 +92,7 @@ def build_blueprint(action_names: Sequence[str], *, arm: bool = True) -> rrb.Blu
             "+ projection/policy/**",
             "+ projection/states/**",
             "+ projection/failures/**",
+            "+ projection/attribution/**",
             "+ projection/current/**",
         ],
     )
@@ -101,9 +104,13 @@ def build_blueprint(action_names: Sequence[str], *, arm: bool = True) -> rrb.Blu
         rrb.TimeSeriesView(name="Q values", origin="metrics/q"),
     )
     learning = rrb.Vertical(
-        rrb.TimeSeriesView(name="Success rate", origin="metrics/success_rate"),
-        rrb.TimeSeriesView(name="Kernel size", origin="metrics/kernel_size"),
-        rrb.TimeSeriesView(name="Dictionary size", origin="metrics/n_centers"),
+        rrb.TimeSeriesView(name="Subject vs decoder", origin="attribution/performance"),
+        rrb.TimeSeriesView(name="Who failed (causal)", origin="attribution/failures"),
+        rrb.Tabs(
+            rrb.TimeSeriesView(name="Success rate", origin="metrics/success_rate"),
+            rrb.TimeSeriesView(name="Kernel size", origin="metrics/kernel_size"),
+            rrb.TimeSeriesView(name="Dictionary size", origin="metrics/n_centers"),
+        ),
     )
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -111,6 +118,7 @@ def build_blueprint(action_names: Sequence[str], *, arm: bool = True) -> rrb.Blu
                 *([rrb.Spatial3DView(name="Arm", origin="/", contents=["+ world/**", "+ arm/**"])] if arm else []),
                 rrb.Tabs(
                     rrb.TextLogView(name="Events", origin="events"),
+                    rrb.TextDocumentView(name="Summary", origin="summary"),
                     rrb.TextDocumentView(name="About", origin="description"),
                 ),
                 row_shares=[3, 2] if arm else None,
@@ -178,6 +186,13 @@ class SessionRecorder:
             "metrics/success_rate", rr.SeriesLines(colors=[(30, 30, 30)], names=["running success rate"]), static=True
         )
         rec.log("metrics/kernel_size", rr.SeriesLines(colors=[(120, 60, 160)], names=["kernel size h"]), static=True)
+        for name, color, label in (
+            ("attribution/failures/user", (255, 150, 0), "failures: the user's"),
+            ("attribution/failures/decoder", (70, 140, 255), "failures: the decoder's"),
+            ("attribution/performance/separability", (255, 150, 0), "subject: separability (CV accuracy)"),
+            ("attribution/performance/decoder_success", (70, 140, 255), "decoder: success on separable trials"),
+        ):
+            rec.log(name, rr.SeriesLines(colors=[color], names=[label]), static=True)
         rec.log("metrics/n_centers", rr.SeriesLines(colors=[(160, 100, 30)], names=["centres"]), static=True)
         if self.arm is not None:
             self._log_arm_static()
@@ -252,10 +267,19 @@ class SessionRecorder:
         return columns
 
     # --------------------------------------------------------- per trial
-    def log_trial(self, record: Any, frame: AnalysisFrame | None, *, motion_stride: int = 1) -> None:
+    def log_trial(
+        self,
+        record: Any,
+        frame: AnalysisFrame | None,
+        *,
+        motion_stride: int = 1,
+        attribution: dict[str, Any] | None = None,
+    ) -> None:
         """One trial: its events and arm motion on ``time``, its frame and series on ``trial``.
 
         ``motion_stride`` > 1 logs every k-th frame of the arm's motion (and its last): light trials of a long run.
+        ``attribution``: who failed so far (the driver's ``LiveAttribution.live``): per-trial labels (0 success,
+        1 user, 2 decoder) and the performance series' values.
         """
         if not self.rec.is_enabled():
             return
@@ -263,8 +287,26 @@ class SessionRecorder:
         self._log_events_and_arm(record, motion_stride=motion_stride)
         self.rec.set_time(TRIAL, sequence=record.trial)
         self._log_series(record)
+        if attribution is not None:
+            self._log_attribution(attribution)
         if frame is not None and frame.ready:
-            self._log_frame(frame, record)
+            self._log_frame(frame, record, labels=None if attribution is None else attribution["labels"])
+
+    def log_summary(self, markdown: str, *, trial: int) -> None:
+        """The closing text of the session, at its last trial."""
+        if not self.rec.is_enabled():
+            return
+        self.rec.set_time(TRIAL, sequence=trial)
+        self.rec.log("summary", rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN))
+
+    def _log_attribution(self, values: dict[str, Any]) -> None:
+        rec = self.rec
+        rec.log("attribution/failures/user", rr.Scalars(float(values["user_failures"])))
+        rec.log("attribution/failures/decoder", rr.Scalars(float(values["decoder_failures"])))
+        if not math.isnan(values["decoder_success"]):
+            rec.log("attribution/performance/decoder_success", rr.Scalars(values["decoder_success"]))
+        if not math.isnan(values["separability"]):
+            rec.log("attribution/performance/separability", rr.Scalars(values["separability"]))
 
     def _log_events_and_arm(self, record: Any, *, motion_stride: int) -> None:
         rec = self.rec
@@ -365,7 +407,7 @@ class SessionRecorder:
             rec.log("metrics/kernel_size", rr.Scalars(record.kernel_size))
         rec.log("metrics/n_centers", rr.Scalars(float(record.n_centers)))
 
-    def _log_frame(self, frame: AnalysisFrame, record: Any) -> None:
+    def _log_frame(self, frame: AnalysisFrame, record: Any, *, labels: np.ndarray | None) -> None:
         rec = self.rec
         gy, gx = frame.policy.shape
         x0, x1, y0, y1 = frame.extent
@@ -410,6 +452,15 @@ class SessionRecorder:
         rec.log(
             "projection/failures/missed_b", rr.Points2D(missed_b, colors=[(0, 160, 0)], radii=[5.0], draw_order=3.0)
         )
+        if labels is not None and len(labels) == len(pixels):
+            # Who failed (causal: what was known at this trial): a ring around each failure's marker.
+            for code, name in ((1, "user"), (2, "decoder")):
+                rec.log(
+                    f"projection/attribution/{name}",
+                    rr.Points2D(
+                        pixels[labels == code], radii=[9.0], colors=[_ATTRIBUTION_COLORS[name]], draw_order=2.5
+                    ),
+                )
         current = pixels[-1:]
         rec.log(
             "projection/current",
@@ -535,9 +586,17 @@ class RecorderProcess:
         self._process.start()
         reader.close()
 
-    def log_trial(self, record: Any, frame: AnalysisFrame | None, *, motion_stride: int = 1) -> None:
+    def log_trial(
+        self, record: Any, frame: AnalysisFrame | None, *, motion_stride: int = 1, attribution: Any = None
+    ) -> None:
         try:
-            self._writer.send(("trial", record, frame, motion_stride))
+            self._writer.send(("trial", record, frame, motion_stride, attribution))
+        except (BrokenPipeError, ConnectionResetError, EOFError):
+            raise RuntimeError(f"the recorder process has stopped (exit code {self._process.exitcode})") from None
+
+    def log_summary(self, markdown: str, *, trial: int) -> None:
+        try:
+            self._writer.send(("summary", markdown, trial))
         except (BrokenPipeError, ConnectionResetError, EOFError):
             raise RuntimeError(f"the recorder process has stopped (exit code {self._process.exitcode})") from None
 
@@ -567,7 +626,10 @@ def _recorder_main(reader: Any, writer: Any, stream: Stream, recorder_kwargs: di
                 break  # the parent is gone (killed): keep what was sent
             if message[0] == "close":
                 break
-            recorder.log_trial(message[1], message[2], motion_stride=message[3])
+            if message[0] == "summary":
+                recorder.log_summary(message[1], trial=message[2])
+            else:
+                recorder.log_trial(message[1], message[2], motion_stride=message[3], attribution=message[4])
             rec.flush()  # at least once per trial
     finally:
         rec.flush()

@@ -149,7 +149,33 @@ def q_image_figures(
     return lines
 
 
-SECTIONS: dict[str, Callable[..., list[str]]] = {"q_image": q_image_figures}
+def recording_figures(*, scenario: str = "paper-exp2", repeats: int = 3) -> list[str]:
+    """``rlbmi run --scenario paper-exp2 --save`` end to end (a fresh process: imports, arm, loop, analysis,
+    recording), its wall time (median of ``repeats``) and the recording's size per trial. Targets: <= 15 s,
+    <= 300 KB per trial."""
+    import subprocess
+    import tempfile
+
+    from app.scenarios import get_scenario
+
+    n_trials = get_scenario(scenario).n_trials
+    walls, sizes = [], []
+    with tempfile.TemporaryDirectory() as folder:
+        rrd = Path(folder) / f"{scenario}.rrd"
+        for _ in range(repeats):
+            start = time.perf_counter()
+            command = [sys.executable, "-m", "app", "run", "--scenario", scenario, "--headless", "--save", str(rrd)]
+            subprocess.run(command, check=True, capture_output=True, cwd=_ROOT)
+            walls.append(time.perf_counter() - start)
+            sizes.append(rrd.stat().st_size)
+    return [
+        f"{scenario} recorded end to end ({n_trials} trials, default settings), {repeats} runs:",
+        f"  wall: median {statistics.median(walls):.1f} s (min {min(walls):.1f} s), target <= 15 s",
+        f"  recording: {sizes[-1] / 1e6:.1f} MB, {sizes[-1] / n_trials / 1e3:.0f} KB per trial, target <= 300 KB",
+    ]
+
+
+SECTIONS: dict[str, Callable[..., list[str]]] = {"q_image": q_image_figures, "recording": recording_figures}
 """Benchmark sections by name; each returns its figures as lines."""
 
 

@@ -176,3 +176,21 @@ def test_the_entry_point_reports_a_usage_error_without_a_traceback() -> None:
     assert result.returncode == 2
     assert "Traceback" not in result.stderr
     assert result.stderr.strip().splitlines()[-1].endswith("(see rlbmi run --help)")
+
+
+def test_the_table_attributes_every_failed_trial_and_no_successful_one(tmp_path) -> None:
+    from app.attribution import attribute_session
+
+    path = tmp_path / "m.csv"
+    assert main(["run", "--scenario", "lapses", "--seed", "3", "--metrics", str(path), "--headless"]) == 0
+    rows = read_table(path)
+    expected = attribute_session(run_session(get_scenario("lapses"), seed=3))
+    for row in rows:
+        cells = (row["attribution"], row["attribution_causal"])
+        if row["success"] == "1":
+            assert cells == ("", "")
+        else:
+            assert set(cells) <= {"user", "decoder"} and all(cells)
+        # Live causal cells and the end-of-run hindsight ones equal an independent attribution of the session.
+        assert cells == expected.cells(int(row["trial"]))
+    assert not list(tmp_path.glob(".*partial"))

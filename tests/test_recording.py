@@ -89,6 +89,10 @@ def test_the_recording_holds_the_views_and_the_metrics(recorded) -> None:
         "/world/targets/A",
         "/world/leds/A",
         "/arm/joints/lbr_iiwa_joint_1",
+        "/attribution/failures/user",
+        "/attribution/failures/decoder",
+        "/attribution/performance/decoder_success",
+        "/summary",
     ):
         assert entity in paths, entity
     assert {"trial", "time"} <= {c.name for c in schema.index_columns()}
@@ -110,8 +114,11 @@ def test_the_recording_holds_the_views_and_the_metrics(recorded) -> None:
     # The arm moves on every trial: many frames of joint transforms per trial on the time timeline.
     joints = series(rrd, "/arm/joints/lbr_iiwa_joint_2")
     assert all(len(joints[k]) >= 30 for k in range(1, n + 1))
-    lapses = series(rrd, "/events")
-    assert sorted(lapses) == list(range(1, n + 1))
+    assert sorted(series(rrd, "/events")) == list(range(1, n + 1))
+    # Who failed, causally, counted as the table says; the summary closes the recording at the last trial.
+    users = series(rrd, "/attribution/failures/user")
+    assert users[n] == [[float(sum(r["attribution_causal"] == "user" for r in rows))]]
+    assert sorted(series(rrd, "/summary")) == [n]
 
 
 def test_rrd_verify_accepts_the_recording(recorded) -> None:
@@ -161,3 +168,12 @@ def test_the_real_viewer_opens_the_recording_without_view_errors(recorded) -> No
     assert reports == []
     image = matplotlib.image.imread(shot)
     assert image.shape[0] > 500 and float(np.std(image[..., :3])) > 0.05
+
+
+def test_kernel_pca_projection_is_recorded_too(tmp_path) -> None:
+    rrd = tmp_path / "kpca.rrd"
+    args = ["run", "--scenario", "paper-exp1", "--trials", "12", "--headless", "--projection", "kernel-pca"]
+    assert main([*args, "--grid-size", "24", "--save", str(rrd)]) == 0
+    images = series(rrd, "/projection/q/right/image")
+    assert sorted(images) == list(range(3, 13))
+    assert subprocess.run(["rerun", "rrd", "verify", str(rrd)], capture_output=True, timeout=120).returncode == 0

@@ -1,0 +1,940 @@
+"""Who failed, the subject or the decoder: a measured attribution of every failed trial.
+
+The paper (``shared/seeds/000_a6a6e67f6923473d.txt``) states its aim as "to quantify the individual performance
+of the subject and of the computer agent" (abstract), but argues it from a picture (Section IV, Fig. 3): "most
+of the neural states that are misclassified appear to be closer to the states corresponding to the opposite
+target ... This supports the idea that failure during these trials is mainly due to the monkey's behavior and
+not to the decoder." This module turns that argument into a classifier, and ``validate`` measures how often it
+is right against the simulator's ground truth (the lapse of ``sim.subject``).
+
+Attribution of a failed trial t with assigned target k and state x (the state the decoder decoded; for
+multi-step trials its first one):
+
+- ``user``: the subject's state itself points elsewhere: toward another target, or toward no target at all
+  (an untuned, off-task state).
+- ``decoder``: the state is typical of its target; the decoder had not learned it (yet).
+
+Method. Only the states and their *assigned* targets are used (the lab knows the assigned target; it does not
+know whether the subject attended), never the decoder, and never trial t itself (leave-one-out):
+
+1. Target model (``fit_target_model``): the reference states (hindsight: every other trial of the session;
+   causal: the trials before t, as a live experiment has them) give each target's mean and one pooled
+   within-target covariance, shrunk by Ledoit-Wolf (14 channels and a few dozen states: the sample covariance
+   would be noisy or singular). This is the class model of linear discriminant analysis. Lapses (~15% of the
+   trials) are themselves in the labelled data and would drag a target's mean toward the other's, so the fit
+   is trimmed: it is repeated (``iterations`` times) on the reference states that point to their own target,
+   i.e. whose z (step 2) is at least half the typical pointing m at their own trial (step 3).
+2. Pointing score z: the position of x along the discriminant direction between k and a competing target j,
+   P (mu_k - mu_j) with P the pooled precision, scaled so that mu_k sits at +1, mu_j at -1 and the LDA boundary
+   between them (no preference) at 0; with several targets, the smallest z over the competitors j (the state
+   must point to k against every other target). Deviations orthogonal to the discriminant directions do not
+   count: they do not make the state point elsewhere, and a full Mahalanobis outlier test is unreliable with
+   14 channels and a few dozen states (on 20 seeds of a ``lapses``-like session, a chi-square test at
+   p < 0.001 of the orthogonal part flagged 8 of the 33 engaged failures in the causal form; 0 of 76 in
+   hindsight, where it added nothing the pointing score did not already find).
+3. Typical pointing: the subject co-adapts (its modulation grows over tens of trials) and drifts, so how
+   strongly a target's states point to it changes during a session. z is divided by m(t), the median pointing
+   of the kept reference states, weighted by exp(-|t' - t| / tau) with ``time_constant_trials`` tau = 30
+   trials (the scale of the co-adaptation model a(t) = a_base (1 - exp(-t/50)) of
+   ``shared/notes/rlbmi-background.md``; a session-wide m called weak early engaged states the user's).
+   u = z / m(t): 1 is a typical state of target k at that time of the session, 0 no preference, about -1 a
+   typical state of the competing target. Their spread s is the weighted median absolute deviation of the kept
+   reference states' u around 1 (times 1.4826, floored at ``MIN_SPREAD`` = 0.05).
+4. Probability. Two hypotheses with even prior odds: decoder, u ~ t_nu(1, s); user, u from the equal mixture
+   of t_nu(0, s) (points to no target) and t_nu(-1, s) (points to the competing target). The Student t is the
+   predictive distribution of one more state given n reference states (nu = n_eff - 1 degrees of freedom,
+   scale s * sqrt(1 + 1/n_eff), n_eff the weights' effective sample size): with few references it is wide
+   and the probability stays moderate. ``p_user`` is the posterior probability of the user hypothesis;
+   the attribution is ``user`` when ``p_user > 0.5``; ``confidence`` is the posterior probability of the
+   attribution given, max(p_user, 1 - p_user), in [0.5, 1]. Its calibration is measured by
+   ``benchmarks/attribution.py``: on seeds 10-39 of the ``lapses`` scenario, failures given a confidence of
+   0.99 or more were right 99.7% (hindsight) and 100% (causal) of the time; the undetermined ones (0.5, below)
+   were right 91% of the time, because early failures are mostly the decoder's.
+
+Why this design: the decision is the paper's own picture, made quantitative (is the missed state closer to
+the other target's states, or to none, than to its own target's), the model is the one the lab could fit live
+(LDA is the standard decoder of two-target BMI work), and each step is a well-understood estimator (LDA,
+Ledoit-Wolf, trimmed refit, weighted median, Student t predictive).
+
+Undetermined. While fewer than ``min_states_per_target`` (3) reference states exist of the assigned target or
+of every other target (the causal form's first trials; a hindsight session with a single state of a target),
+there is no model to judge by: the attribution is then ``decoder`` (early in a session the decoder has not
+learned yet, which is what the paper's experiment 1 shows: only the first trial of each target failed) with
+``p_user = 0.5``, ``confidence = 0.5`` and ``determined = False``; the table column is always filled on
+failed trials. Targets with fewer reference states than that are left out of the competitors.
+
+Performance over time (``performance_series``): the subject's separability is the cross-validated accuracy
+(stratified 5-fold) of a shrinkage LDA on the states seen up to t against their assigned targets; the decoder's
+success is its success rate on the trials not blamed on the user (successes and ``decoder`` failures), both
+cumulative and over the last ``window_trials`` trials.
+
+Pure numpy / scikit-learn / scipy; knows nothing of Rerun or of the loop's internals (a ``Session`` is read
+through its ``trials`` records).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from scipy.stats import t as student_t
+from sklearn.model_selection import StratifiedKFold
+
+if TYPE_CHECKING:
+    from app.loop import Session
+    from app.scenarios import Scenario
+
+__all__ = [
+    "ATTRIBUTIONS",
+    "DECODER",
+    "EVIDENCE",
+    "FORMS",
+    "REFERENCE_WINDOW_TRIALS",
+    "USER",
+    "AttributionScore",
+    "CausalAttributor",
+    "PerformanceSeries",
+    "SessionAttribution",
+    "TargetModel",
+    "TrialAttribution",
+    "Validation",
+    "attribute_failures",
+    "attribute_session",
+    "attribute_state",
+    "fit_target_model",
+    "ledoit_wolf_covariance",
+    "performance_series",
+    "score_attributions",
+    "separability",
+    "separability_series",
+    "session_arrays",
+    "session_performance",
+    "validate",
+]
+
+USER = "user"
+"""The subject's state points elsewhere (another target, or none)."""
+DECODER = "decoder"
+"""The state is typical of its target: the decoder had not learned it."""
+ATTRIBUTIONS = (USER, DECODER)
+FORMS = ("hindsight", "causal")
+"""hindsight: every other trial of the session is a reference; causal: only the trials before."""
+EVIDENCE = ("other_target", "no_target", "own_target", "too_few_states")
+"""What the state looks like: the likeliest of the three pointing hypotheses, or too few references to tell."""
+
+MIN_STATES_PER_TARGET = 3
+TIME_CONSTANT_TRIALS = 30.0
+TRIM_ITERATIONS = 3
+MIN_SPREAD = 0.05
+_MAD_TO_SD = 1.4826  # the median absolute deviation of a Gaussian is 0.6745 SD
+REFERENCE_WINDOW_TRIALS = 300
+"""References of a trial are the trials within this many of it (hindsight: on both sides; causal: before it).
+Ten time constants: the time weights beyond it are below e^-10, so a session up to this long is judged exactly
+as with every trial; a long session costs O(window^2) per failure instead of O(n^2), and the target model
+follows a drifting subject."""
+
+
+# --------------------------------------------------------------------------- validation helpers
+def _as_states(states: Any, name: str = "states") -> np.ndarray:
+    array = np.asarray(states, dtype=np.float64)
+    if array.ndim != 2 or array.shape[1] == 0:
+        raise ValueError(f"{name} must be an (n, d) array with d >= 1, got shape {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"{name} contain NaN or infinite values")
+    return array
+
+
+def _as_targets(targets: Any, n: int, name: str = "targets") -> np.ndarray:
+    array = np.asarray(targets)
+    if array.shape != (n,):
+        raise ValueError(f"{name} must have one entry per state ({n}), got shape {array.shape}")
+    if array.size and (not np.issubdtype(array.dtype, np.integer) or array.min() < 0):
+        raise ValueError(f"{name} must be target indices (integers >= 0), got {array[:5]!r}...")
+    return array.astype(np.int64)
+
+
+def _as_success(success: Any, n: int) -> np.ndarray:
+    array = np.asarray(success)
+    if array.shape != (n,):
+        raise ValueError(f"success must have one entry per state ({n}), got shape {array.shape}")
+    if array.dtype != bool and not np.isin(array, (0, 1)).all():
+        raise ValueError("success must be booleans (or 0/1)")
+    return array.astype(bool)
+
+
+def _check_form(form: str) -> str:
+    if form not in FORMS:
+        raise ValueError(f"form must be one of {FORMS}, got {form!r}")
+    return form
+
+
+def _check_positive(name: str, value: float) -> float:
+    if not (isinstance(value, int | float | np.number) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+def _check_min_states(value: int) -> int:
+    if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < 2:
+        raise ValueError(f"min_states_per_target must be an integer >= 2, got {value!r}")
+    return int(value)
+
+
+# --------------------------------------------------------------------------- the target model
+@dataclass(frozen=True, eq=False)
+class TargetModel:
+    """Each modelled target's mean and the pooled within-target covariance (an LDA class model), trimmed.
+
+    ``pointing`` gives the discriminant position z of states (step 2 of the module docstring), ``typical``
+    the typical pointing and its spread at a trial (step 3).
+    """
+
+    targets: np.ndarray
+    """(K,) the target indices modelled (those with enough reference states)."""
+    means: np.ndarray
+    """(K, d) mean state of each modelled target, over its kept reference states."""
+    covariance: np.ndarray
+    """(d, d) pooled within-target covariance, Ledoit-Wolf shrunk."""
+    precision: np.ndarray
+    """(d, d) its inverse."""
+    reference_pointing: np.ndarray
+    """(n,) pointing score z of each reference state toward its own target (NaN: target not modelled)."""
+    reference_trials: np.ndarray
+    """(n,) trial numbers of the reference states (for the time weights)."""
+    kept: np.ndarray
+    """(n,) bool, the reference states the final fit used (those that point to their own target)."""
+    time_constant_trials: float
+    """tau of the time weights exp(-|t' - t| / tau) of the typical pointing."""
+
+    def has_target(self, target: int) -> bool:
+        return bool(np.any(self.targets == target))
+
+    def pointing(self, states: Any, targets: Any) -> tuple[np.ndarray, np.ndarray]:
+        """(z, competitor) of each state toward its target: z = +1 at its target's mean, -1 at the competitor's,
+        0 on the LDA boundary between them; competitor = the modelled target with the smallest z.
+
+        States whose target is not modelled get z = NaN and competitor -1.
+        """
+        return _pointing(self.targets, self.means, self.precision, states, targets)
+
+    def typical(self, trial: float) -> tuple[float, float, float]:
+        """(m, s, n_eff) at ``trial``: the time-weighted median pointing m of the kept reference states, the
+        spread s of their u = z / m around 1 (1.4826 x weighted median absolute deviation, floored at
+        ``MIN_SPREAD``) and the weights' effective sample size. s is NaN when m <= 0 (no typical direction)."""
+        kept = self.kept & np.isfinite(self.reference_pointing)
+        z = self.reference_pointing[kept]
+        weights = _time_weights(np.array([float(trial)]), self.reference_trials[kept], self.time_constant_trials)[0]
+        typical = float(_weighted_medians(z, weights[None, :])[0])
+        n_eff = float(weights.sum() ** 2 / np.sum(weights**2))
+        if not typical > 0.0:
+            return typical, math.nan, n_eff
+        deviation = np.abs(z / typical - 1.0)
+        spread = max(_MAD_TO_SD * float(_weighted_medians(deviation, weights[None, :])[0]), MIN_SPREAD)
+        return typical, spread, n_eff
+
+
+def _pointing(
+    modelled: np.ndarray, means: np.ndarray, precision: np.ndarray, states: Any, targets: Any
+) -> tuple[np.ndarray, np.ndarray]:
+    x = np.atleast_2d(np.asarray(states, dtype=np.float64))
+    y = np.atleast_1d(np.asarray(targets, dtype=np.int64))
+    z = np.full(len(x), np.nan)
+    competitor = np.full(len(x), -1, dtype=np.int64)
+    for a, k in enumerate(modelled):
+        rows = np.flatnonzero(y == k)
+        if rows.size == 0:
+            continue
+        best = np.full(rows.size, np.inf)
+        best_j = np.full(rows.size, -1, dtype=np.int64)
+        for b, j in enumerate(modelled):
+            if b == a:
+                continue
+            delta = means[a] - means[b]
+            direction = precision @ delta
+            scale = float(delta @ direction)
+            if not scale > 0.0:  # identical means: no discriminant direction
+                continue
+            zj = 2.0 * ((x[rows] - means[b]) @ direction) / scale - 1.0
+            better = zj < best
+            best[better], best_j[better] = zj[better], j
+        found = best_j >= 0
+        z[rows[found]], competitor[rows[found]] = best[found], best_j[found]
+    return z, competitor
+
+
+def _time_weights(at: np.ndarray, trials: np.ndarray, tau: float) -> np.ndarray:
+    """(m, n) weights exp(-|at_i - trials_j| / tau)."""
+    return np.exp(-np.abs(at[:, None] - trials[None, :]) / tau)
+
+
+def _weighted_medians(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(m,) weighted median of ``values`` (n,) under each row of ``weights`` (m, n): the smallest value at
+    which the cumulative weight reaches half."""
+    order = np.argsort(values, kind="stable")
+    cumulative = np.cumsum(weights[:, order], axis=1)
+    return values[order][np.argmax(cumulative >= 0.5 * cumulative[:, -1:], axis=1)]
+
+
+def ledoit_wolf_covariance(residuals: np.ndarray) -> np.ndarray:
+    """Ledoit-Wolf shrinkage of the covariance of centred ``residuals`` (n, d) toward a scaled identity.
+
+    The same estimate as ``sklearn.covariance.ledoit_wolf(residuals, assume_centered=True)`` (tested equal),
+    written out because scikit-learn spends ~2 ms per call validating its input, and a session's attribution
+    and separability series fit several hundred.
+    """
+    n, d = residuals.shape
+    empirical = residuals.T @ residuals / n
+    mu = float(np.trace(empirical)) / d
+    squared = residuals**2
+    beta = (float(np.sum(squared.T @ squared)) / n - float(np.sum(empirical**2))) / n
+    delta = float(np.sum((empirical - mu * np.eye(d)) ** 2))
+    shrinkage = 0.0 if delta == 0.0 else min(beta, delta) / delta
+    return (1.0 - shrinkage) * empirical + shrinkage * mu * np.eye(d)
+
+
+def _pooled_covariance(residuals: np.ndarray) -> np.ndarray:
+    covariance = ledoit_wolf_covariance(residuals)
+    # A tiny ridge keeps the precision finite when a channel never varies (a silent electrode).
+    ridge = 1e-9 * max(float(np.trace(covariance)) / covariance.shape[0], 1e-12)
+    return covariance + ridge * np.eye(covariance.shape[0])
+
+
+def fit_target_model(
+    states: Any,
+    targets: Any,
+    *,
+    trials: Any = None,
+    min_states_per_target: int = MIN_STATES_PER_TARGET,
+    time_constant_trials: float = TIME_CONSTANT_TRIALS,
+    iterations: int = TRIM_ITERATIONS,
+) -> TargetModel | None:
+    """The trimmed LDA class model of the reference ``states`` labelled with their assigned ``targets``.
+
+    ``trials`` are their trial numbers (default 1..n). Only targets with at least ``min_states_per_target``
+    states are modelled; None when fewer than two are. Each of ``iterations`` refits keeps the states whose
+    pointing toward their own target is at least half the typical pointing at their own trial (the decision
+    rule: they point to their target, not elsewhere); a target left with fewer than 2 kept states keeps its
+    previous ones.
+    """
+    x = _as_states(states)
+    y = _as_targets(targets, len(x))
+    numbers = np.arange(1, len(x) + 1, dtype=np.float64) if trials is None else np.asarray(trials, dtype=np.float64)
+    if numbers.shape != (len(x),):
+        raise ValueError(f"trials must have one entry per state ({len(x)}), got shape {numbers.shape}")
+    min_states = _check_min_states(min_states_per_target)
+    tau = _check_positive("time_constant_trials", time_constant_trials)
+    if not isinstance(iterations, int | np.integer) or iterations < 1:
+        raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
+    counts = np.bincount(y, minlength=1)
+    modelled = np.flatnonzero(counts >= min_states)
+    if modelled.size < 2:
+        return None
+    kept = np.isin(y, modelled)
+    weights = _time_weights(numbers, numbers, tau)
+    for iteration in range(int(iterations)):
+        means = np.stack([x[kept & (y == k)].mean(axis=0) for k in modelled])
+        covariance = _pooled_covariance(x[kept] - means[np.searchsorted(modelled, y[kept])])
+        precision = np.linalg.inv(covariance)
+        z, _ = _pointing(modelled, means, precision, x, y)
+        if iteration == iterations - 1:
+            break
+        typical = _weighted_medians(z[kept], weights[:, kept])  # at each reference's own trial
+        new = np.where(typical > 0.0, np.isfinite(z) & (z >= 0.5 * typical), kept)
+        for k in modelled:
+            if np.count_nonzero(new & (y == k)) < 2:
+                new[y == k] = kept[y == k]
+        if np.array_equal(new, kept):
+            break
+        kept = new
+    return TargetModel(modelled, means, covariance, precision, z, numbers, kept, tau)
+
+
+# --------------------------------------------------------------------------- one trial
+@dataclass(frozen=True)
+class TrialAttribution:
+    """The attribution of one failed trial."""
+
+    trial: int
+    """Trial number (from 1, the paper's Fig. 2 axis)."""
+    target: int
+    """Assigned target index."""
+    form: str
+    """"hindsight" or "causal" (see ``FORMS``)."""
+    attribution: str
+    """``USER`` or ``DECODER``."""
+    p_user: float
+    """Posterior probability that the failure is the user's, in [0, 1] (0.5 when undetermined)."""
+    confidence: float
+    """Posterior probability of ``attribution``: max(p_user, 1 - p_user), in [0.5, 1]."""
+    determined: bool
+    """False while too few reference states exist: then ``DECODER`` with p_user = confidence = 0.5."""
+    evidence: str
+    """The likeliest hypothesis for the state: "own_target", "no_target", "other_target" (or "too_few_states")."""
+    pointing: float
+    """u = z / m(t): 1 = typical of its target, 0 = no preference, -1 = typical of the competitor (NaN if
+    undetermined)."""
+    competitor: int
+    """The target the state points to most among the others (-1 if undetermined)."""
+    n_references: int
+    """Reference states the model was fitted on."""
+
+    @property
+    def is_user(self) -> bool:
+        return self.attribution == USER
+
+
+def _undetermined(trial: int, target: int, form: str, n_references: int) -> TrialAttribution:
+    return TrialAttribution(
+        trial=trial,
+        target=target,
+        form=form,
+        attribution=DECODER,
+        p_user=0.5,
+        confidence=0.5,
+        determined=False,
+        evidence="too_few_states",
+        pointing=math.nan,
+        competitor=-1,
+        n_references=n_references,
+    )
+
+
+def attribute_state(
+    state: Any,
+    target: int,
+    reference_states: Any,
+    reference_targets: Any,
+    *,
+    trial: int,
+    reference_trials: Any = None,
+    form: str = "hindsight",
+    min_states_per_target: int = MIN_STATES_PER_TARGET,
+    time_constant_trials: float = TIME_CONSTANT_TRIALS,
+) -> TrialAttribution:
+    """Attribute one failed trial's ``state`` (assigned ``target``) from reference states that exclude it.
+
+    ``reference_trials`` are the references' trial numbers (default 1..n) for the time weights of the typical
+    pointing; ``form`` only labels the result (the caller chooses the references).
+    """
+    form = _check_form(form)
+    tau = _check_positive("time_constant_trials", time_constant_trials)
+    min_states = _check_min_states(min_states_per_target)
+    refs = np.empty((0, np.size(state))) if np.size(reference_states) == 0 else _as_states(reference_states)
+    ref_y = _as_targets(reference_targets, len(refs), "reference_targets")
+    x = np.asarray(state, dtype=np.float64).ravel()
+    if refs.shape[0] and x.shape[0] != refs.shape[1]:
+        raise ValueError(f"state has dimension {x.shape[0]}, the reference states have {refs.shape[1]}")
+    if not np.isfinite(x).all():
+        raise ValueError("state contains NaN or infinite values")
+    if isinstance(target, bool) or not isinstance(target, int | np.integer) or target < 0:
+        raise ValueError(f"target must be a target index >= 0, got {target!r}")
+    target = int(target)
+    ref_t = (
+        np.arange(1, len(refs) + 1, dtype=np.float64)
+        if reference_trials is None
+        else np.asarray(reference_trials, dtype=np.float64)
+    )
+    if ref_t.shape != (len(refs),):
+        raise ValueError(f"reference_trials must have one entry per reference state ({len(refs)})")
+
+    n_refs = len(refs)
+    model = (
+        fit_target_model(refs, ref_y, trials=ref_t, min_states_per_target=min_states, time_constant_trials=tau)
+        if n_refs
+        else None
+    )
+    if model is None or not model.has_target(target):
+        return _undetermined(trial, target, form, n_refs)
+    z, competitor = model.pointing(x[None, :], np.array([target]))
+    if not np.isfinite(z[0]) or np.count_nonzero(model.kept) < 2:
+        return _undetermined(trial, target, form, n_refs)
+
+    # Step 3: the typical pointing at this time of the session and its spread, time-weighted.
+    typical, spread, n_eff = model.typical(float(trial))
+    if not typical > 0.0:
+        return _undetermined(trial, target, form, n_refs)
+    u = float(z[0] / typical)
+
+    # Step 4: the Student t predictive under each hypothesis; even prior odds user / decoder.
+    dof, scale = max(n_eff - 1.0, 1.0), spread * math.sqrt(1.0 + 1.0 / n_eff)
+    log_own, log_none, log_other = (float(student_t.logpdf(u, dof, loc=loc, scale=scale)) for loc in (1.0, 0.0, -1.0))
+    log_user = np.logaddexp(log_none, log_other) - math.log(2.0)
+    p_user = float(1.0 / (1.0 + math.exp(min(log_own - log_user, 700.0))))
+    evidence = ("own_target", "no_target", "other_target")[int(np.argmax([log_own, log_none, log_other]))]
+    attribution = USER if p_user > 0.5 else DECODER
+    return TrialAttribution(
+        trial=trial,
+        target=target,
+        form=form,
+        attribution=attribution,
+        p_user=p_user,
+        confidence=max(p_user, 1.0 - p_user),
+        determined=True,
+        evidence=evidence,
+        pointing=u,
+        competitor=int(competitor[0]),
+        n_references=n_refs,
+    )
+
+
+# --------------------------------------------------------------------------- a whole session
+def attribute_failures(
+    states: Any,
+    targets: Any,
+    success: Any,
+    *,
+    form: str = "hindsight",
+    trials: Any = None,
+    min_states_per_target: int = MIN_STATES_PER_TARGET,
+    time_constant_trials: float = TIME_CONSTANT_TRIALS,
+) -> list[TrialAttribution]:
+    """The attribution of every failed trial of a session (trial order), in one ``form``.
+
+    ``states`` (n, d), ``targets`` (n,) assigned target indices, ``success`` (n,) bools, ``trials`` (n,) trial
+    numbers (default 1..n). Hindsight: the references of trial t are all other trials; causal: trials before t.
+    """
+    x = _as_states(states)
+    y = _as_targets(targets, len(x))
+    ok = _as_success(success, len(x))
+    form = _check_form(form)
+    numbers = np.arange(1, len(x) + 1) if trials is None else np.asarray(trials, dtype=np.int64)
+    if numbers.shape != (len(x),):
+        raise ValueError(f"trials must have one entry per state ({len(x)}), got shape {numbers.shape}")
+    out = []
+    for i in np.flatnonzero(~ok):
+        near = np.flatnonzero(np.abs(numbers - numbers[i]) <= REFERENCE_WINDOW_TRIALS)
+        refs = near[near < i] if form == "causal" else near[near != i]
+        out.append(
+            attribute_state(
+                x[i],
+                int(y[i]),
+                x[refs],
+                y[refs],
+                trial=int(numbers[i]),
+                reference_trials=numbers[refs],
+                form=form,
+                min_states_per_target=min_states_per_target,
+                time_constant_trials=time_constant_trials,
+            )
+        )
+    return out
+
+
+class CausalAttributor:
+    """The causal attribution, live: fed one trial at a time, it attributes a failed trial from the states
+    before it, as the experiment could have (what a recording logs on the ``trial`` timeline)."""
+
+    def __init__(
+        self,
+        *,
+        min_states_per_target: int = MIN_STATES_PER_TARGET,
+        time_constant_trials: float = TIME_CONSTANT_TRIALS,
+    ) -> None:
+        self.min_states_per_target = _check_min_states(min_states_per_target)
+        self.time_constant_trials = _check_positive("time_constant_trials", time_constant_trials)
+        self._states: list[np.ndarray] = []
+        self._targets: list[int] = []
+        self._trials: list[int] = []
+
+    @property
+    def n_states(self) -> int:
+        return len(self._states)
+
+    def observe(self, state: Any, *, target: int, success: bool, trial: int | None = None) -> TrialAttribution | None:
+        """This trial's causal attribution (None when it succeeded); then its state joins the references."""
+        x = np.asarray(state, dtype=np.float64).ravel()
+        if self._states and x.shape != self._states[0].shape:
+            raise ValueError(f"state has dimension {x.size}, earlier states have {self._states[0].size}")
+        number = len(self._states) + 1 if trial is None else int(trial)
+        result = None
+        if not bool(success):
+            recent = [k for k in range(len(self._trials)) if number - self._trials[k] <= REFERENCE_WINDOW_TRIALS]
+            result = attribute_state(
+                x,
+                target,
+                np.asarray([self._states[k] for k in recent]).reshape(len(recent), x.size),
+                np.asarray([self._targets[k] for k in recent], dtype=np.int64),
+                trial=number,
+                reference_trials=np.asarray([self._trials[k] for k in recent], dtype=np.float64),
+                form="causal",
+                min_states_per_target=self.min_states_per_target,
+                time_constant_trials=self.time_constant_trials,
+            )
+        elif not np.isfinite(x).all():
+            raise ValueError("state contains NaN or infinite values")
+        self._states.append(x.copy())
+        self._targets.append(int(target))
+        self._trials.append(number)
+        return result
+
+
+@dataclass(frozen=True, eq=False)
+class SessionAttribution:
+    """Both forms of the attribution of one session's failed trials, keyed by trial number."""
+
+    trials: np.ndarray
+    """(n,) trial numbers of the session, in order."""
+    hindsight: dict[int, TrialAttribution]
+    causal: dict[int, TrialAttribution]
+
+    def of(self, form: str) -> dict[int, TrialAttribution]:
+        return self.hindsight if _check_form(form) == "hindsight" else self.causal
+
+    def cells(self, trial: int) -> tuple[str, str]:
+        """The metrics table's (``attribution``, ``attribution_causal``) cells: "" on a successful trial."""
+        hindsight, causal = self.hindsight.get(trial), self.causal.get(trial)
+        return (hindsight.attribution if hindsight else "", causal.attribution if causal else "")
+
+    def labels(self, form: str) -> list[str]:
+        """Per trial of the session: "user", "decoder", or "" (successful)."""
+        chosen = self.of(form)
+        return [chosen[t].attribution if t in chosen else "" for t in self.trials.tolist()]
+
+    def p_user(self, form: str) -> np.ndarray:
+        """(n,) per trial: p_user of failed trials, NaN on successful ones."""
+        chosen = self.of(form)
+        return np.array([chosen[t].p_user if t in chosen else math.nan for t in self.trials.tolist()])
+
+    def counts(self, form: str) -> tuple[int, int]:
+        """(user failures, decoder failures)."""
+        chosen = self.of(form).values()
+        users = sum(a.is_user for a in chosen)
+        return users, len(chosen) - users
+
+
+def session_arrays(session: Session) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(states (n, d), targets (n,), success (n,), trial numbers (n,)) of a ``app.loop.Session``; the state of
+    a multi-step trial is its first (the one Fig. 3 draws)."""
+    records = session.trials
+    if not records:
+        raise ValueError("the session has no trials")
+    return (
+        np.stack([np.asarray(r.state, dtype=np.float64) for r in records]),
+        np.array([r.target for r in records], dtype=np.int64),
+        np.array([r.success for r in records], dtype=bool),
+        np.array([r.trial for r in records], dtype=np.int64),
+    )
+
+
+def attribute_session(
+    session: Session,
+    *,
+    min_states_per_target: int = MIN_STATES_PER_TARGET,
+    time_constant_trials: float = TIME_CONSTANT_TRIALS,
+) -> SessionAttribution:
+    """Hindsight and causal attribution of every failed trial of ``session`` (an ``app.loop.Session``)."""
+    states, targets, success, numbers = session_arrays(session)
+    kwargs: dict[str, Any] = {
+        "trials": numbers,
+        "min_states_per_target": min_states_per_target,
+        "time_constant_trials": time_constant_trials,
+    }
+    return SessionAttribution(
+        trials=numbers,
+        hindsight={a.trial: a for a in attribute_failures(states, targets, success, form="hindsight", **kwargs)},
+        causal={a.trial: a for a in attribute_failures(states, targets, success, form="causal", **kwargs)},
+    )
+
+
+# --------------------------------------------------------------------------- performance over time
+def _lda_accuracy(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray) -> int:
+    classes = np.unique(y_train)
+    means = np.stack([x_train[y_train == k].mean(axis=0) for k in classes])
+    covariance = _pooled_covariance(x_train - means[np.searchsorted(classes, y_train)])
+    weights = np.linalg.solve(covariance, means.T)  # (d, K)
+    priors = np.log(np.bincount(np.searchsorted(classes, y_train)) / len(y_train))
+    scores = x_test @ weights - 0.5 * np.sum(means.T * weights, axis=0) + priors
+    return int(np.count_nonzero(classes[np.argmax(scores, axis=1)] == y_test))
+
+
+def separability(states: Any, targets: Any, *, folds: int = 5) -> float:
+    """How separable ``states`` are against their assigned ``targets``: the stratified ``folds``-fold
+    cross-validated accuracy of a shrinkage LDA (NaN while fewer than 2 targets have 3 states each; targets
+    with fewer are left out). One value, for a live view; ``separability_series`` gives every trial's.
+
+    The LDA (class means, Ledoit-Wolf pooled covariance, as scikit-learn's
+    LinearDiscriminantAnalysis(solver="lsqr", shrinkage="auto")) is fitted directly: scikit-learn's ~10 ms
+    per-fit overhead would make a cross-validation at every trial cost seconds per session.
+    """
+    x = _as_states(states)
+    y = _as_targets(targets, len(x))
+    if isinstance(folds, bool) or not isinstance(folds, int | np.integer) or folds < 2:
+        raise ValueError(f"folds must be an integer >= 2, got {folds!r}")
+    counts = np.bincount(y, minlength=1)
+    present = np.flatnonzero(counts >= 3)
+    if present.size < 2:
+        return math.nan
+    use = np.isin(y, present)
+    x, y = x[use], y[use]
+    splitter = StratifiedKFold(n_splits=int(min(folds, counts[present].min())))
+    hits = sum(_lda_accuracy(x[a], y[a], x[b], y[b]) for a, b in splitter.split(x, y))
+    return hits / len(y)
+
+
+def separability_series(states: Any, targets: Any, *, folds: int = 5, window_trials: int | None = None) -> np.ndarray:
+    """(n,) ``separability`` at each trial t of the states up to t (or of the last ``window_trials``)."""
+    x = _as_states(states)
+    y = _as_targets(targets, len(x))
+    if window_trials is not None and (not isinstance(window_trials, int | np.integer) or window_trials < 6):
+        raise ValueError(f"window_trials must be None or an integer >= 6, got {window_trials!r}")
+    out = np.full(len(x), np.nan)
+    for t in range(len(x)):
+        start = 0 if window_trials is None else max(0, t + 1 - int(window_trials))
+        out[t] = separability(x[start : t + 1], y[start : t + 1], folds=folds)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class PerformanceSeries:
+    """Subject and decoder performance per trial (arrays of the session's length, for the ``trial`` timeline)."""
+
+    trial: np.ndarray
+    """(n,) trial numbers."""
+    form: str
+    """Which attribution decides which failures are the user's ("causal" for a live view)."""
+    window_trials: int
+    """Length of the ``*_recent`` windows."""
+    success_rate: np.ndarray
+    """(n,) the overall success rate up to t."""
+    separability: np.ndarray
+    """(n,) the subject: cross-validated accuracy of the states up to t against their targets (NaN early)."""
+    decoder_success: np.ndarray
+    """(n,) the decoder: success rate up to t over the trials not blamed on the user (NaN while none)."""
+    decoder_success_recent: np.ndarray
+    """(n,) the same over the last ``window_trials`` trials."""
+    user_failures: np.ndarray
+    """(n,) int, failures attributed to the user up to t."""
+    decoder_failures: np.ndarray
+    """(n,) int, failures attributed to the decoder up to t."""
+
+
+def performance_series(
+    states: Any,
+    targets: Any,
+    success: Any,
+    *,
+    attributions: Mapping[int, TrialAttribution] | None = None,
+    form: str = "causal",
+    trials: Any = None,
+    window_trials: int = 10,
+    folds: int = 5,
+) -> PerformanceSeries:
+    """Per-trial subject separability and decoder success (module docstring, last paragraph).
+
+    ``attributions`` (by trial number) decide which failures are the user's; by default they are computed in
+    ``form`` ("causal": what the experiment knew at each trial).
+    """
+    x = _as_states(states)
+    y = _as_targets(targets, len(x))
+    ok = _as_success(success, len(x))
+    form = _check_form(form)
+    if not isinstance(window_trials, int | np.integer) or window_trials < 1:
+        raise ValueError(f"window_trials must be an integer >= 1, got {window_trials!r}")
+    numbers = np.arange(1, len(x) + 1) if trials is None else np.asarray(trials, dtype=np.int64)
+    if attributions is None:
+        attributions = {a.trial: a for a in attribute_failures(x, y, ok, form=form, trials=numbers)}
+    missing = [int(t) for t, s in zip(numbers, ok, strict=True) if not s and int(t) not in attributions]
+    if missing:
+        raise ValueError(f"attributions lack failed trial(s) {missing[:5]}")
+    blamed_user = np.array([(not s) and attributions[int(t)].is_user for t, s in zip(numbers, ok, strict=True)])
+    blamed_decoder = ~ok & ~blamed_user
+    counted = ok | blamed_decoder
+    n = np.arange(1, len(x) + 1)
+    wins, counted_sum = np.cumsum(ok), np.cumsum(counted)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        decoder_success = np.where(counted_sum > 0, wins / np.maximum(counted_sum, 1), np.nan)
+    recent = np.full(len(x), np.nan)
+    for t in range(len(x)):
+        window = slice(max(0, t + 1 - window_trials), t + 1)
+        c = np.count_nonzero(counted[window])
+        if c:
+            recent[t] = np.count_nonzero(ok[window]) / c
+    return PerformanceSeries(
+        trial=numbers.copy(),
+        form=form,
+        window_trials=int(window_trials),
+        success_rate=wins / n,
+        separability=separability_series(x, y, folds=folds),
+        decoder_success=decoder_success,
+        decoder_success_recent=recent,
+        user_failures=np.cumsum(blamed_user),
+        decoder_failures=np.cumsum(blamed_decoder),
+    )
+
+
+def session_performance(
+    session: Session,
+    *,
+    attribution: SessionAttribution | None = None,
+    form: str = "causal",
+    window_trials: int = 10,
+) -> PerformanceSeries:
+    """``performance_series`` of an ``app.loop.Session`` (its causal attribution unless one is given)."""
+    states, targets, success, numbers = session_arrays(session)
+    chosen = None if attribution is None else attribution.of(form)
+    return performance_series(
+        states, targets, success, attributions=chosen, form=form, trials=numbers, window_trials=window_trials
+    )
+
+
+# --------------------------------------------------------------------------- validation
+@dataclass(frozen=True, eq=False)
+class AttributionScore:
+    """Predicted ``user`` against the ground-truth lapse, over failed trials (positive class: user)."""
+
+    form: str
+    true_user: int
+    """Lapse failures called user."""
+    false_decoder: int
+    """Lapse failures called decoder."""
+    true_decoder: int
+    """Engaged failures called decoder."""
+    false_user: int
+    """Engaged failures called user."""
+    undetermined: int
+    """Failures with too few references (called decoder, confidence 0.5)."""
+    p_user: np.ndarray = field(repr=False)
+    """(n_failures,) p_user of each failure scored."""
+    lapse: np.ndarray = field(repr=False)
+    """(n_failures,) bool, its ground truth."""
+
+    @property
+    def n_failures(self) -> int:
+        return self.true_user + self.false_decoder + self.true_decoder + self.false_user
+
+    @property
+    def n_lapse_failures(self) -> int:
+        return self.true_user + self.false_decoder
+
+    @property
+    def n_engaged_failures(self) -> int:
+        return self.true_decoder + self.false_user
+
+    @property
+    def sensitivity(self) -> float:
+        """Share of lapse failures called user (NaN when none)."""
+        n = self.n_lapse_failures
+        return self.true_user / n if n else math.nan
+
+    @property
+    def specificity(self) -> float:
+        """Share of engaged failures called decoder (NaN when none)."""
+        n = self.n_engaged_failures
+        return self.true_decoder / n if n else math.nan
+
+    @property
+    def balanced_accuracy(self) -> float:
+        """Mean of sensitivity and specificity (either alone when the other is undefined)."""
+        values = [v for v in (self.sensitivity, self.specificity) if not math.isnan(v)]
+        return float(np.mean(values)) if values else math.nan
+
+    @property
+    def brier(self) -> float:
+        """Mean squared error of p_user against the lapse (0 = perfect, 0.25 = always 0.5)."""
+        return float(np.mean((self.p_user - self.lapse) ** 2)) if self.p_user.size else math.nan
+
+    def __add__(self, other: AttributionScore) -> AttributionScore:
+        if other.form != self.form:
+            raise ValueError(f"cannot pool a {self.form} score with a {other.form} one")
+        return AttributionScore(
+            form=self.form,
+            true_user=self.true_user + other.true_user,
+            false_decoder=self.false_decoder + other.false_decoder,
+            true_decoder=self.true_decoder + other.true_decoder,
+            false_user=self.false_user + other.false_user,
+            undetermined=self.undetermined + other.undetermined,
+            p_user=np.concatenate([self.p_user, other.p_user]),
+            lapse=np.concatenate([self.lapse, other.lapse]),
+        )
+
+
+def score_attributions(
+    attributions: Iterable[TrialAttribution], lapse: Mapping[int, bool], *, form: str
+) -> AttributionScore:
+    """Score ``attributions`` (one form) against ``lapse`` (ground truth by trial number)."""
+    form = _check_form(form)
+    chosen = list(attributions)
+    if any(a.form != form for a in chosen):
+        raise ValueError(f"every attribution scored must be of form {form!r}")
+    missing = [a.trial for a in chosen if a.trial not in lapse]
+    if missing:
+        raise ValueError(f"no ground-truth lapse for trial(s) {missing[:5]}")
+    truth = np.array([bool(lapse[a.trial]) for a in chosen], dtype=bool)
+    called = np.array([a.is_user for a in chosen], dtype=bool)
+    return AttributionScore(
+        form=form,
+        true_user=int(np.count_nonzero(called & truth)),
+        false_decoder=int(np.count_nonzero(~called & truth)),
+        true_decoder=int(np.count_nonzero(~called & ~truth)),
+        false_user=int(np.count_nonzero(called & ~truth)),
+        undetermined=sum(not a.determined for a in chosen),
+        p_user=np.array([a.p_user for a in chosen], dtype=np.float64),
+        lapse=truth,
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class Validation:
+    """The attribution against the ground truth over several seeds of one scenario."""
+
+    scenario: str
+    seeds: tuple[int, ...]
+    per_seed: dict[str, tuple[AttributionScore, ...]]
+    """Per form, one score per seed (in ``seeds`` order)."""
+    pooled: dict[str, AttributionScore]
+    """Per form, the scores of every seed pooled (counts summed)."""
+
+    def table(self) -> str:
+        """Per seed and pooled: failures, lapse / engaged failures and each form's confusion and accuracy."""
+        header = f"{'seed':>6} {'failed':>6} {'lapse':>5} {'engaged':>7} | " + " | ".join(
+            f"{form}: {'TU':>3} {'FD':>3} {'TD':>3} {'FU':>3} {'und':>3} {'BA':>5}" for form in FORMS
+        )
+        lines = [f"attribution of failed trials vs ground-truth lapse, scenario {self.scenario}", header]
+
+        def row(name: str, scores: Mapping[str, AttributionScore]) -> str:
+            first = scores[FORMS[0]]
+            cells = " | ".join(
+                f"{form}: {s.true_user:>3} {s.false_decoder:>3} {s.true_decoder:>3} {s.false_user:>3} "
+                f"{s.undetermined:>3} {s.balanced_accuracy:>5.3f}"
+                for form, s in ((form, scores[form]) for form in FORMS)
+            )
+            return (
+                f"{name:>6} {first.n_failures:>6} {first.n_lapse_failures:>5} {first.n_engaged_failures:>7} | {cells}"
+            )
+
+        for i, seed in enumerate(self.seeds):
+            lines.append(row(str(seed), {form: self.per_seed[form][i] for form in FORMS}))
+        lines.append(row("pooled", self.pooled))
+        lines.append(
+            "TU/FD: lapse failures called user/decoder; TD/FU: engaged failures called decoder/user; "
+            "und: undetermined (too few states, called decoder); BA: balanced accuracy of user vs lapse"
+        )
+        return "\n".join(lines)
+
+
+def validate(scenario: Scenario, seeds: Iterable[int]) -> Validation:
+    """Run ``scenario`` for each seed and score both forms of the attribution against the lapses."""
+    from app.loop import run_session  # here, so that app.loop may import this module
+
+    seeds = tuple(int(s) for s in seeds)
+    if not seeds:
+        raise ValueError("validate needs at least one seed")
+    per_seed: dict[str, list[AttributionScore]] = {form: [] for form in FORMS}
+    for seed in seeds:
+        session = run_session(scenario, seed=seed)
+        attribution = attribute_session(session)
+        lapse = {r.trial: r.lapse for r in session.trials}
+        for form in FORMS:
+            per_seed[form].append(score_attributions(attribution.of(form).values(), lapse, form=form))
+    pooled = {form: _pool(scores) for form, scores in per_seed.items()}
+    return Validation(scenario.name, seeds, {form: tuple(s) for form, s in per_seed.items()}, pooled)
+
+
+def _pool(scores: Sequence[AttributionScore]) -> AttributionScore:
+    total = scores[0]
+    for score in scores[1:]:
+        total = total + score
+    return total

@@ -1,0 +1,553 @@
+"""``rlbmi report``: the paper's Figures 2 and 3 as PNG files, and a summary table of who failed.
+
+Figure 2 of the paper (``shared/seeds/000_a6a6e67f6923473d.txt``, Section IV) is three stacked panels sharing
+the trial axis: "the success (+1) and failure (-1) index of each trial (top), the change of TD error (middle),
+and the change of Q values (down)". Figure 3 is, for the decoder after trial t and the states seen up to t
+projected on their first two principal components (Section III), "the estimated Q values (a, b ...) and
+resulting policy (c ...)", with "the failed trials ... marked as red stars (missed A trials) and green dots
+(missed B trials)". Here Figure 3 has one Q panel per action (contours filled, lines drawn) and the policy
+partition, each with the states; it can be drawn for any trial t (the paper draws t = T) from the frame of
+``app.analysis.ProjectionTracker``. Failed trials are also labelled with their hindsight attribution
+(``app.attribution``): U = the user's, D = the decoder's.
+
+Sources: a scenario and seed (the session is re-run, deterministically, to get the states and the decoder as
+it was after trial t), or a metrics table written by ``rlbmi run --metrics``, which holds no states and no
+decoder: from it only Figure 2 and the table are made.
+
+Figures are built on ``matplotlib.figure.Figure`` with the Agg canvas (no pyplot, no global backend state).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib import patheffects
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colors import ListedColormap, to_rgba
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
+
+from app.analysis import TARGET_A, TARGET_B, AnalysisFrame, Marker, ProjectionTracker
+from app.attribution import (
+    DECODER,
+    FORMS,
+    USER,
+    PerformanceSeries,
+    SessionAttribution,
+    TrialAttribution,
+    attribute_session,
+    score_attributions,
+    session_performance,
+)
+from app.scenarios import Scenario
+
+__all__ = [
+    "FIGURE3_NEEDS_SESSION",
+    "Report",
+    "TrialSeries",
+    "figure2",
+    "figure3",
+    "read_metrics",
+    "save_figure",
+    "series_from_session",
+    "summary_table",
+    "write_report",
+]
+
+# The task's colours (Section II-B): A = red LED (left), B = green LED (right); further targets after them.
+_TARGET_COLORS = ("#dc322f", "#26a03c", "#266edc", "#e6a014", "#9650c8", "#14aaaa")
+_ATTRIBUTION_COLORS = {USER: "#e07b00", DECODER: "#3b4cc0"}
+_OUTLINE = [patheffects.withStroke(linewidth=2.0, foreground="white")]  # labels stay legible on any Q colour
+FIGURE3_NEEDS_SESSION = (
+    "Figure 3 not drawn: a metrics table holds no states and no decoder; "
+    "re-run the session instead (rlbmi report --scenario NAME --seed N) to draw it."
+)
+
+
+def _color(k: int) -> str:
+    return _TARGET_COLORS[k % len(_TARGET_COLORS)]
+
+
+# --------------------------------------------------------------------------- what Figure 2 draws
+@dataclass(frozen=True, eq=False)
+class TrialSeries:
+    """Per trial, what Figure 2 and the summary table need (from a session or a metrics table)."""
+
+    source: str
+    """Where it came from ("lapses seed 0", or the table's path)."""
+    action_names: tuple[str, ...]
+    """Action names; target k is reached by action k."""
+    trial: np.ndarray
+    """(n,) trial numbers."""
+    target: np.ndarray
+    """(n,) assigned target index."""
+    success: np.ndarray
+    """(n,) bool."""
+    td_error: np.ndarray
+    """(n,) TD error of the trial (its last step)."""
+    q: np.ndarray
+    """(n, n_actions) Q values of the decoded state before the update."""
+    lapse: np.ndarray | None = None
+    """(n,) ground-truth lapse, when known."""
+    attribution: tuple[str, ...] | None = None
+    """Per trial hindsight attribution ("user", "decoder", "" on success), when known."""
+    attribution_causal: tuple[str, ...] | None = None
+    """Per trial causal attribution, when known."""
+
+    @property
+    def n_trials(self) -> int:
+        return int(self.trial.size)
+
+
+def series_from_session(session: Any, attribution: SessionAttribution | None = None) -> TrialSeries:
+    """The Figure 2 series of an ``app.loop.Session`` (and its attribution, computed when not given)."""
+    if not session.trials:
+        raise ValueError("the session has no trials")
+    attribution = attribute_session(session) if attribution is None else attribution
+    records = session.trials
+    return TrialSeries(
+        source=f"{session.scenario.name} seed {session.seed}",
+        action_names=tuple(session.action_names),
+        trial=np.array([r.trial for r in records], dtype=np.int64),
+        target=np.array([r.target for r in records], dtype=np.int64),
+        success=np.array([r.success for r in records], dtype=bool),
+        td_error=np.array([r.td_error for r in records], dtype=np.float64),
+        q=np.stack([np.asarray(r.q, dtype=np.float64) for r in records]),
+        # lapse_kind "" marks a replayed recording, whose lapses are unknown.
+        lapse=None if any(r.lapse_kind == "" for r in records) else np.array([r.lapse for r in records], dtype=bool),
+        attribution=tuple(attribution.labels("hindsight")),
+        attribution_causal=tuple(attribution.labels("causal")),
+    )
+
+
+def _cell_number(path: Path, row: int, column: str, text: str) -> float:
+    if text == "":
+        return math.nan
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"{path}: row {row}, column {column!r}: {text!r} is not a number") from None
+
+
+def read_metrics(path: str | Path) -> TrialSeries:
+    """Read a metrics table written by ``rlbmi run --metrics`` (``app.loop.metrics_columns``).
+
+    Needs the columns trial, target, success, td_error and one q_<action> per action; lapse, attribution and
+    attribution_causal are read when present. A missing file, a missing column or a bad cell is a ValueError
+    naming it.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"metrics table {path} does not exist (or is not a file)")
+    with open(path, newline="", encoding="utf-8") as file:
+        reader = csv.DictReader(file)
+        columns = list(reader.fieldnames or [])
+        rows = list(reader)
+    required = ["trial", "target", "success", "td_error"]
+    missing = [c for c in required if c not in columns]
+    q_columns = [c for c in columns if c.startswith("q_")]
+    if not q_columns:
+        missing.append("q_<action>")
+    if missing:
+        raise ValueError(f"metrics table {path} lacks column(s) {missing}; is it from rlbmi run --metrics?")
+    if not rows:
+        raise ValueError(f"metrics table {path} has no trials")
+    names = tuple(c[2:] for c in q_columns)
+    trial, target, success, td, q = [], [], [], [], []
+    for number, row in enumerate(rows, start=2):
+        try:
+            trial.append(int(row["trial"]))
+        except ValueError:
+            raise ValueError(f"{path}: row {number}: trial {row['trial']!r} is not a whole number") from None
+        if row["target"] not in names:
+            raise ValueError(f"{path}: row {number}: target {row['target']!r} is none of the actions {names}")
+        target.append(names.index(row["target"]))
+        if row["success"] not in ("0", "1"):
+            raise ValueError(f"{path}: row {number}: success {row['success']!r} is not 0 or 1")
+        success.append(row["success"] == "1")
+        td.append(_cell_number(path, number, "td_error", row["td_error"]))
+        q.append([_cell_number(path, number, c, row[c]) for c in q_columns])
+    lapse = None
+    if "lapse" in columns:
+        cells = [row["lapse"] for row in rows]
+        if any(c not in ("0", "1", "") for c in cells):
+            raise ValueError(f"metrics table {path}: column 'lapse' must hold 0, 1 or nothing (no ground truth)")
+        # Empty cells: a recording with no ground truth (app.loop leaves them empty); then none is known.
+        lapse = None if "" in cells else np.array([c == "1" for c in cells], dtype=bool)
+
+    def labels(column: str) -> tuple[str, ...] | None:
+        if column not in columns:
+            return None
+        values = tuple(row[column] for row in rows)
+        bad = sorted({v for v in values if v not in ("", USER, DECODER)})
+        if bad:
+            raise ValueError(f"metrics table {path}: column {column!r} holds {bad}; expected user, decoder or ''")
+        return values
+
+    return TrialSeries(
+        source=str(path),
+        action_names=names,
+        trial=np.array(trial, dtype=np.int64),
+        target=np.array(target, dtype=np.int64),
+        success=np.array(success, dtype=bool),
+        td_error=np.array(td, dtype=np.float64),
+        q=np.array(q, dtype=np.float64).reshape(len(rows), len(names)),
+        lapse=lapse,
+        attribution=labels("attribution"),
+        attribution_causal=labels("attribution_causal"),
+    )
+
+
+# --------------------------------------------------------------------------- Figure 2
+def _title_and_legend(ax: Any, title: str) -> None:
+    """Title on the left and legend on the right, both above the panel, so neither hides a trial."""
+    ax.set_title(title, fontsize=10, loc="left")
+    ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), fontsize=7, ncols=4, frameon=False, borderaxespad=0.1)
+
+
+def figure2(series: TrialSeries, *, title: str | None = None) -> Figure:
+    """The paper's Figure 2: success index (+1/-1), TD error and Q values per trial, stacked, one trial axis.
+
+    Failures in the top panel are coloured by their hindsight attribution when known (user / decoder).
+    """
+    fig = Figure(figsize=(7.5, 6.5), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax_success, ax_td, ax_q = fig.subplots(3, 1, sharex=True)
+    t = series.trial
+    index = np.where(series.success, 1.0, -1.0)
+
+    ax_success.vlines(t, 0.0, index, colors="0.55", linewidth=0.8)
+    ax_success.scatter(t[series.success], index[series.success], s=14, color="0.15", zorder=3, label="success")
+    failed = ~series.success
+    if series.attribution is not None:
+        for label in (USER, DECODER):
+            chosen = failed & (np.asarray(series.attribution) == label)
+            if chosen.any():
+                ax_success.scatter(
+                    t[chosen], index[chosen], s=26, color=_ATTRIBUTION_COLORS[label], zorder=3, label=f"failed: {label}"
+                )
+    else:
+        ax_success.scatter(t[failed], index[failed], s=22, color="#c00000", zorder=3, label="failed")
+    ax_success.axhline(0.0, color="0.3", linewidth=0.6)
+    ax_success.set_ylim(-1.4, 1.4)
+    ax_success.set_yticks([-1, 1])
+    ax_success.set_ylabel("success index")
+    _title_and_legend(ax_success, "success (+1) / failure (-1) index of each trial")
+
+    ax_td.plot(t, series.td_error, color="#5a5ac8", linewidth=1.0, marker=".", markersize=4)
+    ax_td.axhline(0.0, color="0.3", linewidth=0.6)
+    ax_td.set_ylabel("TD error")
+    ax_td.set_title("TD error e_TD = r - Q(x, a)", fontsize=10, loc="left")
+
+    for a, name in enumerate(series.action_names):
+        ax_q.plot(t, series.q[:, a], color=_color(a), linewidth=1.0, marker=".", markersize=4, label=f"Q({name})")
+    ax_q.axhline(0.0, color="0.3", linewidth=0.6)
+    ax_q.set_ylabel("Q value")
+    ax_q.set_xlabel("trial")
+    _title_and_legend(ax_q, "Q values of the decoded state")
+    ax_q.set_xlim(t.min() - 0.5, t.max() + 0.5)
+    for ax in (ax_success, ax_td, ax_q):
+        ax.grid(True, axis="x", color="0.9", linewidth=0.6)
+    wins, n = int(series.success.sum()), series.n_trials
+    fig.suptitle(title or f"Fig. 2: {series.source}: {wins}/{n} successful ({wins / n:.0%})", fontsize=11)
+    return fig
+
+
+# --------------------------------------------------------------------------- Figure 3
+def _draw_states(
+    ax: Any,
+    frame: AnalysisFrame,
+    target_labels: Sequence[str],
+    attribution: Mapping[int, TrialAttribution] | None,
+    first_trial: int,
+) -> None:
+    points, targets, markers = frame.projected_states, frame.targets, frame.markers
+    ok = markers == Marker.NONE
+    for k in np.unique(targets):
+        chosen = ok & (targets == k)
+        label = target_labels[k] if k < len(target_labels) else str(k)
+        ax.scatter(
+            points[chosen, 0], points[chosen, 1], s=16, facecolors="none", edgecolors=_color(int(k)), linewidths=0.9,
+            label=f"{label} trials", zorder=3,
+        )  # fmt: skip
+    missed = {
+        Marker.MISSED_A: dict(marker="*", s=150, color=_color(TARGET_A)),  # the paper's red stars
+        Marker.MISSED_B: dict(marker="o", s=60, color=_color(TARGET_B)),  # the paper's green dots
+        Marker.MISSED_OTHER: dict(marker="X", s=70, color="black"),
+    }
+    for code, style in missed.items():
+        chosen = markers == code
+        if chosen.any():
+            ax.scatter(points[chosen, 0], points[chosen, 1], edgecolors="black", linewidths=0.6, zorder=4, **style)
+    if attribution:
+        for i in np.flatnonzero(~ok):
+            found = attribution.get(first_trial + int(i))
+            if found is not None:
+                ax.annotate(
+                    "U" if found.is_user else "D", points[i], xytext=(4, 4), textcoords="offset points",
+                    fontsize=7, fontweight="bold", color=_ATTRIBUTION_COLORS[found.attribution], zorder=5,
+                    path_effects=_OUTLINE,
+                )  # fmt: skip
+
+
+def figure3(
+    frame: AnalysisFrame,
+    *,
+    action_names: Sequence[str],
+    target_labels: Sequence[str] = ("A", "B"),
+    attribution: Mapping[int, TrialAttribution] | None = None,
+    first_trial: int = 1,
+    title: str | None = None,
+) -> Figure:
+    """The paper's Figure 3 at the frame's trial: one Q contour panel per action, then the policy partition,
+    with the projected states by target and the failures marked (red stars = missed A, green dots = missed B).
+
+    ``attribution`` (by trial number; state i of the frame is trial ``first_trial + i``) labels each failure
+    U (user) or D (decoder). A frame that is not ready (too few states) is a ValueError.
+    """
+    if not frame.ready:
+        raise ValueError(f"Figure 3 cannot be drawn at trial {frame.trial}: {frame.status}")
+    names = list(action_names)
+    if len(names) != frame.n_actions:
+        raise ValueError(f"{len(names)} action names given for a decoder of {frame.n_actions} actions")
+    n_panels = frame.n_actions + 1
+    fig = Figure(figsize=(4.3 * n_panels, 4.6), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, n_panels, sharex=True, sharey=True, squeeze=False)[0]
+    xs, ys = frame.xs, frame.ys
+    letters = "abcdefghijklmnopqrstuvwxyz"
+    for a, ax in enumerate(axes[:-1]):
+        image = frame.q_images[a]
+        low, high = float(image.min()), float(image.max())
+        if high > low:
+            filled = ax.contourf(xs, ys, image, levels=12, cmap="viridis")
+            ax.contour(xs, ys, image, levels=filled.levels, colors="white", linewidths=0.4, alpha=0.7)
+            fig.colorbar(filled, ax=ax, shrink=0.85, label="Q")
+        else:  # a decoder that has not learned yet: a flat image, no contour levels
+            ax.imshow(
+                image, origin="lower", extent=frame.extent, aspect="auto", cmap="viridis", vmin=low - 1, vmax=high + 1
+            )
+        ax.set_title(f"({letters[a]}) Q(x, a = {names[a]})", fontsize=10)
+    ax_policy = axes[-1]
+    colors = [to_rgba(_color(a), 0.35) for a in range(frame.n_actions)]
+    ax_policy.pcolormesh(
+        xs, ys, frame.policy, cmap=ListedColormap(colors), vmin=-0.5, vmax=frame.n_actions - 0.5, shading="nearest"
+    )
+    ax_policy.set_title(f"({letters[frame.n_actions]}) policy argmax_a Q", fontsize=10)
+    for ax in axes:
+        _draw_states(ax, frame, target_labels, attribution, first_trial)
+        ax.set_xlim(frame.extent[0], frame.extent[1])
+        ax.set_ylim(frame.extent[2], frame.extent[3])
+        ax.set_xlabel("PC 1" if frame.projection == "pca" else "kernel PC 1")
+    axes[0].set_ylabel("PC 2" if frame.projection == "pca" else "kernel PC 2")
+    handles = [Patch(color=colors[a], label=f"policy: {names[a]}") for a in range(frame.n_actions)]
+    handles += [
+        Line2D([], [], marker="*", linestyle="", markersize=11, color=_color(TARGET_A), markeredgecolor="black",
+               label=f"missed {target_labels[TARGET_A]}"),
+        Line2D([], [], marker="o", linestyle="", markersize=7, color=_color(TARGET_B), markeredgecolor="black",
+               label=f"missed {target_labels[TARGET_B] if len(target_labels) > 1 else 'B'}"),
+    ]  # fmt: skip
+    handles += [
+        Line2D(
+            [], [], marker="o", linestyle="", markerfacecolor="none", markeredgecolor=_color(k), label=f"{text} trials"
+        )
+        for k, text in enumerate(target_labels)
+    ]
+    ax_policy.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False)
+    variance = float(np.sum(frame.explained_variance_ratio))
+    kind = "" if frame.projection == "pca" else "kernel "  # kernel PCA: a share of the centred kernel's trace
+    fig.suptitle(
+        title
+        or f"Fig. 3 at trial {frame.trial}: {frame.n_states} states, {frame.n_centers} centres, "
+        f"h = {frame.kernel_size:.3g}, plane holds {variance:.0%} of the {kind}variance"
+        + ("; U/D = failure attributed to the user/decoder" if attribution else ""),
+        fontsize=10,
+    )
+    return fig
+
+
+def save_figure(fig: Figure, path: str | Path) -> Path:
+    """Write ``fig`` as a PNG (Agg) and return the path."""
+    path = Path(path)
+    fig.savefig(path, format="png")
+    return path
+
+
+# --------------------------------------------------------------------------- the summary table
+def summary_table(
+    series: TrialSeries,
+    *,
+    performance: PerformanceSeries | None = None,
+    attribution: SessionAttribution | None = None,
+    block_trials: int = 10,
+) -> str:
+    """Per block of ``block_trials`` trials and in total: successes, ground-truth lapses (when known), failures
+    attributed to the user / decoder (hindsight, causal), the subject's separability at the block's end and
+    the decoder's success on the trials not blamed on the user (hindsight); then, with ground truth, how often
+    the attribution is right."""
+    if not isinstance(block_trials, int) or block_trials < 1:
+        raise ValueError(f"block_trials must be an integer >= 1, got {block_trials!r}")
+    n = series.n_trials
+    hindsight = np.asarray(series.attribution) if series.attribution is not None else None
+    causal = np.asarray(series.attribution_causal) if series.attribution_causal is not None else None
+    header = (
+        f"{'trials':>9} {'success':>9} {'lapses':>6} {'user':>5} {'dec':>4} {'user c':>6} {'dec c':>5} "
+        f"{'separable':>9} {'decoder ok':>10}"
+    )
+    lines = [f"{series.source}: {n} trials", header]
+
+    def cell(values: np.ndarray | None, rows: slice, label: str) -> str:
+        return "-" if values is None else str(int(np.count_nonzero(values[rows] == label)))
+
+    def row(name: str, rows: slice) -> str:
+        ok = series.success[rows]
+        lapses = "-" if series.lapse is None else str(int(series.lapse[rows].sum()))
+        separable = "-"
+        if performance is not None:
+            value = performance.separability[rows][-1]
+            separable = "-" if math.isnan(value) else f"{value:.2f}"
+        decoder_ok = "-"
+        if hindsight is not None:
+            counted = ok | (hindsight[rows] == DECODER)
+            decoder_ok = f"{ok.sum() / counted.sum():.2f}" if counted.any() else "-"
+        return (
+            f"{name:>9} {f'{int(ok.sum())}/{ok.size}':>9} {lapses:>6} {cell(hindsight, rows, USER):>5} "
+            f"{cell(hindsight, rows, DECODER):>4} {cell(causal, rows, USER):>6} {cell(causal, rows, DECODER):>5} "
+            f"{separable:>9} {decoder_ok:>10}"
+        )
+
+    for start in range(0, n, block_trials):
+        stop = min(start + block_trials, n)
+        lines.append(row(f"{series.trial[start]}-{series.trial[stop - 1]}", slice(start, stop)))
+    lines.append(row("all", slice(0, n)))
+    lines.append(
+        "user/dec: failures attributed to the user/decoder in hindsight; 'c': causally (data up to the trial); "
+        "separable: cross-validated accuracy of the states so far against their targets; decoder ok: success "
+        "on the trials not blamed on the user"
+    )
+    if attribution is not None and series.lapse is not None:
+        lapse = {int(t): bool(v) for t, v in zip(series.trial, series.lapse, strict=True)}
+        parts = []
+        for form in FORMS:
+            score = score_attributions(attribution.of(form).values(), lapse, form=form)
+            parts.append(
+                f"{form} balanced accuracy {score.balanced_accuracy:.3f} ({score.true_user}/{score.n_lapse_failures} "
+                f"lapse failures called user, {score.true_decoder}/{score.n_engaged_failures} engaged called decoder)"
+            )
+        lines.append("against the ground-truth lapses: " + "; ".join(parts))
+    elif series.attribution is None:
+        lines.append("no attribution columns in this table: user/dec counts need the session (--scenario/--seed)")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- the command
+@dataclass(frozen=True, eq=False)
+class Report:
+    """What ``write_report`` made."""
+
+    summary: str
+    """The summary table, as printed."""
+    paths: tuple[Path, ...]
+    """The PNG files written."""
+    figures: dict[str, Figure] = field(repr=False)
+    """"figure2" and, from a session, "figure3"."""
+    messages: tuple[str, ...] = ()
+    """Notes for the user (e.g. why Figure 3 was not drawn)."""
+
+
+def _session_and_frame(
+    scenario: Scenario, *, seed: int, trial: int, projection: str, grid_size: int
+) -> tuple[Any, AnalysisFrame]:
+    """Re-run the session; the frame of ``trial`` is taken with the decoder as it was right after that trial."""
+    from app.loop import trials  # the loop pulls in the simulator; only a session report needs it
+
+    tracker = ProjectionTracker(projection, grid_size=grid_size)
+    frame, session = None, None
+    for record, decoder, current in trials(scenario, seed):
+        session = current
+        if record.trial <= trial:
+            tracker.observe(record.state, target=record.target, success=record.success)
+        if record.trial == trial:
+            frame = tracker.frame(decoder, trial=trial)
+    assert session is not None and frame is not None
+    return session, frame
+
+
+def write_report(
+    *,
+    out_dir: str | Path,
+    scenario: Scenario | None = None,
+    seed: int = 0,
+    metrics: str | Path | None = None,
+    trial: int | None = None,
+    projection: str = "pca",
+    grid_size: int = 128,
+    block_trials: int = 10,
+) -> Report:
+    """Write Figure 2 (and from a session Figure 3 at ``trial``, default the last) as PNGs into ``out_dir``.
+
+    Give either ``scenario`` (re-run with ``seed``) or ``metrics`` (a table of ``rlbmi run --metrics``). Bad
+    input (both or neither source, a trial out of range, a bad table) is a ValueError before anything is
+    written; ``out_dir`` is created when missing.
+    """
+    if (scenario is None) == (metrics is None):
+        raise ValueError("give either a scenario (with a seed) or a metrics table, not both or neither")
+    if projection not in ("pca", "kernel_pca"):
+        raise ValueError(f"projection must be 'pca' or 'kernel_pca', got {projection!r}")
+    if not isinstance(grid_size, int) or grid_size < 8:
+        raise ValueError(f"grid_size must be an integer >= 8, got {grid_size!r}")
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"output folder {out} is a file")
+    existing = next(p for p in (out, *out.resolve().parents) if p.exists())
+    if not os.access(existing, os.W_OK):
+        raise ValueError(f"output folder {out} cannot be written ({existing} is not writable)")
+    figures: dict[str, Figure] = {}
+    messages: list[str] = []
+    if metrics is not None:
+        if trial is not None:
+            raise ValueError("a trial for Figure 3 needs a scenario and seed: " + FIGURE3_NEEDS_SESSION)
+        series = read_metrics(metrics)
+        stem = Path(metrics).stem
+        summary = summary_table(series, block_trials=block_trials)
+        messages.append(FIGURE3_NEEDS_SESSION)
+    else:
+        assert scenario is not None
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+        trial = scenario.n_trials if trial is None else trial
+        if isinstance(trial, bool) or not isinstance(trial, int) or not 3 <= trial <= scenario.n_trials:
+            raise ValueError(
+                f"trial must be a trial number in [3, {scenario.n_trials}] (Figure 3 projects at least 3 states), "
+                f"got {trial!r}"
+            )
+        session, frame = _session_and_frame(
+            scenario, seed=seed, trial=trial, projection=projection, grid_size=grid_size
+        )
+        attribution = attribute_session(session)
+        series = series_from_session(session, attribution)
+        stem = f"{scenario.name}-seed{seed}"
+        summary = summary_table(
+            series, performance=session_performance(session), attribution=attribution, block_trials=block_trials
+        )
+        figures["figure3"] = figure3(
+            frame,
+            action_names=session.action_names,
+            target_labels=session.target_labels,
+            attribution=attribution.hindsight,
+            first_trial=int(series.trial[0]),
+        )
+    figures["figure2"] = figure2(series)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [save_figure(figures["figure2"], out / f"{stem}-fig2.png")]
+    if "figure3" in figures:
+        paths.append(save_figure(figures["figure3"], out / f"{stem}-fig3-trial{trial}.png"))
+    return Report(summary=summary, paths=tuple(paths), figures=figures, messages=tuple(messages))

@@ -1,0 +1,67 @@
+"""How often the attribution of failures (app.attribution) is right, against the simulator's ground truth.
+
+    python benchmarks/attribution.py [--scenario lapses] [--seeds 10] [--first-seed 0]
+
+Prints, per seed and pooled, the failed trials, how many were lapses (the subject's: ``user``) and engaged
+(the decoder's), each form's confusion counts and balanced accuracy of ``user`` against the lapse, and the
+calibration of the confidence (reliability by bin and the Brier score). Targets on ``lapses``, 10 seeds:
+balanced accuracy >= 0.95 in hindsight, >= 0.85 causal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import time
+from pathlib import Path
+
+# Run as a script, this folder is sys.path[0] and benchmarks/app.py would hide the app package.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+import numpy as np  # noqa: E402
+
+from app.attribution import FORMS, AttributionScore, validate  # noqa: E402
+from app.scenarios import SCENARIOS  # noqa: E402
+
+_BINS = (0.5, 0.7, 0.9, 0.99, 1.0)
+
+
+def reliability(score: AttributionScore) -> list[str]:
+    """Per confidence bin: failures, mean confidence and the share attributed right."""
+    called_user = score.p_user > 0.5
+    confidence = np.where(called_user, score.p_user, 1.0 - score.p_user)
+    right = called_user == score.lapse
+    lines = []
+    for low, high in itertools.pairwise(_BINS):
+        chosen = (confidence >= low) & ((confidence < high) if high < 1.0 else (confidence <= high))
+        if chosen.any():
+            lines.append(
+                f"  confidence [{low:.2f}, {high:.2f}{']' if high == 1.0 else ')'}: {int(chosen.sum()):>4} failures, "
+                f"mean confidence {confidence[chosen].mean():.3f}, right {right[chosen].mean():.3f}"
+            )
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", default="lapses", choices=list(SCENARIOS))
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--first-seed", type=int, default=0)
+    args = parser.parse_args()
+    start = time.perf_counter()
+    result = validate(SCENARIOS[args.scenario], range(args.first_seed, args.first_seed + args.seeds))
+    print(result.table())
+    for form in FORMS:
+        score = result.pooled[form]
+        print(
+            f"\n{form}: balanced accuracy {score.balanced_accuracy:.3f} (sensitivity {score.sensitivity:.3f}, "
+            f"specificity {score.specificity:.3f}), Brier {score.brier:.4f}; "
+            f"{score.n_lapse_failures} lapse failures, {score.n_engaged_failures} engaged failures, "
+            f"{score.undetermined} undetermined"
+        )
+        print("\n".join(reliability(score)))
+    print(f"\n{time.perf_counter() - start:.1f} s for {args.seeds} seeds (sessions and attribution)")
+
+
+if __name__ == "__main__":
+    main()

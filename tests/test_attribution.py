@@ -1,0 +1,315 @@
+"""Tests of app.attribution: who failed, the subject or the decoder (constructed cases and the simulator's truth)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from sklearn.covariance import ledoit_wolf
+
+from app.attribution import (
+    DECODER,
+    USER,
+    CausalAttributor,
+    attribute_failures,
+    attribute_session,
+    attribute_state,
+    fit_target_model,
+    ledoit_wolf_covariance,
+    performance_series,
+    score_attributions,
+    separability,
+    separability_series,
+    session_performance,
+    validate,
+)
+from app.loop import run_session
+from app.scenarios import PAPER_DECODER, SCENARIOS
+
+D = 8
+
+
+def clusters(n_per_target: int = 30, *, n_targets: int = 2, seed: int = 0, noise: float = 1.0):
+    """States of ``n_targets`` well separated targets around a baseline: (states, targets, baseline, means).
+
+    Each target's mean is the baseline plus a tuned modulation of 6 (a cosine-tuned population's picture:
+    the untuned baseline lies between the targets)."""
+    rng = np.random.default_rng(seed)
+    baseline = rng.uniform(10.0, 20.0, size=D)
+    angles = 2 * np.pi * np.arange(n_targets) / n_targets
+    basis = np.linalg.qr(rng.normal(size=(D, 2)))[0]
+    means = baseline + 6.0 * (np.stack([np.cos(angles), np.sin(angles)], axis=1) @ basis.T)
+    targets = np.tile(np.arange(n_targets), n_per_target)
+    states = means[targets] + noise * rng.normal(size=(targets.size, D))
+    return states, targets, baseline, means
+
+
+def judge(state, target, states, targets, **kwargs):
+    return attribute_state(state, target, states, targets, trial=len(states) + 1, **kwargs)
+
+
+# ------------------------------------------------------------------ constructed cases with a known answer
+def test_a_failed_state_in_the_other_targets_cluster_is_the_users() -> None:
+    states, targets, _, means = clusters()
+    result = judge(means[1] + 0.3, 0, states, targets)
+    assert result.attribution == USER and result.is_user
+    assert result.evidence == "other_target" and result.competitor == 1
+    assert result.p_user > 0.99 and result.confidence == result.p_user
+    assert result.pointing == pytest.approx(-1.0, abs=0.3)
+    assert result.determined and result.n_references == len(states)
+
+
+def test_a_failed_typical_state_is_the_decoders() -> None:
+    states, targets, _, means = clusters()
+    result = judge(means[0] + 0.3, 0, states, targets)
+    assert result.attribution == DECODER and result.evidence == "own_target"
+    assert result.p_user < 0.01 and result.confidence == pytest.approx(1.0 - result.p_user)
+    assert result.pointing == pytest.approx(1.0, abs=0.3)
+
+
+def test_an_untuned_baseline_state_is_the_users() -> None:
+    """A state that points to no target (the off-task baseline between the targets) is an outlier of its own."""
+    states, targets, baseline, _ = clusters()
+    for target in (0, 1):
+        result = judge(baseline, target, states, targets)
+        assert result.attribution == USER and result.evidence == "no_target"
+        assert result.p_user > 0.99
+        assert abs(result.pointing) < 0.3
+
+
+def test_a_state_pointing_more_strongly_to_its_target_is_not_an_outlier() -> None:
+    """Only pointing elsewhere blames the user: an extra-strong state and a deviation orthogonal to the
+    discriminant directions (documented: they do not make the state point elsewhere) stay the decoder's."""
+    states, targets, baseline, means = clusters()
+    strong = baseline + 2.0 * (means[0] - baseline)
+    assert judge(strong, 0, states, targets).attribution == DECODER
+    direction = means[0] - means[1]
+    orthogonal = np.linalg.qr(np.stack([direction, np.ones(D)], axis=1))[0][:, 1]
+    assert judge(means[0] + 8.0 * orthogonal, 0, states, targets).attribution == DECODER
+
+
+def test_three_targets_name_the_competitor_pointed_to() -> None:
+    states, targets, baseline, means = clusters(20, n_targets=3)
+    result = judge(means[2], 0, states, targets)
+    assert result.attribution == USER and result.competitor == 2 and result.evidence == "other_target"
+    assert judge(means[1], 1, states, targets).attribution == DECODER
+    assert judge(baseline, 1, states, targets).attribution == USER
+
+
+def test_lapses_in_the_labelled_data_do_not_contaminate_the_target_models() -> None:
+    """~15% of the references are lapses labelled with their assigned target: the trimmed fit leaves them out."""
+    states, targets, baseline, means = clusters(40, seed=3)
+    rng = np.random.default_rng(1)
+    lapsed = rng.choice(len(states), size=12, replace=False)
+    wrong, off = lapsed[:6], lapsed[6:]
+    states = states.copy()
+    states[wrong] = means[1 - targets[wrong]] + rng.normal(size=(6, D))  # tuned to the other target
+    states[off] = baseline + rng.normal(size=(6, D))  # untuned
+    model = fit_target_model(states, targets)
+    assert model is not None
+    assert not model.kept[lapsed].any()
+    assert model.kept.sum() == len(states) - lapsed.size
+    np.testing.assert_allclose(model.means, means, atol=0.6)
+    assert judge(means[0] + 0.2, 0, states, targets).attribution == DECODER
+    assert judge(means[1] + 0.2, 0, states, targets).attribution == USER
+    assert judge(baseline + 0.2, 0, states, targets).attribution == USER
+
+
+def test_the_typical_pointing_follows_co_adaptation() -> None:
+    """The subject's modulation grows over the session (co-adaptation). An early engaged state, weak next to
+    the late ones, is typical of its time: the time-weighted typical pointing keeps it the decoder's, where a
+    session-wide one would blame the user."""
+    rng = np.random.default_rng(7)
+    n = 120
+    gain = np.linspace(0.2, 1.0, n)
+    direction = np.linalg.qr(rng.normal(size=(D, 1)))[0][:, 0]
+    targets = np.tile([0, 1], n // 2)
+    sign = np.where(targets == 0, 1.0, -1.0)
+    states = 15.0 + (6.0 * gain * sign)[:, None] * direction + 0.1 * rng.normal(size=(n, D))
+    early = 15.0 + 6.0 * gain[1] * direction
+    refs = np.delete(np.arange(n), 1)
+    common = dict(trial=2, reference_trials=refs + 1)
+    local = attribute_state(early, 0, states[refs], targets[refs], **common)
+    session_wide = attribute_state(early, 0, states[refs], targets[refs], time_constant_trials=1e9, **common)
+    assert local.attribution == DECODER and local.p_user < 0.3 and local.pointing > 0.5
+    assert session_wide.attribution == USER and session_wide.p_user > 0.6 and session_wide.pointing < 0.4
+
+
+def test_too_few_states_give_the_decoder_with_confidence_one_half() -> None:
+    states, targets, _, means = clusters(2)  # two states of each target: fewer than 3
+    for state in (means[0], means[1]):
+        result = judge(state, 0, states, targets)
+        assert result.attribution == DECODER and not result.determined
+        assert result.p_user == 0.5 and result.confidence == 0.5 and result.evidence == "too_few_states"
+        assert math.isnan(result.pointing) and result.competitor == -1
+    # a target of which the references hold no state at all
+    assert not judge(means[0], 2, *clusters()[:2]).determined
+    assert not attribute_state(means[0], 0, np.empty((0, D)), [], trial=1).determined
+
+
+def test_hindsight_is_leave_one_out_and_causal_uses_only_the_past() -> None:
+    states, targets, _, means = clusters(15)
+    success = np.ones(len(states), dtype=bool)
+    success[[1, 10, 25]] = False
+    states[25] = means[1 - targets[25]]
+    for form in ("hindsight", "causal"):
+        results = attribute_failures(states, targets, success, form=form)
+        assert [r.trial for r in results] == [2, 11, 26] and all(r.form == form for r in results)
+        for r in results:
+            i = r.trial - 1
+            refs = np.arange(i) if form == "causal" else np.delete(np.arange(len(states)), i)
+            again = attribute_state(
+                states[i], targets[i], states[refs], targets[refs], trial=r.trial, reference_trials=refs + 1, form=form
+            )
+            assert again == r
+    hindsight = {r.trial: r for r in attribute_failures(states, targets, success)}
+    causal = {r.trial: r for r in attribute_failures(states, targets, success, form="causal")}
+    assert hindsight[26].is_user and causal[26].is_user
+    assert not causal[2].determined and hindsight[2].determined  # 1 state before trial 2, 29 others in hindsight
+    # The future does not change a causal attribution.
+    later = states.copy()
+    later[20:] += 50.0
+    assert attribute_failures(later, targets, success, form="causal")[1] == causal[11]
+
+
+def test_the_live_attributor_equals_the_causal_form() -> None:
+    session = run_session(SCENARIOS["lapses"], seed=1)
+    expected = attribute_session(session).causal
+    live = CausalAttributor()
+    got = {}
+    for record in session.trials:
+        result = live.observe(record.state, target=record.target, success=record.success, trial=record.trial)
+        assert (result is None) == record.success
+        if result is not None:
+            got[record.trial] = result
+    assert got == expected
+    assert live.n_states == len(session.trials)
+
+
+def test_ledoit_wolf_equals_scikit_learns() -> None:
+    residuals = np.random.default_rng(0).normal(size=(25, 14)) * np.arange(1, 15)
+    np.testing.assert_allclose(
+        ledoit_wolf_covariance(residuals), ledoit_wolf(residuals, assume_centered=True)[0], rtol=1e-12
+    )
+
+
+# ------------------------------------------------------------------ the simulator's ground truth
+def test_the_lapses_scenario_is_what_the_validation_needs() -> None:
+    scenario = SCENARIOS["lapses"]
+    assert scenario.n_trials == 100 and scenario.decoder == PAPER_DECODER
+    lapses = scenario.subject.lapses
+    assert lapses.rate == 0.15 and lapses.mean_run_trials == 2.0 and 0 < lapses.wrong_target_share < 1
+
+
+def test_validation_on_three_seeds() -> None:
+    """Pooled over 10 seeds the targets are >= 0.95 (hindsight) and >= 0.85 (causal); on 3 seeds a bit less
+    (benchmarks/attribution.py prints the 10-seed figures)."""
+    result = validate(SCENARIOS["lapses"], seeds=(0, 1, 2))
+    for form in ("hindsight", "causal"):
+        for score in result.per_seed[form]:
+            assert score.n_lapse_failures > 0 and score.n_engaged_failures > 0  # both kinds of failure occur
+    assert result.pooled["hindsight"].balanced_accuracy >= 0.93
+    assert result.pooled["causal"].balanced_accuracy >= 0.83
+    assert result.pooled["hindsight"].n_failures == sum(s.n_failures for s in result.per_seed["hindsight"])
+    assert result.pooled["hindsight"].undetermined == 0
+    table = result.table()
+    assert "pooled" in table and table.count("\n") == 3 + 3
+
+
+def test_the_sessions_lapses_are_both_kinds_and_cluster() -> None:
+    kinds, runs = set(), []
+    for seed in (0, 1, 2):
+        session = run_session(SCENARIOS["lapses"], seed=seed)
+        flags = [t.lapse for t in session.trials]
+        kinds |= {t.lapse_kind for t in session.trials if t.lapse}
+        run = 0
+        for flag in [*flags, False]:
+            if flag:
+                run += 1
+            elif run:
+                runs.append(run)
+                run = 0
+    assert kinds == {"wrong_target", "baseline"}
+    assert max(runs) >= 2
+
+
+def test_session_attribution_fills_the_table_cells_on_failures_only() -> None:
+    session = run_session(SCENARIOS["lapses"], seed=0)
+    attribution = attribute_session(session)
+    for record in session.trials:
+        hindsight, causal = attribution.cells(record.trial)
+        if record.success:
+            assert (hindsight, causal) == ("", "")
+        else:
+            assert hindsight in (USER, DECODER) and causal in (USER, DECODER)
+    labels = attribution.labels("hindsight")
+    assert len(labels) == len(session.trials)
+    p = attribution.p_user("causal")
+    assert np.isnan(p[[r.success for r in session.trials]]).all()
+    users, decoders = attribution.counts("hindsight")
+    assert users + decoders == sum(not r.success for r in session.trials)
+
+
+def test_performance_series() -> None:
+    session = run_session(SCENARIOS["lapses"], seed=0)
+    attribution = attribute_session(session)
+    series = session_performance(session, attribution=attribution)
+    n = len(session.trials)
+    for name in ("success_rate", "separability", "decoder_success", "decoder_success_recent"):
+        values = getattr(series, name)
+        assert values.shape == (n,)
+        finite = values[np.isfinite(values)]
+        assert ((finite >= 0) & (finite <= 1)).all()
+    assert np.isnan(series.separability[:4]).all() and np.isfinite(series.separability[10:]).all()
+    assert series.separability[-1] > 0.8
+    # Leaving out the failures blamed on the user can only raise the success rate.
+    assert (series.decoder_success >= series.success_rate - 1e-12).all()
+    users, decoders = attribution.counts("causal")
+    assert (series.user_failures[-1], series.decoder_failures[-1]) == (users, decoders)
+    np.testing.assert_array_equal(series.trial, np.arange(1, n + 1))
+    # The array form, computing its own (causal) attribution, agrees.
+    states = np.stack([r.state for r in session.trials])
+    targets = np.array([r.target for r in session.trials])
+    success = np.array([r.success for r in session.trials])
+    again = performance_series(states, targets, success)
+    np.testing.assert_array_equal(again.decoder_success, series.decoder_success)
+    np.testing.assert_array_equal(again.separability, series.separability)
+
+
+def test_separability_of_separable_and_of_random_states() -> None:
+    states, targets, _, _ = clusters(20)
+    assert separability_series(states, targets)[-1] == 1.0
+    noise = np.random.default_rng(0).normal(size=states.shape)
+    assert separability_series(noise, targets)[-1] < 0.8
+    windowed = separability_series(states, targets, window_trials=10)
+    assert np.isfinite(windowed[10:]).all()
+    assert separability(noise[:25], targets[:25]) == separability_series(noise[:25], targets[:25])[-1]
+    assert math.isnan(separability(states[:5], targets[:5]))  # fewer than 3 states of a target
+    with pytest.raises(ValueError, match="folds"):
+        separability(states, targets, folds=1)
+
+
+def test_bad_input_is_a_value_error_naming_the_problem() -> None:
+    states, targets, _, means = clusters(5)
+    success = np.ones(len(states), dtype=bool)
+    with pytest.raises(ValueError, match="form"):
+        attribute_failures(states, targets, success, form="later")
+    with pytest.raises(ValueError, match="targets"):
+        attribute_failures(states, targets[:-1], success)
+    with pytest.raises(ValueError, match="success"):
+        attribute_failures(states, targets, success[:-1])
+    with pytest.raises(ValueError, match="NaN"):
+        attribute_failures(np.full_like(states, np.nan), targets, success)
+    with pytest.raises(ValueError, match="dimension"):
+        judge(means[0][:3], 0, states, targets)
+    with pytest.raises(ValueError, match="min_states_per_target"):
+        judge(means[0], 0, states, targets, min_states_per_target=1)
+    with pytest.raises(ValueError, match="time_constant_trials"):
+        judge(means[0], 0, states, targets, time_constant_trials=0.0)
+    with pytest.raises(ValueError, match="target"):
+        judge(means[0], -1, states, targets)
+    with pytest.raises(ValueError, match="ground-truth lapse"):
+        score_attributions(attribute_failures(states, targets, ~success), {}, form="hindsight")
+    with pytest.raises(ValueError, match="seed"):
+        validate(SCENARIOS["lapses"], seeds=())

@@ -1,0 +1,187 @@
+"""Tests of app.report and ``rlbmi report``: the paper's Figures 2 and 3 as PNG files and the summary table."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+from matplotlib import image
+
+from app.analysis import ProjectionTracker
+from app.attribution import attribute_session
+from app.cli import main
+from app.loop import run_session, write_metrics
+from app.report import (
+    FIGURE3_NEEDS_SESSION,
+    figure3,
+    read_metrics,
+    series_from_session,
+    summary_table,
+    write_report,
+)
+from app.scenarios import SCENARIOS
+from decoder import QKTD
+
+TRIAL = 40
+
+
+def titled_axes(fig) -> list[str]:
+    """Titles of the panels (colorbars have none)."""
+    titles = []
+    for ax in fig.axes:
+        title = " ".join(t for t in (ax.get_title("left"), ax.get_title(), ax.get_title("right")) if t)
+        if title:
+            titles.append(title)
+    return titles
+
+
+def assert_not_blank(path) -> None:
+    pixels = image.imread(path)
+    assert pixels.ndim == 3 and pixels.shape[0] > 200 and pixels.shape[1] > 300
+    assert float(pixels[..., :3].std()) > 0.05, f"{path} looks blank"
+
+
+@pytest.fixture(scope="module")
+def session_report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    report = write_report(out_dir=out, scenario=SCENARIOS["lapses"], seed=0, trial=TRIAL, grid_size=48)
+    return report, out
+
+
+def test_figures_from_a_session_are_laid_out_like_the_papers(session_report) -> None:
+    report, out = session_report
+    assert [p.name for p in report.paths] == ["lapses-seed0-fig2.png", f"lapses-seed0-fig3-trial{TRIAL}.png"]
+    for path in report.paths:
+        assert path.parent == out
+        assert_not_blank(path)
+    assert report.messages == ()
+
+    # Figure 2: success index, TD error and Q values, stacked on one trial axis.
+    fig2 = report.figures["figure2"]
+    titles = titled_axes(fig2)
+    assert len(fig2.axes) == 3 and len(titles) == 3
+    assert "success" in titles[0] and "TD error" in titles[1] and "Q values" in titles[2]
+    shared = fig2.axes[0].get_shared_x_axes()
+    assert shared.joined(fig2.axes[0], fig2.axes[1]) and shared.joined(fig2.axes[0], fig2.axes[2])
+    assert fig2.axes[0].get_xlim() == pytest.approx((0.5, 100.5))
+
+    # Figure 3: one Q contour panel per action, then the policy, each with the states and the failures marked.
+    fig3 = report.figures["figure3"]
+    titles = titled_axes(fig3)
+    assert titles == ["(a) Q(x, a = left)", "(b) Q(x, a = right)", "(c) policy argmax_a Q"]
+    session = run_session(SCENARIOS["lapses"], seed=0)
+    failed = sum(not r.success for r in session.trials[:TRIAL])
+    for ax in (a for a in fig3.axes if a.get_title()):
+        states = sum(len(c.get_offsets()) for c in ax.collections if c.get_zorder() == 3)
+        marked = sum(len(c.get_offsets()) for c in ax.collections if c.get_zorder() == 4)
+        assert (states, marked) == (TRIAL - failed, failed)
+        assert len([t for t in ax.texts if t.get_text() in ("U", "D")]) == failed  # each failure's attribution
+    assert f"trial {TRIAL}" in fig3.texts[0].get_text()
+
+
+def test_the_summary_table_says_who_failed(session_report) -> None:
+    report, _ = session_report
+    lines = report.summary.splitlines()
+    assert lines[0] == "lapses seed 0: 100 trials"
+    assert "user" in lines[1] and "separable" in lines[1]
+    assert sum(line.strip().startswith(("1-10", "91-100")) for line in lines) == 2
+    total = next(line for line in lines if line.strip().startswith("all"))
+    assert "86/100" in total
+    assert "against the ground-truth lapses: hindsight balanced accuracy" in report.summary
+
+
+def test_figure2_and_the_table_from_a_metrics_table(tmp_path) -> None:
+    session = run_session(SCENARIOS["paper-exp2"], seed=1)
+    table = tmp_path / "paper-exp2.csv"
+    write_metrics(session, table)
+    from_table, from_session = read_metrics(table), series_from_session(session)
+    assert from_table.action_names == ("left", "right")
+    for name in ("trial", "target", "success", "td_error", "q", "lapse"):
+        np.testing.assert_array_equal(getattr(from_table, name), getattr(from_session, name))
+
+    report = write_report(out_dir=tmp_path / "figures", metrics=table)
+    assert [p.name for p in report.paths] == ["paper-exp2-fig2.png"]
+    assert set(report.figures) == {"figure2"}
+    assert report.messages == (FIGURE3_NEEDS_SESSION,)
+    assert_not_blank(report.paths[0])
+    assert "no attribution columns" not in report.summary  # rlbmi run's table carries them
+
+
+def test_a_table_without_attribution_columns_says_so(tmp_path) -> None:
+    session = run_session(SCENARIOS["paper-exp1"], seed=1)
+    table = tmp_path / "old.csv"
+    write_metrics(session, table)
+    with open(table, newline="") as file:
+        rows = list(csv.reader(file))
+    drop = {rows[0].index("attribution"), rows[0].index("attribution_causal")}
+    with open(table, "w", newline="") as file:
+        csv.writer(file, lineterminator="\n").writerows([[c for k, c in enumerate(r) if k not in drop] for r in rows])
+    assert "no attribution columns" in summary_table(read_metrics(table))
+
+
+def test_a_table_with_attribution_columns_is_read_back(tmp_path) -> None:
+    session = run_session(SCENARIOS["lapses"], seed=2)
+    attribution = attribute_session(session)
+    table = tmp_path / "with-attribution.csv"
+    write_metrics(session, table)
+    series = read_metrics(table)
+    assert series.attribution == tuple(attribution.labels("hindsight"))
+    assert series.attribution_causal == tuple(attribution.labels("causal"))
+    assert "no attribution columns" not in summary_table(series)
+
+
+def test_bad_input_is_a_value_error_naming_the_problem(tmp_path) -> None:
+    scenario = SCENARIOS["paper-exp1"]
+    with pytest.raises(ValueError, match="either a scenario"):
+        write_report(out_dir=tmp_path)
+    with pytest.raises(ValueError, match="either a scenario"):
+        write_report(out_dir=tmp_path, scenario=scenario, metrics=tmp_path / "x.csv")
+    for trial in (2, 21):
+        with pytest.raises(ValueError, match=r"trial must be a trial number in \[3, 20\]"):
+            write_report(out_dir=tmp_path, scenario=scenario, trial=trial)
+    with pytest.raises(ValueError, match="projection"):
+        write_report(out_dir=tmp_path, scenario=scenario, projection="tsne")
+    with pytest.raises(ValueError, match="does not exist"):
+        read_metrics(tmp_path / "missing.csv")
+    bad = tmp_path / "bad.csv"
+    bad.write_text("trial,target,success\n1,left,1\n")
+    with pytest.raises(ValueError, match=r"lacks column\(s\) \['td_error', 'q_<action>'\]"):
+        read_metrics(bad)
+    bad.write_text("trial,target,success,td_error,q_left,q_right\n1,left,yes,0.0,0.0,0.0\n")
+    with pytest.raises(ValueError, match="row 2: success 'yes'"):
+        read_metrics(bad)
+    with pytest.raises(ValueError, match="Figure 3 needs"):
+        write_report(out_dir=tmp_path, metrics=bad, trial=5)
+    assert not list(tmp_path.glob("*.png"))  # nothing written on bad input
+    # a frame with too few states, and action names that do not match the decoder
+    tracker = ProjectionTracker("pca", grid_size=16)
+    decoder = QKTD(n_actions=2)
+    frame = tracker.step(np.ones(4), target=0, success=False, decoder=decoder, trial=1)
+    with pytest.raises(ValueError, match="cannot be drawn at trial 1"):
+        figure3(frame, action_names=("left", "right"))
+    for k in range(3):
+        frame = tracker.step(np.arange(4.0) * k, target=k % 2, success=True, decoder=decoder, trial=k + 2)
+    with pytest.raises(ValueError, match="1 action names"):
+        figure3(frame, action_names=("left",))
+
+
+def test_rlbmi_report_command(tmp_path, capsys) -> None:
+    assert main(["report", "--scenario", "paper-exp1", "--seed", "2", "--out", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    assert "paper-exp1 seed 2: 20 trials" in printed
+    for name in ("paper-exp1-seed2-fig2.png", "paper-exp1-seed2-fig3-trial20.png"):
+        assert f"figure: {tmp_path / name}" in printed
+        assert_not_blank(tmp_path / name)
+
+    table = tmp_path / "run.csv"
+    assert main(["run", "--scenario", "paper-exp1", "--headless", "--metrics", str(table)]) == 0
+    capsys.readouterr()
+    assert main(["report", "--metrics", str(table), "--out", str(tmp_path)]) == 0
+    printed = capsys.readouterr().out
+    assert FIGURE3_NEEDS_SESSION in printed and (tmp_path / "run-fig2.png").is_file()
+
+    assert main(["report", "--metrics", str(table), "--seed", "1"]) == 2
+    assert "give one or the other" in capsys.readouterr().err
+    assert main(["report", "--scenario", "paper-exp1", "--trial", "99", "--out", str(tmp_path)]) == 2
+    assert "trial must be a trial number in [3, 20]" in capsys.readouterr().err
