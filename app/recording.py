@@ -412,6 +412,7 @@ class SessionRecorder:
         rec = self.rec
         gy, gx = frame.policy.shape
         x0, x1, y0, y1 = frame.extent
+        size = max(gx, gy) / 128.0  # marker sizes are in image pixels: keep them in proportion to the grid
 
         def to_pixels(points: np.ndarray) -> np.ndarray:
             points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
@@ -431,7 +432,7 @@ class SessionRecorder:
             strips = [to_pixels(line.points) for line in frame.contours[k] if len(line.points) > 1]
             rec.log(
                 f"projection/q/{name}/contours",
-                rr.LineStrips2D(strips, colors=[(255, 255, 255)], radii=[0.6], draw_order=1.0),
+                rr.LineStrips2D(strips, colors=[(255, 255, 255)], radii=[0.6 * size], draw_order=1.0),
             )
         rec.log(
             "projection/policy",
@@ -442,16 +443,18 @@ class SessionRecorder:
         pixels = to_pixels(frame.projected_states)
         rec.log(
             "projection/states",
-            rr.Points2D(pixels, class_ids=frame.targets + 1, radii=[2.5], draw_order=2.0, show_labels=False),
+            rr.Points2D(pixels, class_ids=frame.targets + 1, radii=[2.5 * size], draw_order=2.0, show_labels=False),
         )
         missed_a = pixels[frame.markers == Marker.MISSED_A]
-        stars = [p + _STAR * 7.0 for p in missed_a]
+        stars = [p + _STAR * 7.0 * size for p in missed_a]
         rec.log(
-            "projection/failures/missed_a", rr.LineStrips2D(stars, colors=[(255, 0, 0)], radii=[1.0], draw_order=3.0)
+            "projection/failures/missed_a",
+            rr.LineStrips2D(stars, colors=[(255, 0, 0)], radii=[1.0 * size], draw_order=3.0),
         )
         missed_b = pixels[frame.markers == Marker.MISSED_B]
         rec.log(
-            "projection/failures/missed_b", rr.Points2D(missed_b, colors=[(0, 160, 0)], radii=[5.0], draw_order=3.0)
+            "projection/failures/missed_b",
+            rr.Points2D(missed_b, colors=[(0, 160, 0)], radii=[5.0 * size], draw_order=3.0),
         )
         if labels is not None and len(labels) == len(pixels):
             # Who failed (causal: what was known at this trial): a ring around each failure's marker.
@@ -459,14 +462,18 @@ class SessionRecorder:
                 rec.log(
                     f"projection/attribution/{name}",
                     rr.Points2D(
-                        pixels[labels == code], radii=[9.0], colors=[_ATTRIBUTION_COLORS[name]], draw_order=2.5
+                        pixels[labels == code], radii=[9.0 * size], colors=[_ATTRIBUTION_COLORS[name]], draw_order=2.5
                     ),
                 )
         current = pixels[-1:]
         rec.log(
             "projection/current",
             rr.Points2D(
-                current, radii=[7.0], colors=[(255, 255, 255, 90)], labels=[f"trial {record.trial}"], draw_order=4.0
+                current,
+                radii=[7.0 * size],
+                colors=[(255, 255, 255, 90)],
+                labels=[f"trial {record.trial}"],
+                draw_order=4.0,
             ),
         )
 
