@@ -41,6 +41,7 @@ TIME = "time"
 _ACTION_COLORS = [(220, 50, 47), (38, 160, 60), (38, 110, 220), (230, 160, 20), (150, 80, 200), (20, 170, 170)]
 _LED_DIM = 0.18  # brightness of an LED that is off
 _ATTRIBUTION_COLORS = {"user": (255, 150, 0, 200), "decoder": (70, 140, 255, 200)}  # orange: user; blue: decoder
+_CROSS = np.array([[[-1.0, -1.0], [1.0, 1.0]], [[-1.0, 1.0], [1.0, -1.0]]])  # two strokes of an X
 _STAR = np.array(
     [
         (
@@ -455,6 +456,13 @@ class SessionRecorder:
         rec.log(
             "projection/failures/missed_b",
             rr.Points2D(missed_b, colors=[(0, 160, 0)], radii=[5.0 * size], draw_order=3.0),
+        )
+        missed_other = pixels[frame.markers == Marker.MISSED_OTHER]  # targets beyond A and B (center-out)
+        arm = 5.0 * size
+        crosses = [p + segment * arm for p in missed_other for segment in _CROSS]
+        rec.log(
+            "projection/failures/missed_other",
+            rr.LineStrips2D(crosses, colors=[(255, 255, 255)], radii=[1.0 * size], draw_order=3.0),
         )
         if labels is not None and len(labels) == len(pixels):
             # Who failed (causal: what was known at this trial): a ring around each failure's marker.
