@@ -233,7 +233,7 @@ def _run_options(args: argparse.Namespace) -> RunOptions:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from app.driver import run_recorded
+    from app.driver import describe_replay, run_recorded
     from app.replay import RecordingError, load_recording, replay_loop, replay_scenario, replay_summary_line
 
     options = _run_options(args)
@@ -263,22 +263,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if session.stop_signal is not None:
         return 128 + session.stop_signal
     return 0
-
-
-def describe_replay(recording, scenario: Scenario) -> str:
-    settings = ", ".join(f"{k} = {v}" for k, v in scenario.decoder.items())
-    outcomes = "with its recorded outcomes beside the replayed ones" if recording.outcomes is not None else ""
-    return f"""# Replay of `{recording.source.name}` ({recording.format.upper()})
-
-{recording.n_trials} recorded trials of {recording.n_units} units, targets {", ".join(recording.target_labels)},
-replayed through the decoder as if in closed loop (reward +1 when the decoded action is the recorded target)
-{outcomes}. The state of a trial is each unit's firing rate over the window after its go cue.
-
-- **Decoder**: Q-learning via KTD(lambda); {settings}.
-- There is no ground-truth lapse for real data; no arm is simulated.
-
-The Q, policy and series views read as for a simulated run (see `rlbmi run`).
-"""
 
 
 def cmd_report(args: argparse.Namespace) -> int:

@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -32,7 +33,7 @@ from app.attribution import (
     separability,
     session_arrays,
 )
-from app.loop import MetricsWriter, Session, TrialRecord, trials, write_metrics
+from app.loop import MetricsWriter, Session, TrialRecord, derived_seed, trials, write_metrics
 from app.recording import (
     RecorderProcess,
     build_blueprint,
@@ -41,6 +42,9 @@ from app.recording import (
     recording_disabled_by_env,
 )
 from app.scenarios import Scenario
+
+if TYPE_CHECKING:
+    from app.replay import RecordedSession
 from decoder import QKTD
 
 AUTO_FRAMES = 500
@@ -100,6 +104,23 @@ def describe(scenario: Scenario, seed: int) -> str:
 """
 
 
+def describe_replay(recording: RecordedSession, scenario: Scenario) -> str:
+    """The markdown description of a replayed recording."""
+    settings = ", ".join(f"{k} = {v}" for k, v in scenario.decoder.items())
+    outcomes = "with its recorded outcomes beside the replayed ones" if recording.outcomes is not None else ""
+    return f"""# Replay of `{recording.source.name}` ({recording.format.upper()})
+
+{recording.n_trials} recorded trials of {recording.n_units} units, targets {", ".join(recording.target_labels)},
+replayed through the decoder as if in closed loop (reward +1 when the decoded action is the recorded target)
+{outcomes}. The state of a trial is each unit's firing rate over the window after its go cue.
+
+- **Decoder**: Q-learning via KTD(lambda); {settings}.
+- There is no ground-truth lapse for real data; no arm is simulated.
+
+The Q, policy and series views read as for a simulated run (see `rlbmi run`).
+"""
+
+
 def run_recorded(
     scenario: Scenario,
     *,
@@ -134,8 +155,6 @@ def run_recorded(
                 f"(--frame-every to choose)",
                 file=sys.stderr,
             )
-    from app.loop import derived_seed
-
     names = action_names or _action_names(scenario)
     stream = open_stream(
         recording_id=f"{scenario.name}-seed{seed}-{derived_seed(seed, 99):08x}",

@@ -81,6 +81,17 @@ class TrialRecord:
         return len(self.actions)
 
 
+@dataclass(frozen=True)
+class ArmScene:
+    """What a recording needs of the arm (plain data, so the physics client can be closed)."""
+
+    urdf_path: str
+    joint_names: tuple[str, ...]
+    home_xyz_m: np.ndarray
+    target_xyz_m: np.ndarray
+    home_joint_angles_rad: np.ndarray
+
+
 @dataclass
 class Session:
     """A finished (or interrupted) run."""
@@ -94,8 +105,8 @@ class Session:
     interrupted: bool = False
     stop_signal: int | None = None
     """The signal (SIGINT, SIGTERM) that stopped the run early, if one did."""
-    arm_scene: Any = None
-    """What the recording needs of the arm (app.recording.ArmScene fields), or None."""
+    arm_scene: ArmScene | None = None
+    """What a recording needs of the arm; None without one (a replay)."""
 
     @property
     def success_rate(self) -> float:
@@ -160,9 +171,7 @@ def trials(
         env.close()
 
 
-def _arm_scene(env: TwoTargetEnv | CenterOutEnv) -> Any:
-    from app.recording import ArmScene  # the recording's view of the arm; plain data
-
+def _arm_scene(env: TwoTargetEnv | CenterOutEnv) -> ArmScene:
     arm = env.arm
     return ArmScene(
         urdf_path=arm.urdf_path,

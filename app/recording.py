@@ -32,6 +32,7 @@ import rerun.blueprint as rrb
 import rerun.urdf as rru
 
 from app.analysis import AnalysisFrame, Marker
+from app.loop import ArmScene
 
 APP_ID = "rlbmi"
 TRIAL = "trial"
@@ -55,17 +56,6 @@ _STAR = np.array(
 
 def action_color(k: int) -> tuple[int, int, int]:
     return _ACTION_COLORS[k % len(_ACTION_COLORS)]
-
-
-@dataclass(frozen=True)
-class ArmScene:
-    """What the recording needs of the arm (plain data, so the physics client can be closed)."""
-
-    urdf_path: str
-    joint_names: tuple[str, ...]
-    home_xyz_m: np.ndarray
-    target_xyz_m: np.ndarray
-    home_joint_angles_rad: np.ndarray
 
 
 def build_blueprint(action_names: Sequence[str], *, arm: bool = True) -> rrb.Blueprint:
