@@ -42,10 +42,10 @@ from app.recording import (
     recording_disabled_by_env,
 )
 from app.scenarios import Scenario
+from decoder import QKTD
 
 if TYPE_CHECKING:
     from app.replay import RecordedSession
-from decoder import QKTD
 
 AUTO_FRAMES = 500
 """Longer runs log their heavy frames (Q images, projections) on about this many trials unless told otherwise."""
