@@ -22,6 +22,10 @@ from __future__ import annotations
 import contextlib
 import datetime
 import math
+import os
+import shutil
+import subprocess
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -307,6 +311,7 @@ class SessionRecorder:
         target = self.action_names[record.target]
         label = self.target_labels[record.target]
         first = record.infos[0]
+        motions = [step["trajectory"] for step in record.infos if step.get("trajectory") is not None]
         lines: list[tuple[float, str, str]] = []
         if events is None:  # a replayed recording: no protocol events, one line at the go cue when known
             secs = first.get("go_cue_secs") or 0.0
@@ -320,7 +325,7 @@ class SessionRecorder:
                     "INFO" if record.success else "ERROR",
                 )
             )
-        if events is not None and hasattr(events, "go_secs"):
+        if events is not None:
             lines.append((events.trial_start_secs, f"trial {record.trial}: hold on the touchpad", "INFO"))
             lines.append(
                 (
@@ -330,15 +335,11 @@ class SessionRecorder:
                 )
             )
         if record.lapse:
-            t0 = events.go_secs if events is not None and hasattr(events, "go_secs") else 0.0
+            t0 = events.go_secs if events is not None else 0.0
             lines.append(
                 (t0, f"trial {record.trial}: ground truth: subject distracted (lapse, {record.lapse_kind})", "WARN")
             )
-        decided_secs = None
-        for step_info in record.infos:
-            trajectory = step_info.get("trajectory")
-            if trajectory is not None:
-                decided_secs = float(trajectory.start_secs) if decided_secs is None else decided_secs
+        decided_secs = float(motions[0].start_secs) if motions else None
         actions = ", ".join(self.action_names[a] for a in record.actions)
         if decided_secs is not None:
             lines.append((decided_secs, f"trial {record.trial}: decoded {actions} (target {target})", "INFO"))
@@ -366,12 +367,11 @@ class SessionRecorder:
         if self.arm is None:
             return
         self._log_led(record.target, info.get("led_intervals") or (), trial=record.trial)
-        motions = [step["trajectory"] for step in record.infos if step.get("trajectory") is not None]
         if not motions:
             return
         angles = np.concatenate([np.asarray(m.joint_angles_rad)[::motion_stride] for m in motions])
         times = np.concatenate([np.asarray(m.session_times_secs)[::motion_stride] for m in motions])
-        if motion_stride > 1:  # keep the end of each motion: where the arm arrived
+        if motion_stride > 1:  # keep the end of the last motion: where the arm arrived
             angles = np.concatenate([angles, motions[-1].joint_angles_rad[-1:]])
             times = np.concatenate([times, motions[-1].session_times_secs[-1:]])
         if events is not None and getattr(events, "iti_end_secs", None) is not None:
@@ -479,14 +479,10 @@ class SessionRecorder:
 # ------------------------------------------------------------------ sinks
 def has_display() -> bool:
     """Whether a native viewer window could open here."""
-    import os
-
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def recording_disabled_by_env() -> bool:
-    import os
-
     return os.environ.get("RERUN", "").strip().lower() in ("off", "0", "false", "no")
 
 
@@ -540,10 +536,6 @@ def open_stream(
     web_port: int = 9090,
 ) -> Stream:
     """Plan the sinks asked for (any combination); starts the web server of ``serve`` right away."""
-    import shutil
-    import subprocess
-    import time
-
     stream = Stream(recording_id, [], blueprint, grpc_port=grpc_port)
     if recording_disabled_by_env():
         return stream
