@@ -137,3 +137,39 @@ def test_default_options_leave_the_paper_decoder_unchanged() -> None:
         assert a.act(x) == b.act(x)
         assert a.update(x, k % 3, 1.0) == b.update(x, k % 3, 1.0)
     assert np.array_equal(a.coefficients, b.coefficients) and a.kernel_size_ == b.kernel_size_
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--kernel-size-factor", "0.5"], "--kernel-size-factor scales the lab rule only: add --kernel-size-rule lab"),
+        (["--kernel-size", "5", "--kernel-size-rule", "lab"], "not a fixed --kernel-size"),
+        (["--epsilon-decay", "0.9"], "--epsilon-decay decays epsilon, which is 0 here (greedy): add --epsilon"),
+        (["--epsilon-decay-every", "5", "--epsilon-decay", "0.5"], "decay epsilon, which is 0 here"),
+    ],
+)
+def test_a_flag_the_other_settings_make_inert_is_refused_not_ignored(flags, message, tmp_path, capsys) -> None:
+    from app.cli.main import main
+
+    metrics = tmp_path / "m.csv"
+    assert main(["run", "--trials", "3", "--headless", "--metrics", str(metrics), *flags]) == 2
+    assert message in capsys.readouterr().err and not metrics.exists()
+    # With the setting that gives the flag its effect, the same flags run.
+    fix = ["--epsilon", "0.1"] if "epsilon" in message else ["--kernel-size-rule", "lab"]
+    if "fixed" in message:
+        flags = flags[2:]
+    assert main(["run", "--trials", "3", "--headless", "--metrics", str(metrics), *flags, *fix]) == 0
+    assert metrics.exists()
+
+
+def test_epoch_replays_refuse_an_epsilon_decay_with_no_epsilon_but_the_lab_protocol_has_one(tmp_path, capsys) -> None:
+    from app.cli.main import main
+
+    rng = np.random.default_rng(0)
+    targets = np.resize(["left", "right"], 12)
+    data = tmp_path / "s.npz"
+    np.savez(data, states=rng.poisson(10.0, (12, 6)) + 5.0 * (targets == "left")[:, None], targets=targets)
+    flags = ["--epochs", "2", "--runs", "1", "--epsilon-decay-epochs", "1", "--headless"]
+    assert main(["replay", str(data), *flags]) == 2
+    assert "--epsilon-decay-epochs decays epsilon, which is 0 here" in capsys.readouterr().err
+    assert main(["replay", str(data), "--protocol", "lab2022", *flags]) == 0  # the lab's epsilon is 0.01

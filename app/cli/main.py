@@ -16,7 +16,7 @@ import signal
 import sys
 import tempfile
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
@@ -446,6 +446,29 @@ def _decoder_overrides(args: argparse.Namespace) -> dict[str, object]:
     return {DECODER_NAME: name, **given} if name is not None else given
 
 
+def _check_inert_flags(
+    given: Mapping[str, object], settings: Mapping[str, object], *, epsilon_decay_epochs: int | None = None
+) -> None:
+    """Refuse a decoder flag that the run's other settings make do nothing (it would be silently ignored).
+
+    ``given``: the flags given (``_decoder_overrides``); ``settings``: the decoder settings the run ends up with (the
+    scenario's or protocol's, overridden by the flags); ``epsilon_decay_epochs``: ``--epsilon-decay-epochs``."""
+    problems = []
+    if "kernel_size_factor" in given and settings.get("kernel_size_rule", "paper") != "lab":
+        problems.append("--kernel-size-factor scales the lab rule only: add --kernel-size-rule lab")
+    adaptive = settings.get("kernel_size", "adaptive") == "adaptive"
+    if not adaptive and ("kernel_size_rule" in given or "kernel_size_factor" in given):
+        problems.append("--kernel-size-rule and --kernel-size-factor set the adaptive kernel size, not a fixed --kernel-size")
+    decays = [DECODER_FLAGS[key] for key in ("epsilon_decay", "epsilon_decay_every") if key in given]
+    if epsilon_decay_epochs:
+        decays.append("--epsilon-decay-epochs")
+    if decays and not settings.get("epsilon", 0.0):
+        verb = "decays" if len(decays) == 1 else "decay"
+        problems.append(f"{', '.join(decays)} {verb} epsilon, which is 0 here (greedy): add --epsilon")
+    if problems:
+        raise UsageError("; ".join(problems))
+
+
 def cmd_scenarios() -> int:
     from app.experiment.scenarios import SCENARIOS
 
@@ -463,9 +486,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     scenario: Scenario = get_scenario(args.scenario)
     options = _run_options(args)
     try:
-        scenario = scenario.with_overrides(n_trials=args.trials, decoder=_decoder_overrides(args))
+        given = _decoder_overrides(args)
+        scenario = scenario.with_overrides(n_trials=args.trials, decoder=given)
     except ValueError as error:
         raise UsageError(str(error)) from None
+    _check_inert_flags(given, scenario.decoder)
     try:
         session = run_recorded(scenario, seed=args.seed, options=options)
     except PlanError as error:
@@ -582,6 +607,7 @@ def _epoch_plan(args: argparse.Namespace, recording: object) -> tuple[object, di
             flags,
         )
     overrides = {**protocol.decoder, **flags}
+    _check_inert_flags(flags, {**PAPER_DECODER, **overrides}, epsilon_decay_epochs=args.epsilon_decay_epochs)
     try:
         QKTD(n_actions=n_targets, **{**PAPER_DECODER, **overrides})  # a bad combination fails here, in one line
         plan = EpochPlan(
@@ -721,9 +747,13 @@ def _report_comparison(args: argparse.Namespace) -> int:
 def cmd_live(args: argparse.Namespace) -> int:
     from app.live.session import LiveConfig, run_live
 
+    from app.experiment.scenarios import PAPER_DECODER
+
     options = _run_options(args)
     if args.nwb is not None:
         _check_output_path(args.nwb, "--nwb")
+    given = _decoder_overrides(args)
+    _check_inert_flags(given, {**PAPER_DECODER, **given})
     try:
         config = LiveConfig(
             neural=args.neural,
@@ -734,7 +764,7 @@ def cmd_live(args: argparse.Namespace) -> int:
             reward_timeout_secs=args.reward_timeout_secs,
             trials=args.trials,
             seed=args.seed,
-            decoder=_decoder_overrides(args),
+            decoder=given,
             nwb=args.nwb,
             connect_secs=args.connect_secs,
         )
@@ -830,14 +860,16 @@ def cmd_report(args: argparse.Namespace) -> int:
             recording = load_recording(args.replay)
         except RecordingError as error:
             raise UsageError(str(error)) from None
-        scenario = replay_scenario(recording, decoder=_decoder_overrides(args))
+        given = _decoder_overrides(args)
+        scenario = replay_scenario(recording, decoder=given)
+        _check_inert_flags(given, scenario.decoder)
     elif args.metrics is None:
         try:
-            scenario = get_scenario(args.scenario or "paper-exp2").with_overrides(
-                n_trials=args.trials, decoder=_decoder_overrides(args)
-            )
+            given = _decoder_overrides(args)
+            scenario = get_scenario(args.scenario or "paper-exp2").with_overrides(n_trials=args.trials, decoder=given)
         except ValueError as error:
             raise UsageError(str(error)) from None
+        _check_inert_flags(given, scenario.decoder)
     try:
         report = write_report(
             out_dir=args.out,
