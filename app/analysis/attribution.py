@@ -138,6 +138,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
+from functools import cache
 from statistics import NormalDist
 from typing import Any, Protocol
 
@@ -314,9 +315,10 @@ def _typical_trend(z: np.ndarray, offset: np.ndarray, weights: np.ndarray, tau: 
     """``_typical`` with a linear trend in time: m(t) is the intercept at t of the time-weighted least-squares
     line of the kept references' z against their trial (a one-sided window, the session's first trials or the
     causal form, follows a subject whose modulation grows); the spread is that of z / line - 1."""
-    n_eff = float(weights.sum() ** 2 / np.sum(weights**2))
+    sw = weights.sum()
+    n_eff = float(sw**2 / (weights**2).sum())
     x = offset / tau
-    sw, sx, sxx = weights.sum(), weights @ x, weights @ (x * x)
+    sx, sxx = weights @ x, weights @ (x * x)
     sz, sxz = weights @ z, weights @ (x * z)
     det = sw * sxx - sx * sx
     if not det > 1e-9 * sw * sw:
@@ -324,21 +326,21 @@ def _typical_trend(z: np.ndarray, offset: np.ndarray, weights: np.ndarray, tau: 
     slope = (sw * sxz - sx * sz) / det
     intercept = (sz - slope * sx) / sw
     line = intercept + slope * x
-    if not intercept > 0.0 or np.any(line <= 0.0):
+    if not intercept > 0.0 or (line <= 0.0).any():
         return _typical(z, weights)
     deviation = np.abs(z / line - 1.0)
-    spread = max(_MAD_TO_SD * float(_weighted_medians(deviation, weights[None, :])[0]), MIN_SPREAD)
+    spread = max(_MAD_TO_SD * _weighted_median(deviation, weights), MIN_SPREAD)
     return float(intercept), spread, n_eff
 
 
 def _typical(z: np.ndarray, weights: np.ndarray) -> tuple[float, float, float]:
     """(m, s, n_eff) of ``TargetModel.typical`` from the kept references' pointing ``z`` and time weights."""
-    typical = float(_weighted_medians(z, weights[None, :])[0])
-    n_eff = float(weights.sum() ** 2 / np.sum(weights**2))
+    typical = _weighted_median(z, weights)
+    n_eff = float(weights.sum() ** 2 / (weights**2).sum())
     if not typical > 0.0:
         return typical, math.nan, n_eff
     deviation = np.abs(z / typical - 1.0)
-    spread = max(_MAD_TO_SD * float(_weighted_medians(deviation, weights[None, :])[0]), MIN_SPREAD)
+    spread = max(_MAD_TO_SD * _weighted_median(deviation, weights), MIN_SPREAD)
     return typical, spread, n_eff
 
 
@@ -373,15 +375,45 @@ def _pointing(
 
 def _time_weights(at: np.ndarray, trials: np.ndarray, tau: float) -> np.ndarray:
     """(m, n) weights exp(-|at_i - trials_j| / tau)."""
-    return np.exp(-np.abs(at[:, None] - trials[None, :]) / tau)
+    # In place, one (m, n) array: the trimming's grid makes it the largest array of a failure's judgement.
+    # |d| / -tau is -|d| / tau bit for bit (IEEE division is sign-symmetric), one pass fewer.
+    weights = np.subtract.outer(at, trials, dtype=np.float64)
+    np.abs(weights, out=weights)
+    np.divide(weights, -tau, out=weights)
+    return np.exp(weights, out=weights)
 
 
 def _weighted_medians(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """(m,) weighted median of ``values`` (n,) under each row of ``weights`` (m, n): the smallest value at
     which the cumulative weight reaches half."""
-    order = np.argsort(values, kind="stable")
-    cumulative = np.cumsum(weights[:, order], axis=1)
-    return values[order][np.argmax(cumulative >= 0.5 * cumulative[:, -1:], axis=1)]
+    order = values.argsort(kind="stable")
+    cumulative = weights[:, order].cumsum(axis=1)
+    return values[order][(cumulative >= 0.5 * cumulative[:, -1:]).argmax(axis=1)]
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    """``_weighted_medians`` of one row of ``weights`` (n,), as a float. The cumulative weight never decreases
+    (the weights are >= 0), so its first index reaching half is found by bisection instead of a full comparison."""
+    order = values.argsort(kind="stable")
+    cumulative = weights[order].cumsum()
+    return float(values[order[cumulative.searchsorted(0.5 * cumulative[-1])]])
+
+
+def _sorted_unique(values: np.ndarray) -> np.ndarray:
+    """``np.unique`` of 1-D ``values`` without NaN (sorted, each value once), without its ~10 us of generic
+    overhead."""
+    values = np.sort(values)
+    if values.size < 2:
+        return values
+    return values[np.concatenate(([True], values[1:] != values[:-1]))]
+
+
+def _time_weighted_medians(values: np.ndarray, trials: np.ndarray, at: np.ndarray, tau: float) -> np.ndarray:
+    """(m,) ``_weighted_medians`` of ``values`` (n,) at trials ``trials`` under the time weights at each of ``at``
+    (m,): the weights are made directly in the values' sorted order (no (m, n) reordering copy)."""
+    order = values.argsort(kind="stable")
+    cumulative = _time_weights(at, trials[order], tau).cumsum(axis=1)
+    return values[order][(cumulative >= 0.5 * cumulative[:, -1:]).argmax(axis=1)]
 
 
 def ledoit_wolf_covariance(residuals: np.ndarray) -> np.ndarray:
@@ -568,14 +600,19 @@ def attribute_state(
 def _t_logpdf(u: float, dof: float, loc: float, scale: float) -> float:
     """log density of Student's t with ``dof`` degrees of freedom at ``u`` (scipy.stats.t.logpdf, written out:
     scipy's per-call overhead is most of a failure's cost in the incremental form)."""
-    r = (u - loc) / scale
-    return (
-        math.lgamma(0.5 * (dof + 1.0))
-        - math.lgamma(0.5 * dof)
-        - 0.5 * math.log(dof * math.pi)
-        - math.log(scale)
-        - 0.5 * (dof + 1.0) * math.log1p(r * r / dof)
-    )
+    return _t_logpdfs(u, dof, (loc,), scale)[0]
+
+
+def _t_logpdfs(u: float, dof: float, locs: tuple[float, ...], scale: float) -> tuple[float, ...]:
+    """``_t_logpdf`` at each of ``locs``: lgamma((dof + 1) / 2) - lgamma(dof / 2) - log(dof pi) / 2 - log(scale)
+    - (dof + 1) / 2 log1p(r^2 / dof), r = (u - loc) / scale, summed left to right; the terms that do not depend on
+    the location computed once."""
+    constant = math.lgamma(0.5 * (dof + 1.0)) - math.lgamma(0.5 * dof) - 0.5 * math.log(dof * math.pi) - math.log(scale)
+    out = []
+    for loc in locs:
+        r = (u - loc) / scale
+        out.append(constant - 0.5 * (dof + 1.0) * math.log1p(r * r / dof))
+    return tuple(out)
 
 
 def _verdict(
@@ -595,13 +632,14 @@ def _verdict(
     ``none_share`` : 1 - ``none_share`` between no target (u ~ 0) and the competing target (u ~ -1); then step 5,
     the off-axis test's p-value ``off_axis_p`` (1: not tested)."""
     dof, scale = max(n_eff - 1.0, 1.0), spread * math.sqrt(1.0 + 1.0 / n_eff)
-    log_own, log_none, log_other = (_t_logpdf(u, dof, loc, scale) for loc in (1.0, 0.0, -1.0))
+    log_own, log_none, log_other = _t_logpdfs(u, dof, (1.0, 0.0, -1.0), scale)
     if none_share == 0.5:
         log_user = float(np.logaddexp(log_none, log_other)) - math.log(2.0)
     else:
         log_user = float(np.logaddexp(log_none + math.log(none_share), log_other + math.log1p(-none_share)))
     p_user = float(1.0 / (1.0 + math.exp(min(log_own - log_user, 700.0))))
-    evidence = ("own_target", "no_target", "other_target")[int(np.argmax([log_own, log_none, log_other]))]
+    logs = (log_own, log_none, log_other)
+    evidence = ("own_target", "no_target", "other_target")[logs.index(max(logs))]  # the first largest, as np.argmax
     if off_axis_p < OFF_AXIS_ALPHA:
         p_off = 1.0 - 0.5 * off_axis_p / OFF_AXIS_ALPHA
         if p_off > p_user:
@@ -643,6 +681,8 @@ class _Fit:
     """One fit of the windowed statistics: the LDA class model in projection form."""
 
     __slots__ = (
+        "column",
+        "diag",
         "kept_counts",
         "leave_one_out",
         "means",
@@ -652,6 +692,7 @@ class _Fit:
         "pm",
         "precision",
         "scale",
+        "scale_by_competitor",
         "span",
     )
 
@@ -662,25 +703,48 @@ class _Fit:
         self.pm = precision @ means.T if precision.ndim == 2 else means.T * precision[:, None]  # (d, K)
         self.mpm = means @ self.pm  # (K, K)
         self.span: np.ndarray | None = None
-        diag = np.diag(self.mpm)
+        self.column: np.ndarray | None = None  # per target index: its column in ``modelled`` or -1 (set by the fit)
+        self.diag = diag = self.mpm.diagonal()  # mu_k' P mu_k
         # (mu_a - mu_b)' P (mu_a - mu_b) for every pair
         self.scale = diag[:, None] + diag[None, :] - self.mpm - self.mpm.T
+        self.scale_by_competitor = np.ascontiguousarray(self.scale.T)  # [b, a]: ``pointing_left_out``'s layout
 
     def pointing(self, states: np.ndarray, column: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(z, competitor) of ``states`` (m, d) toward their targets' columns in ``modelled`` (m,) (step 2)."""
+        if len(column) == 1:
+            return self._pointing_one(states, int(column[0]))
+        rows = np.arange(len(column))
         proj = states @ self.pm  # (m, K): x' P mu_k
-        own = proj[np.arange(len(column)), column]
+        own = proj[rows, column]
         # z_ab = 2 (x - mu_b)' P (mu_a - mu_b) / scale_ab - 1, a = own column, b = each competitor
-        numerator = own[:, None] - proj - self.mpm[:, column].T + np.diag(self.mpm)[None, :]
-        scale = self.scale[column]  # (m, K)
+        # (take: a faster gather than fancy indexing)
+        numerator = own[:, None] - proj - self.mpm.take(column, axis=1).T + self.diag
+        scale = self.scale.take(column, axis=0)  # (m, K)
         valid = scale > 0.0
-        valid[np.arange(len(column)), column] = False
-        with np.errstate(divide="ignore", invalid="ignore"):
-            z = np.where(valid, 2.0 * numerator / np.where(valid, scale, 1.0) - 1.0, np.inf)
-        best = np.argmin(z, axis=1)
-        zmin = z[np.arange(len(column)), best]
+        valid[rows, column] = False
+        # No np.errstate needed (it costs as much as the arithmetic here): the divisor is 1 where not valid.
+        z = np.where(valid, 2.0 * numerator / np.where(valid, scale, 1.0) - 1.0, np.inf)
+        best = z.argmin(axis=1)
+        zmin = z[rows, best]
         found = np.isfinite(zmin)
         return np.where(found, zmin, np.nan), np.where(found, self.modelled[best], -1)
+
+    def _pointing_one(self, state: np.ndarray, a: int) -> tuple[np.ndarray, np.ndarray]:
+        """``pointing`` of one state (1, d) of column ``a`` (the failed state): the same product, then the same
+        arithmetic on Python floats (IEEE doubles, as numpy's), a competitor at a time: a few numpy calls on (1, K)
+        arrays cost more than the arithmetic."""
+        proj = (state @ self.pm)[0].tolist()
+        mpm, diag, scale = self.mpm[:, a].tolist(), self.diag.tolist(), self.scale[a].tolist()
+        best, best_z = -1, math.inf
+        for b in range(len(proj)):
+            if b == a or not scale[b] > 0.0:
+                continue
+            z = 2.0 * (proj[a] - proj[b] - mpm[b] + diag[b]) / scale[b] - 1.0
+            if z < best_z:  # the first smallest, as argmin
+                best, best_z = b, z
+        if best < 0 or not math.isfinite(best_z):
+            return np.array([math.nan]), np.array([-1])
+        return np.array([best_z]), np.array([int(self.modelled[best])])
 
     def pointing_left_out(self, states: np.ndarray, column: np.ndarray, in_fit: np.ndarray) -> np.ndarray:
         """(m,) z of ``states`` (of the modelled targets in ``column``); those ``in_fit`` (kept) each as if left
@@ -690,28 +754,31 @@ class _Fit:
         others are not in the fit: their z is ``pointing``'s (both corrections are zero, exactly)."""
         m = len(column)
         rows = np.arange(m)
-        residuals = states - self.means[column]
+        residuals = states - self.means.take(column, axis=0)  # (take: a faster row gather than fancy indexing)
         weighted = residuals * self.precision if self.precision.ndim == 1 else residuals @ self.precision
         rpr = np.einsum("ij,ij->i", weighted, residuals)  # r' P r
-        rp = residuals @ self.pm  # (m, K): r' P mu_k
+        # The pairs below are laid out (K, m), competitor by state: each per-state factor then broadcasts, and the
+        # minimum over competitors runs, along the long axis (in (m, K), with K = 2, numpy's per-row inner loops
+        # took most of the time). Elementwise, the arithmetic is the same.
+        rp = np.ascontiguousarray((residuals @ self.pm).T)  # (K, m): r' P mu_k
         n_a = self.kept_counts[column]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            e = np.where(in_fit & (n_a > 1.0), 1.0 / (n_a - 1.0), 0.0)[:, None]  # a lone kept state: left as is
-            gamma = self.leave_one_out * n_a * e[:, 0] if self.precision.ndim == 2 else np.zeros(m)
-            g = (gamma / np.maximum(1.0 - gamma * rpr, 1e-3))[:, None]
+        # A lone kept state (n_a = 1) is left as is; the maximum only keeps its 1 / 0 out of the unused branch
+        # (instead of an np.errstate, which costs more than this arithmetic).
+        e = np.where(in_fit & (n_a > 1.0), 1.0 / np.maximum(n_a - 1.0, 1.0), 0.0)  # (m,)
+        gamma = self.leave_one_out * n_a * e if self.precision.ndim == 2 else np.zeros(m)
+        g = gamma / np.maximum(1.0 - gamma * rpr, 1e-3)
         # b = each competitor; delta = mu_a' - mu_b = (mu_a - mu_b) - e r
-        rp_ab = rp[rows, column][:, None] - rp  # r' P (mu_a - mu_b)
-        pair_scale = self.scale[column]  # (mu_a - mu_b)' P (mu_a - mu_b)
+        rp_ab = rp[column, rows] - rp  # r' P (mu_a - mu_b)
+        pair_scale = self.scale_by_competitor.take(column, axis=1)  # (mu_a - mu_b)' P (mu_a - mu_b)
         xb_p_ab = rp_ab + pair_scale  # (x - mu_b)' P (mu_a - mu_b)
-        xb_p_r = rpr[:, None] + rp_ab  # (x - mu_b)' P r
-        r_p_delta = rp_ab - e * rpr[:, None]
+        xb_p_r = rpr + rp_ab  # (x - mu_b)' P r
+        r_p_delta = rp_ab - e * rpr
         numerator = xb_p_ab - e * xb_p_r + g * xb_p_r * r_p_delta
-        scale = pair_scale - 2.0 * e * rp_ab + e * e * rpr[:, None] + g * r_p_delta**2
+        scale = pair_scale - 2.0 * e * rp_ab + e * e * rpr + g * r_p_delta**2
         valid = (pair_scale > 0.0) & (scale > 0.0)
-        valid[rows, column] = False
-        with np.errstate(divide="ignore", invalid="ignore"):
-            z = np.where(valid, 2.0 * numerator / np.where(valid, scale, 1.0) - 1.0, np.inf)
-        zmin = z.min(axis=1)
+        valid[column, rows] = False
+        z = np.where(valid, 2.0 * numerator / np.where(valid, scale, 1.0) - 1.0, np.inf)  # divisor 1 where not valid
+        zmin = z.min(axis=0)
         return np.where(np.isfinite(zmin), zmin, np.nan)
 
     def _span_matrix(self) -> np.ndarray:
@@ -721,15 +788,15 @@ class _Fit:
         matrix mu' P mu of the means, and the differences D from any one target: W = D (D' M D)^-1 D'."""
         if self.span is None:
             k = len(self.modelled)
-            # The differences from the first target, e_0 - e_b (b = 1..K-1), span the same space as any other's.
-            differences = np.zeros((k, k - 1))
-            differences[0, :] = 1.0
-            differences[np.arange(1, k), np.arange(k - 1)] = -1.0
+            differences = _differences(k)
             gram = differences.T @ self.mpm @ differences
-            try:
-                inverse = np.linalg.inv(gram)
-            except np.linalg.LinAlgError:  # two identical means: no direction between them
-                inverse = np.linalg.pinv(gram, hermitian=True)
+            if k == 2 and gram[0, 0] != 0.0:
+                inverse = 1.0 / gram  # what np.linalg.inv gives a 1 x 1 matrix, bit for bit, without its overhead
+            else:
+                try:
+                    inverse = np.linalg.inv(gram)
+                except np.linalg.LinAlgError:  # two identical means: no direction between them
+                    inverse = np.linalg.pinv(gram, hermitian=True)
             self.span = differences @ inverse @ differences.T
         return self.span
 
@@ -738,14 +805,15 @@ class _Fit:
         span of the discriminant directions (the differences of the means, in the P metric): how far the state
         lies from its target in directions that point to no target (module docstring, step 5). ``in_fit``
         (one flag, or one per state): the states that are in the fit, whose distance is taken as if left out."""
-        residuals = states - self.means[column]
+        residuals = states - self.means.take(column, axis=0)
         weighted = residuals * self.precision if self.precision.ndim == 1 else residuals @ self.precision
         full = np.einsum("ij,ij->i", weighted, residuals)
         rp = weighted @ self.means.T  # (m, K): r' P mu_b
         # r' P (mu_a - mu_b) = (rp D)_b: the part within the span is rp W rp' (``_span_matrix``).
         out = full - np.einsum("ik,ik->i", rp @ self._span_matrix(), rp)
-        out = np.maximum(out, 0.0)
-        if np.any(in_fit):
+        np.maximum(out, 0.0, out=out)
+        any_in_fit = in_fit.any() if isinstance(in_fit, np.ndarray) else in_fit  # (cheaper than np.any)
+        if any_in_fit:
             # A state in the fit pulled the covariance toward itself: its distance as if left out (Sherman-Morrison
             # on the rank-one part it added, (1 - shrinkage) r r' / n), applied to the off-axis part alike. A state
             # not in it (trimmed) is as far as it is: the correction would inflate a far one without bound.
@@ -753,14 +821,28 @@ class _Fit:
         return out
 
 
+@cache  # (one per number of targets, not one per fit)
+def _differences(k: int) -> np.ndarray:
+    """(k, k - 1) the differences from the first target, e_0 - e_b (b = 1..k-1): they span the same space as any
+    other target's (``_Fit._span_matrix``). Read-only (shared)."""
+    differences = np.zeros((k, k - 1))
+    differences[0, :] = 1.0
+    differences[np.arange(1, k), np.arange(k - 1)] = -1.0
+    differences.setflags(write=False)
+    return differences
+
+
 def _reference_pointing(
     fit: _Fit, states: np.ndarray, columns: np.ndarray, kept: np.ndarray, modelled_rows: np.ndarray
 ) -> np.ndarray:
     """(n,) z of the reference ``states`` (NaN off the modelled targets): the kept ones, which are in ``fit``, each as
     if left out of it (``_Fit.pointing_left_out``), the others as they are (they are not in it)."""
+    if modelled_rows.all():  # (the usual case: no copies)
+        return fit.pointing_left_out(states, columns, kept)
     z = np.full(len(states), np.nan)
-    if np.any(modelled_rows):
-        z[modelled_rows] = fit.pointing_left_out(states[modelled_rows], columns[modelled_rows], kept[modelled_rows])
+    if modelled_rows.any():
+        rows = modelled_rows
+        z[rows] = fit.pointing_left_out(states.compress(rows, axis=0), columns[rows], kept[rows])
     return z
 
 
@@ -772,13 +854,13 @@ def shrunk_precision(residuals: np.ndarray, *, dense: bool) -> tuple[np.ndarray,
     n, d = residuals.shape
     if dense:
         empirical = residuals.T @ residuals / n
-        trace = float(np.trace(empirical))
+        trace = float(empirical.trace())
         frobenius = float(np.vdot(empirical, empirical))
-        fourth = float(np.sum(np.einsum("ij,ij->i", residuals, residuals) ** 2))
+        fourth = float((np.einsum("ij,ij->i", residuals, residuals) ** 2).sum())
     else:
         squares = residuals * residuals
         empirical = squares.sum(axis=0) / n
-        trace = float(np.sum(empirical))
+        trace = float(empirical.sum())
         frobenius = float(empirical @ empirical)
         fourth = float(np.vdot(squares, squares))
     mu = trace / d
@@ -788,7 +870,7 @@ def shrunk_precision(residuals: np.ndarray, *, dense: bool) -> tuple[np.ndarray,
     ridge = 1e-9 * max(trace / d, 1e-12)
     if dense:
         covariance = (1.0 - shrinkage) * empirical
-        covariance[np.diag_indices(d)] += shrinkage * mu + ridge
+        covariance.flat[:: d + 1] += shrinkage * mu + ridge  # the diagonal
         return np.linalg.inv(covariance), shrinkage
     return 1.0 / ((1.0 - shrinkage) * empirical + shrinkage * mu + ridge), shrinkage
 
@@ -813,7 +895,8 @@ class _Window:
             self.kept_counts = np.concatenate([self.kept_counts, extra])
 
     def add(self, target: int, kept: bool) -> None:
-        self._grow(target)
+        if target >= len(self.counts):  # (tested here: a call per state entering)
+            self._grow(target)
         self.counts[target] += 1
         self.kept_counts[target] += kept
 
@@ -825,28 +908,30 @@ class _Window:
         self.kept_counts[target] += 1 if kept else -1
 
     def modelled(self) -> np.ndarray:
-        return np.flatnonzero(self.counts >= self.min_states)
+        return (self.counts >= self.min_states).nonzero()[0]
 
     def fit(self, states: np.ndarray, targets: np.ndarray, kept: np.ndarray) -> _Fit | None:
         """The model of the window's kept states of the modelled targets (``states``/``targets``/``kept``: the
         window's members)."""
         modelled = self.modelled()
-        if modelled.size < 2 or np.any(self.kept_counts[modelled] < 1):
+        if modelled.size < 2 or (self.kept_counts[modelled] < 1).any():
             return None
         column = np.full(len(self.counts), -1, dtype=np.int64)
         column[modelled] = np.arange(modelled.size)
-        use = kept & (column[targets] >= 0)
-        x, y = states[use], column[targets[use]]
+        columns = column[targets]
+        use = kept & (columns >= 0)
+        x, y = states.compress(use, axis=0), columns[use]  # (compress, take: faster than indexing rows)
         counts = self.kept_counts[modelled].astype(np.float64)
-        members = (y[:, None] == np.arange(modelled.size)[None, :]).astype(np.float64)  # (n, K)
+        members = np.eye(modelled.size).take(y, axis=0)  # (n, K) one-hot rows (a gather: faster than comparing)
         means = (members.T @ x) / counts[:, None]
-        residuals = x - means[y]
+        residuals = x - means.take(y, axis=0)
         n = len(residuals)
         precision, shrinkage = shrunk_precision(residuals, dense=self.dense)
         fit = _Fit(modelled, means, precision)
         fit.leave_one_out = (1.0 - shrinkage) / n
         fit.n_states = n
         fit.kept_counts = counts
+        fit.column = column
         return fit
 
 
@@ -916,10 +1001,11 @@ class _Engine:
 
     def drop_before(self, trial: float) -> None:
         """Forget the rows of trials more than ``REFERENCE_WINDOW_TRIALS`` before ``trial``."""
-        assert self.window is not None or self.size == 0
-        while self.start < self.end and trial - self.trials[self.start] > REFERENCE_WINDOW_TRIALS:
+        assert self.window is not None or self.start == self.end
+        # (.item: a Python number, cheaper than a numpy scalar, as this runs at every trial)
+        while self.start < self.end and trial - self.trials.item(self.start) > REFERENCE_WINDOW_TRIALS:
             row = self.start
-            self.window.remove(int(self.targets[row]), bool(self.kept[row]))
+            self.window.remove(self.targets.item(row), self.kept.item(row))
             self.start += 1
 
     def judge(
@@ -931,12 +1017,12 @@ class _Engine:
         if window is None or n_refs <= 0:
             return _undetermined(trial, target, form, max(n_refs, 0))
         if exclude is not None:
-            window.remove(int(self.targets[exclude]), bool(self.kept[exclude]))
+            window.remove(self.targets.item(exclude), self.kept.item(exclude))
         try:
             return self._judge(x, target, trial, form=form, exclude=exclude, n_refs=n_refs)
         finally:
             if exclude is not None:
-                window.add(int(self.targets[exclude]), bool(self.kept[exclude]))
+                window.add(self.targets.item(exclude), self.kept.item(exclude))
 
     def _judge(
         self, x: np.ndarray, target: int, trial: int, *, form: str, exclude: int | None, n_refs: int
@@ -946,46 +1032,56 @@ class _Engine:
         rows = np.arange(self.start, self.end)
         if exclude is not None:
             rows = rows[rows != exclude]
-        states, targets, trials = self.states[rows], self.targets[rows], self.trials[rows]
+        # (take, compress: row gathers faster than fancy indexing, here and below)
+        states, targets, trials = self.states.take(rows, axis=0), self.targets[rows], self.trials[rows]
         kept = self.kept[rows]
         fit = window.fit(states, targets, kept)
-        if fit is None or not np.any(fit.modelled == target):
+        if fit is None or not self._models(fit, target):
             return _undetermined(trial, target, form, n_refs)
-        column = np.full(len(window.counts), -1, dtype=np.int64)
-        column[fit.modelled] = np.arange(fit.modelled.size)
-        modelled_rows = column[targets] >= 0
-        z = _reference_pointing(fit, states, column[targets], kept, modelled_rows)
+        column = fit.column
+        columns = column[targets]  # each row's column in the fit (-1: target not modelled)
+        modelled_rows = columns >= 0
+        z = _reference_pointing(fit, states, columns, kept, modelled_rows)
+        # The rows' time offsets, distances and weights, once: the steps below take their subsets.
+        offset = trials - float(trial)
+        distance = np.abs(offset)
+        time_weights = np.exp(distance / -self.tau)  # exp(-|t' - t| / tau); |d| / -tau is -|d| / tau bit for bit
+        within = distance <= REJUDGE_TRIALS
 
         # Trim: re-judge the kept flags near this trial, and those never judged, against the typical pointing at
         # their own trials and the off-axis test (step 5): a state that points to no target is the user's.
-        near = modelled_rows & ((np.abs(trials - trial) <= REJUDGE_TRIALS) | ~self.judged[rows])
-        use = kept & modelled_rows & np.isfinite(z)
+        near = modelled_rows & (within | ~self.judged[rows])
+        finite = np.isfinite(z)  # (z is NaN off the modelled rows)
+        use = kept & finite
         near_distances = None  # the off-axis distances of the near states under ``fit``, reused by step 5
-        if np.any(near) and np.any(use):
+        if near.any() and use.any():
             judged = near
             # The typical pointing on a grid every TRIM_GRID_TRIALS over the states near this trial, and exactly at
             # the trials of the farther ones not judged before (a few per failure: those that entered since).
-            close_rows = judged & (np.abs(trials - trial) <= REJUDGE_TRIALS)
-            far = trials[judged & ~close_rows]
-            if np.any(close_rows):
-                low, high = float(trials[close_rows].min()), float(trials[close_rows].max())
-                grid = np.union1d(np.arange(low, high + TRIM_GRID_TRIALS, TRIM_GRID_TRIALS), far)
+            close_rows = judged & within
+            far = trials[judged & ~within]
+            if close_rows.any():
+                close_trials = trials[close_rows]
+                low, high = float(close_trials.min()), float(close_trials.max())
+                grid = np.arange(low, high + TRIM_GRID_TRIALS, TRIM_GRID_TRIALS)
+                if far.size:  # (the grid alone is sorted and unique already)
+                    grid = _sorted_unique(np.concatenate((grid, far)))  # np.union1d(grid, far)
             else:
-                grid = np.unique(far)
-            weights = _time_weights(grid, trials[use], self.tau)
-            typical = np.interp(trials[judged], grid, _weighted_medians(z[use], weights))
-            old = kept[judged]
-            new = np.where(typical > 0.0, np.isfinite(z[judged]) & (z[judged] >= 0.5 * typical), old)
+                grid = _sorted_unique(far)
+            typical = np.interp(trials[judged], grid, _time_weighted_medians(z[use], trials[use], grid, self.tau))
+            z_judged = z[judged]
+            new = np.where(typical > 0.0, np.isfinite(z_judged) & (z_judged >= 0.5 * typical), kept[judged])
             outliers, near_distances = self._off_axis_outliers(
-                fit, states[near], column[targets[near]], kept[near], trials[near], trial
+                fit, states.compress(near, axis=0), columns[near], kept[near], time_weights[near]
             )
             new &= ~outliers
             proposal = kept.copy()
             proposal[judged] = new
-            for k in fit.modelled:
+            # A target left with fewer than 2 kept states keeps its flags (one count of every target's).
+            kept_per_target = np.bincount(targets[proposal], minlength=len(column))
+            for k in fit.modelled[kept_per_target[fit.modelled] < 2]:
                 mine = targets == k
-                if np.count_nonzero(proposal & mine) < 2:
-                    proposal[mine] = kept[mine]
+                proposal[mine] = kept[mine]
             self.judged[rows[near]] = True
             changed = np.flatnonzero(proposal != kept)
             if changed.size:
@@ -994,25 +1090,25 @@ class _Engine:
                 self.kept[rows[changed]] = proposal[changed]
                 kept = proposal
                 refit = window.fit(states, targets, kept)
-                if refit is None or not np.any(refit.modelled == target):
+                if refit is None or not self._models(refit, target):
                     return _undetermined(trial, target, form, n_refs)
                 fit, near_distances = refit, None
-                z = _reference_pointing(fit, states, column[targets], kept, modelled_rows)
+                z = _reference_pointing(fit, states, columns, kept, modelled_rows)
+                finite = np.isfinite(z)
+                use = kept & finite
 
         z_state, competitor = fit.pointing(x[None, :], column[[target]])
-        use = kept & modelled_rows & np.isfinite(z)
         if not np.isfinite(z_state[0]) or np.count_nonzero(use) < 2:
             return _undetermined(trial, target, form, n_refs)
-        weights = np.exp(-np.abs(trials[use] - float(trial)) / self.tau)
-        typical, spread, n_eff = _typical_trend(z[use], trials[use] - float(trial), weights, self.tau)
+        typical, spread, n_eff = _typical_trend(z[use], offset[use], time_weights[use], self.tau)
         if not typical > 0.0:
             return _undetermined(trial, target, form, n_refs)
         # Step 5 and the user's split, from the references near this trial.
-        close = modelled_rows & np.isfinite(z) & (np.abs(trials - trial) <= REJUDGE_TRIALS)
-        weights = np.exp(-np.abs(trials[close] - float(trial)) / self.tau)
+        close = finite & within
+        weights = time_weights[close]
         distances = None if near_distances is None else near_distances[close[near]]  # close lies within near
         typical_axis, state_p = self._off_axis_p(
-            fit, states[close], column[targets[close]], use[close], weights, x, target, distances=distances
+            fit, states.compress(close, axis=0), columns[close], use[close], weights, x, target, distances=distances
         )
         none_share = _none_share(z[close][typical_axis] / typical, weights[typical_axis], spread, n_eff)
         return _verdict(
@@ -1028,6 +1124,12 @@ class _Engine:
             off_axis_p=state_p,
         )
 
+    @staticmethod
+    def _models(fit: _Fit, target: int) -> bool:
+        """Whether ``fit`` models ``target``."""
+        assert fit.column is not None
+        return target < len(fit.column) and fit.column[target] >= 0
+
     def _off_axis_dof(self, fit: _Fit, kept: np.ndarray) -> int | None:
         """Chi-square's degrees of freedom of the off-axis test (step 5) under ``fit``, d - (K - 1); None where the
         test does not apply (too few ``kept`` references near the trial, or per unit)."""
@@ -1037,18 +1139,17 @@ class _Engine:
         return dof
 
     def _off_axis_outliers(
-        self, fit: _Fit, states: np.ndarray, columns: np.ndarray, kept: np.ndarray, trials: np.ndarray, trial: float
+        self, fit: _Fit, states: np.ndarray, columns: np.ndarray, kept: np.ndarray, weights: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        """(m,) bool: which of the reference ``states`` fail the off-axis test (step 5) calibrated on the kept ones;
-        and their off-axis distances (None: the test does not apply)."""
-        none = np.zeros(len(states), dtype=bool)
+        """(m,) bool: which of the reference ``states`` fail the off-axis test (step 5) calibrated on the kept ones
+        (``weights``: their time weights); and their off-axis distances (None: the test does not apply)."""
         dof = self._off_axis_dof(fit, kept)
         if dof is None:
-            return none, None
+            return np.zeros(len(states), dtype=bool), None
         distances = fit.off_axis(states, columns, in_fit=kept)
-        scale = _off_axis_scale(distances, kept, np.exp(-np.abs(trials - float(trial)) / self.tau), dof)
+        scale = _off_axis_scale(distances, kept, weights, dof)
         if scale is None:
-            return none, distances
+            return np.zeros(len(states), dtype=bool), distances
         return distances * scale >= _chi2_quantile(1.0 - OFF_AXIS_ALPHA, dof), distances
 
     def _off_axis_p(
@@ -1066,23 +1167,23 @@ class _Engine:
         """Step 5: which of ``states`` (references near the trial, in ``fit``'s columns) pass the off-axis test,
         and the p-value of the failed state ``x``, calibrated by the time-weighted median over the ``kept`` ones.
         ``distances``: the states' off-axis distances under ``fit`` when already known (the trimming's)."""
-        ones = np.ones(len(states), dtype=bool)
         dof = self._off_axis_dof(fit, kept)
         if dof is None:
-            return ones, 1.0
+            return np.ones(len(states), dtype=bool), 1.0
         if distances is None:
             distances = fit.off_axis(states, columns, in_fit=kept)
         scale = _off_axis_scale(distances, kept, weights, dof)
         if scale is None:
-            return ones, 1.0
-        own = float(fit.off_axis(x[None, :], np.flatnonzero(fit.modelled == target))[0])
+            return np.ones(len(states), dtype=bool), 1.0
+        assert fit.column is not None
+        own = float(fit.off_axis(x[None, :], fit.column[[target]])[0])
         return distances * scale < _chi2_quantile(1.0 - OFF_AXIS_ALPHA, dof), _chi2_tail(own * scale, dof)
 
 
 def _off_axis_scale(distances: np.ndarray, kept: np.ndarray, weights: np.ndarray, dof: int) -> float | None:
     """The factor that puts the time-weighted median of the ``kept`` references' off-axis distances at
     chi-square's median with ``dof`` degrees of freedom (step 5's calibration); None when that median is not > 0."""
-    median = float(_weighted_medians(distances[kept], weights[kept][None, :])[0])
+    median = _weighted_median(distances[kept], weights[kept])
     return _chi2_median(dof) / median if median > 0.0 else None
 
 
@@ -1095,11 +1196,13 @@ OFF_AXIS_MIN_STATES_PER_UNIT = 0.5
 rough to call a state an outlier: early causal trials with many units go without it)."""
 
 
+@cache  # (a session has one or two dof: computed once, not at every failure)
 def _chi2_median(dof: float) -> float:
     """Median of chi-square with ``dof`` degrees of freedom (Wilson-Hilferty)."""
     return dof * (1.0 - 2.0 / (9.0 * dof)) ** 3
 
 
+@cache
 def _chi2_quantile(probability: float, dof: float) -> float:
     """The chi-square quantile (Wilson-Hilferty, the inverse of ``_chi2_tail``)."""
     score = NormalDist().inv_cdf(probability)
@@ -1133,9 +1236,17 @@ def _none_share(u: np.ndarray, weights: np.ndarray, spread: float, n_eff: float,
     density = np.exp(log_density - log_density.max(axis=0))
     share = np.array([0.8, 0.1, 0.1])
     total = weights.sum()
+    by = float(total)  # (dividing by a float is cheaper than by a numpy scalar; the same division)
     for _ in range(iterations):
         joint = share[:, None] * density
-        share = (joint / joint.sum(axis=0)) @ weights / total
+        np.divide(joint, joint.sum(axis=0), out=joint)
+        new = joint @ weights / by
+        # EM often reaches an exact floating-point fixed point within a few iterations (long-session: 93% of the
+        # judgements, mostly at the third): the later ones would only repeat it, so stopping there gives the same
+        # share, bit for bit.
+        if new.tolist() == share.tolist():
+            break
+        share = new
     counts = share * float(total**2 / (weights @ weights))  # in effective states
     return float((counts[1] + 1.0) / (counts[1] + counts[2] + 2.0))
 
@@ -1167,8 +1278,9 @@ def attribute_failures(
     tau = _check_positive("time_constant_trials", time_constant_trials)
     if form == "causal":
         live = CausalAttributor(min_states_per_target=min_states, time_constant_trials=tau)
+        target_list, ok_list, number_list = y.tolist(), ok.tolist(), numbers.tolist()
         judged = (
-            live.observe(x[i], target=int(y[i]), success=bool(ok[i]), trial=int(numbers[i])) for i in range(len(x))
+            live.observe(x[i], target=target_list[i], success=ok_list[i], trial=number_list[i]) for i in range(len(x))
         )
         return [a for a in judged if a is not None]
     # Hindsight: the rows within the window on both sides of each failure, itself left out (one pass in trial
@@ -1176,13 +1288,14 @@ def attribute_failures(
     engine = _Engine(min_states=min_states, tau=tau)
     out = []
     added = 0
-    for i in np.flatnonzero(~ok):
-        while added < len(x) and numbers[added] - numbers[i] <= REFERENCE_WINDOW_TRIALS:
-            engine.append(x[added], int(y[added]), float(numbers[added]))
+    target_list, number_list = y.tolist(), numbers.tolist()  # (Python ints: cheaper per trial than numpy scalars)
+    for i in np.flatnonzero(~ok).tolist():
+        while added < len(x) and number_list[added] - number_list[i] <= REFERENCE_WINDOW_TRIALS:
+            engine.append(x[added], target_list[added], float(number_list[added]))
             added += 1
-        engine.drop_before(float(numbers[i]))
+        engine.drop_before(float(number_list[i]))
         row = engine.end - (added - i)
-        out.append(engine.judge(x[i], int(y[i]), int(numbers[i]), form=form, exclude=row))
+        out.append(engine.judge(x[i], target_list[i], number_list[i], form=form, exclude=row))
     return out
 
 
@@ -1257,13 +1370,14 @@ class CausalAttributor:
         """This trial's causal attribution (None when it succeeded); then its state joins the references."""
         x = np.asarray(state, dtype=np.float64).ravel()
         engine = self._engine
-        if engine.dim is not None and x.size != engine.dim:
-            raise ValueError(f"state has dimension {x.size}, earlier states have {engine.dim}")
+        dim = engine.dim
+        if dim is not None and x.size != dim:
+            raise ValueError(f"state has dimension {x.size}, earlier states have {dim}")
         if x.size == 0:
             raise ValueError("state must have at least one unit")
         if not np.isfinite(x).all():
             raise ValueError("state contains NaN or infinite values")
-        if isinstance(target, bool) or not isinstance(target, int | np.integer) or target < 0:
+        if isinstance(target, bool) or not isinstance(target, (int, np.integer)) or target < 0:
             raise ValueError(f"target must be a target index >= 0, got {target!r}")
         number = self._n_states + 1 if trial is None else int(trial)
         engine.drop_before(float(number))
