@@ -118,6 +118,11 @@ def _h_limit(h: float) -> bool:
     return math.isnan(h) or h * h == 0.0
 
 
+def _same_state(a: np.ndarray, b: np.ndarray) -> bool:
+    """``np.array_equal`` of two validated states, at once when they are one object (``_as_state`` reuses it)."""
+    return a is b or np.array_equal(a, b)
+
+
 def _check_amount(amount: float, step_size: float) -> None:
     if not math.isfinite(amount):
         raise DivergenceError(
@@ -248,6 +253,8 @@ class QKTD(Decoder):
         self._n_trials = 0
         self._rng = np.random.Generator(np.random.PCG64(self.seed))
         self._cache: _Evaluation | None = None
+        # (dtype, shape, bytes) of the last array _as_state validated, and the validated state it gave.
+        self._last_state: tuple[np.dtype, tuple[int, ...], bytes, np.ndarray] | None = None
         # A multi-step trial being learned step by step: states, actions and accumulated coefficients.
         self._pending_states: list[np.ndarray] = []
         self._pending_actions: list[int] = []
@@ -324,6 +331,18 @@ class QKTD(Decoder):
 
     # ------------------------------------------------------------- validation
     def _as_state(self, state: Any, *, name: str = "state") -> np.ndarray:
+        # The loop hands one array to q_of, act and update in turn: a NumPy array equal in dtype, shape and bytes to
+        # the last one validated (once the dimension is fixed) gives the same validated state, so it is reused
+        # instead of copied and checked again; the identical object also makes the evaluation cache's test cheap.
+        last = self._last_state
+        if (
+            last is not None
+            and type(state) is np.ndarray
+            and state.dtype == last[0]
+            and state.shape == last[1]
+            and state.tobytes() == last[2]
+        ):
+            return last[3]
         array = as_float_array(state, name)
         if array.ndim != 1:
             raise ValueError(f"{name} must be a 1-D vector, got shape {array.shape}")
@@ -337,17 +356,33 @@ class QKTD(Decoder):
             low, high = float(array.min()), float(array.max())
             # The same operations as _minmax, so one state and a batch holding it normalize alike, bit for bit.
             array = (2.0 / (high - low)) * (array - low) - 1.0 if high > low else np.zeros_like(array)
+        if type(state) is np.ndarray and self._dim is not None:
+            self._last_state = (state.dtype, state.shape, state.tobytes(), array)
         return array
 
     def _tensor(self, array: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(array).to(device=self.device, dtype=self.dtype)
+        tensor = torch.from_numpy(array)
+        if tensor.dtype == self.dtype and self.device.type == "cpu":
+            return tensor  # what .to() would return, without its dispatch (a float64 state on the CPU)
+        return tensor.to(device=self.device, dtype=self.dtype)
 
     def _views(self) -> None:
         """NumPy views of the CPU buffers: writing one centre through them skips torch's per-op dispatch cost."""
+        # New buffers: the views of their first n centres (``_dictionary``) are made again.
+        self._live: tuple[int, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         on_cpu = self.device.type == "cpu"
         self._centers_np = self._centers.numpy() if on_cpu else None
         self._sqnorms_np = self._sqnorms.numpy() if on_cpu else None
         self._coefs_np = self._coefs.numpy() if on_cpu else None
+
+    def _dictionary(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The n centres, their ||c||^2 and their coefficients: views of the buffers, kept while n and the buffers
+        stay (slicing a tensor costs about as much as one of the kernel's ops, and a merge leaves n as it is)."""
+        live = self._live
+        n = self._n
+        if live is None or live[0] != n:
+            live = self._live = (n, self._centers[:n], self._sqnorms[:n], self._coefs[:, :n])
+        return live[1], live[2], live[3]
 
     def _as_states(self, states: Any, *, name: str = "states") -> np.ndarray:
         array = as_float_array(states, name)
@@ -367,7 +402,7 @@ class QKTD(Decoder):
     def _evaluate(self, state: np.ndarray) -> _Evaluation:
         """Q(x, .) with the current dictionary; one pass over the centres (norm expansion, cached ||c||^2)."""
         cache = self._cache
-        if cache is not None and np.array_equal(cache.state, state):
+        if cache is not None and _same_state(cache.state, state):
             return cache
         n = self._n
         if n == 0:
@@ -378,34 +413,36 @@ class QKTD(Decoder):
             nearest, nearest_sqdist = -1, math.inf
             if self._lab:
                 return self._evaluate_lab(state, x, sqnorm_x)
+            centers, sqnorms, coefs = self._dictionary()
             if _h_limit(self._h):
                 # h -> 0 limit of the Gaussian: 1 on an identical centre, 0 elsewhere.
-                kernel = (self._centers[:n] == x).all(dim=1).to(self.dtype)
+                kernel = (centers == x).all(dim=1).to(self.dtype)
                 exponent = None
             else:
                 # -||x - c||^2 / 2h^2 = scale * (||c||^2 - 2 c.x + ||x||^2), scale = -1 / 2h^2, in one addmv:
                 # the norm expansion with the ||c||^2 cached at insertion, so the centres are read once.
                 scale = -0.5 / (self._h * self._h)
-                exponent = torch.addmv(self._sqnorms[:n], self._centers[:n], x, beta=scale, alpha=-2.0 * scale)
+                exponent = torch.addmv(sqnorms, centers, x, beta=scale, alpha=-2.0 * scale)
                 exponent.add_(scale * sqnorm_x)
                 if self.quantization > 0.0:
                     value, index = torch.max(exponent, dim=0)  # the nearest centre has the largest exponent
                     nearest, nearest_sqdist = int(index), max(float(value) / scale, 0.0)
                 kernel = exponent.exp_()
             if self.quantization > 0.0 and exponent is None:
-                sqdist = torch.addmv(self._sqnorms[:n], self._centers[:n], x, alpha=-2.0).add_(sqnorm_x)
+                sqdist = torch.addmv(sqnorms, centers, x, alpha=-2.0).add_(sqnorm_x)
                 value, index = torch.min(sqdist, dim=0)
                 nearest, nearest_sqdist = int(index), max(float(value), 0.0)
-            q = torch.mv(self._coefs[:, :n], kernel)
+            q = torch.mv(coefs, kernel)
             q_np = q.numpy() if self.device.type == "cpu" else q.cpu().numpy()
-            evaluation = _Evaluation(state, q_np.astype(np.float64), nearest, nearest_sqdist)
+            # q is this call's own tensor: a float64 one is kept as it is (astype would copy it).
+            evaluation = _Evaluation(state, q_np.astype(np.float64, copy=False), nearest, nearest_sqdist)
         self._cache = evaluation
         return evaluation
 
     def _evaluate_lab(self, state: np.ndarray, x: torch.Tensor, sqnorm_x: float) -> _Evaluation:
         """Q(x, .) under the lab's kernel size h(x) = factor * sqrt(mean_j ||x - c_j||^2) (module docstring)."""
-        n = self._n
-        sqdist = torch.addmv(self._sqnorms[:n], self._centers[:n], x, alpha=-2.0).add_(sqnorm_x).clamp_(min=0.0)
+        centers, sqnorms, coefs = self._dictionary()
+        sqdist = torch.addmv(sqnorms, centers, x, alpha=-2.0).add_(sqnorm_x).clamp_(min=0.0)
         h = self.kernel_size_factor * math.sqrt(float(sqdist.mean()))
         self._h = h if h > 0.0 else math.nan
         nearest, nearest_sqdist = -1, math.inf
@@ -414,7 +451,7 @@ class QKTD(Decoder):
             nearest, nearest_sqdist = int(index), float(value)
         # h = 0: x equals every centre, the h -> 0 limit.
         kernel = sqdist.mul_(-0.5 / (h * h)).exp_() if h > 0.0 else (sqdist == 0.0).to(self.dtype)
-        q = torch.mv(self._coefs[:, :n], kernel)
+        q = torch.mv(coefs, kernel)
         q_np = q.numpy() if self.device.type == "cpu" else q.cpu().numpy()
         evaluation = _Evaluation(state, q_np.astype(np.float64), nearest, nearest_sqdist)
         self._cache = evaluation
@@ -465,7 +502,7 @@ class QKTD(Decoder):
         if self.tie_breaking == "random":
             best = np.flatnonzero(q == q.max())
             return int(best[self._rng.integers(best.size)]) if best.size > 1 else int(best[0])
-        return int(np.argmax(q))
+        return int(q.argmax())
 
     # --------------------------------------------------------------- learning
     def update(self, state: Any, action: int, reward: float) -> float:
@@ -607,9 +644,10 @@ class QKTD(Decoder):
             self._dim = x.shape[0]
         merged = False
         if self.quantization > 0.0 and self._n > 0:
-            if evaluation is None or not np.array_equal(evaluation.state, x):
+            if evaluation is None or not _same_state(evaluation.state, x):
                 xt = self._tensor(x)
-                sqdist = torch.addmv(self._sqnorms[: self._n], self._centers[: self._n], xt, alpha=-2.0)
+                centers, sqnorms, _ = self._dictionary()
+                sqdist = torch.addmv(sqnorms, centers, xt, alpha=-2.0)
                 sqdist.add_(torch.dot(xt, xt))
                 value, index = torch.min(sqdist, dim=0)
                 nearest, nearest_sqdist = int(index), max(float(value), 0.0)

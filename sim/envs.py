@@ -56,6 +56,16 @@ _BLOCK_TRIALS_PER_TARGET = 10
 _RESET_OPTIONS = frozenset({"targets", "n_trials", "new_session", "target", "lapse_kind"})
 
 
+def _valid_action(space: spaces.Discrete, action: Any) -> bool:
+    """``space.contains(action)``, with a fast path for a plain ``int`` (what the decoders return): gymnasium's
+    check builds ``np.iinfo`` and a NumPy scalar on every call, a tenth of a two-target step. Anything else (a
+    NumPy integer, a bool, a float...) gets gymnasium's own verdict."""
+    if type(action) is int:
+        start = int(space.start)
+        return start <= action < start + int(space.n)
+    return bool(space.contains(action))
+
+
 class _TargetSchedule:
     """The session's target order: the planned part, then balanced shuffled blocks drawn as needed."""
 
@@ -253,12 +263,21 @@ class TwoTargetEnv(_RLBMIEnv):
         self._init_common(subject, protocol, TWO_TARGETS, targets, n_trials, render_mode)
         self.arm_config = arm if arm is not None else (shared_arm.config if shared_arm is not None else ArmConfig())
         self._arm = self._take_arm(shared_arm, [s.angle_rad for s in TWO_TARGETS])
+        reaches = []
         for k, spec in enumerate(TWO_TARGETS):
             # Warm the motion cache now so every trial costs the same, and refuse an unreachable workspace.
             reach = self._arm.reach(k, duration_secs=self.protocol_config.motion_secs)
             error = reach.final_error_m()
             if error > self.arm_config.success_tolerance_m:
                 raise ValueError(f"target {spec.label} at {reach.goal_xyz_m} is out of reach (error {error:.4f} m)")
+            reaches.append(reach)
+        # The arm's one reach per action (cached, read-only) and where each ends from each target: fixed by the arm's
+        # settings, so a step looks them up instead of asking the arm and taking a norm every trial.
+        self._reaches = tuple(reaches)
+        self._final_errors = tuple(
+            tuple(float(np.linalg.norm(reach.ee_xyz_m[-1] - self._arm.target_xyz_m[t])) for t in range(len(reaches)))
+            for reach in reaches
+        )
         if shared_arm is None:  # its own arm: the two reaches are all it plays, the physics client can go
             self._arm.release_physics()
         self._pending: tuple[SubjectTrial, Any, np.ndarray, dict[str, Any]] | None = None
@@ -279,15 +298,16 @@ class TwoTargetEnv(_RLBMIEnv):
     def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._pending is None:
             raise RuntimeError("call reset() before step(); each episode is one trial")
-        if not self.action_space.contains(action):
+        if not _valid_action(self.action_space, action):
             raise ValueError(f"action must be 0 (left) or 1 (right), got {action!r}")
         trial, events, state, reset_info = self._pending
         self._pending = None
         assert self.subject is not None
-        arm = self.arm
+        if self._arm is None:
+            raise RuntimeError("the environment is closed")
         chosen = int(action)
-        trajectory = arm.reach(chosen, duration_secs=self.protocol_config.motion_secs).at(events.motion_start_secs)
-        error = float(np.linalg.norm(trajectory.ee_xyz_m[-1] - arm.target_xyz_m[trial.target]))
+        trajectory = self._reaches[chosen].at(events.motion_start_secs)
+        error = self._final_errors[chosen][trial.target]
         success = error <= self.arm_config.success_tolerance_m
         self.subject.feedback(success)
         info = dict(reset_info)
@@ -432,7 +452,7 @@ class CenterOutEnv(_RLBMIEnv):
     def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._trial is None or self._events is None:
             raise RuntimeError("call reset() before step(); each episode is one trial")
-        if not self.action_space.contains(action):
+        if not _valid_action(self.action_space, action):
             raise ValueError(f"action must be in [0, {self.task_config.n_targets}), got {action!r}")
         task, arm, trial = self.task_config, self.arm, self._trial
         chosen = int(action)

@@ -501,12 +501,17 @@ class Subject:
         self._baseline0 = _gamma_draw(self._tuning_rng, pop.baseline_rate_hz, pop.baseline_spread_hz, n)
         self._baseline = self._baseline0.copy()
         self._preferred = self._tuning_rng.uniform(0.0, 2.0 * math.pi, size=n)
+        # cos(direction - preferred) of each target's direction, kept until the preferred directions change (a
+        # reorganization): a single-step trial's window is tuned to one of them, every trial.
+        self._target_cos: dict[float, np.ndarray] = {}
+        self._target_directions = frozenset(self._target_angles.tolist())
         self._depth = _gamma_draw(self._tuning_rng, pop.modulation_depth_hz, pop.depth_spread_hz, n)
         active_idx = np.flatnonzero(self._active)
         n_untuned = round(pop.untuned_share * active_idx.size)
         self._depth[self._tuning_rng.choice(active_idx, size=n_untuned, replace=False)] = 0.0
         # Silent channels carry no tuning until they appear; zero keeps "tuned" meaningful.
         self._depth[~self._active] = 0.0
+        self._silent = np.flatnonzero(~self._active)  # kept with _active: most subjects have none to zero per window
 
         self._experience = 0.0
         self._failure_run = 0
@@ -584,10 +589,20 @@ class Subject:
         if direction_rad is None:
             rate = self._baseline.copy()
         else:
-            rate = self._baseline + self._gain * self._depth * np.cos(direction_rad - self._preferred)
+            rate = self._baseline + self._gain * self._depth * self._cos_from_preferred(direction_rad)
         np.maximum(rate, 0.0, out=rate)
-        rate[~self._active] = 0.0
+        if self._silent.size:
+            rate[self._silent] = 0.0
         return rate
+
+    def _cos_from_preferred(self, direction_rad: float) -> np.ndarray:
+        """cos(direction - preferred_i) per channel (read-only use: a target's is shared between windows)."""
+        cos = self._target_cos.get(direction_rad)
+        if cos is None:
+            cos = np.cos(direction_rad - self._preferred)
+            if direction_rad in self._target_directions:  # only the targets' few directions are kept
+                self._target_cos[direction_rad] = cos
+        return cos
 
     # -- the trial loop -----------------------------------------------------------------------------------------
     def begin_trial(self, target: int, *, lapse_kind: str | None = None) -> SubjectTrial:
@@ -607,7 +622,7 @@ class Subject:
 
         lapses = self.config.lapses
         # Three uniforms per trial whatever happens, so forcing a lapse does not shift later draws.
-        u_chain, u_kind, u_wrong = self._lapse_rng.random(3)
+        u_chain, u_kind, u_wrong = self._lapse_rng.random(3).tolist()
         if t < lapses.engaged_from_start:
             distracted = False
         elif t == 0:
@@ -652,7 +667,9 @@ class Subject:
         if pop.fano_factor > 1.0:
             extra = pop.fano_factor - 1.0
             # Gamma(shape=mu/extra, scale=extra) has mean mu and variance extra*mu: counts get variance F*mu.
-            mean_counts = self._spike_rng.gamma(mean_counts / extra, extra)
+            # Drawn as extra * standard_gamma(mu/extra): NumPy's gamma(shape, scale) is exactly that (the same
+            # draws, the same products), without broadcasting and checking a second parameter on every window.
+            mean_counts = self._spike_rng.standard_gamma(mean_counts / extra) * extra
         counts = self._spike_rng.poisson(mean_counts)
         rates = counts / window_secs
         np.minimum(rates, pop.max_rate_hz, out=rates)
@@ -718,6 +735,8 @@ class Subject:
             depth = _gamma_draw(rng, pop.modulation_depth_hz, pop.depth_spread_hz, appeared.size)
             depth[rng.random(appeared.size) < pop.untuned_share] = 0.0
             self._depth[appeared] = depth
+        self._silent = np.flatnonzero(~self._active)
+        self._target_cos.clear()  # the preferred directions changed
         self._reorganization = Reorganization(
             trial=self._trial_index,
             dropped=tuple(int(i) for i in dropped),

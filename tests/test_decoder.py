@@ -257,6 +257,33 @@ def test_the_kernel_sum_act_keeps_is_never_stale() -> None:
     np.testing.assert_array_equal(cached.q_values(warm), fresh.q_values(warm))
 
 
+def test_a_state_changed_in_place_is_validated_and_evaluated_again() -> None:
+    # q_of, act and update reuse the validation of an array equal to the last one; one changed in place (values,
+    # shape or dtype) between the calls is checked and evaluated afresh, with the same errors as a new array.
+    rng = np.random.default_rng(9)
+    warm = rng.normal(size=(6, 4))
+    dec, fresh = QKTD(n_actions=2, quantization=0.3), QKTD(n_actions=2, quantization=0.3)
+    for d in (dec, fresh):
+        for x in warm:
+            d.update(x, int(x[0] > 0), 1.0)
+    x = rng.normal(size=4)
+    dec.q_of(x)
+    x[1] += 1.0
+    np.testing.assert_array_equal(dec.q_of(x), fresh.q_of(x.copy()))
+    assert dec.act(x) == fresh.act(x.copy())
+    x[2] = np.nan
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        dec.act(x)
+    y = np.ones(4)
+    dec.q_of(y)
+    y.shape = (2, 2)
+    with pytest.raises(ValueError, match="1-D"):
+        dec.update(y, 0, 1.0)
+    z = np.arange(4, dtype=np.float64)
+    dec.q_of(z)
+    np.testing.assert_array_equal(dec.q_of(z.view(np.int64)), fresh.q_of(z.view(np.int64).copy()))
+
+
 # ------------------------------------------------------- exploration, determinism
 def test_greedy_ties_go_to_the_lowest_action() -> None:
     dec = QKTD(n_actions=3, kernel_size=1.0)

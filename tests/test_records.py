@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import csv
+import io
 import pickle
 
 import numpy as np
@@ -12,7 +14,7 @@ import sim
 from app.analysis.attribution import DECODER, USER, Attribution, attribute_session
 from app.experiment.live_attribution import LiveAttribution, summary_markdown
 from app.experiment.loop import run_session
-from app.experiment.metrics import write_metrics
+from app.experiment.metrics import _csv_line, metrics_columns, metrics_row, write_metrics, write_table
 from app.experiment.records import NO_GROUND_TRUTH, AttributionSnapshot, LapseKind, TrialLabel
 from app.experiment.scenarios import get_scenario
 from app.viz.recorder import CloseMessage, SummaryMessage, TrialMessage
@@ -61,6 +63,25 @@ def test_the_table_cells_of_enums_are_the_plain_words(tmp_path) -> None:
     assert {row["lapse_kind"] for row in rows} <= {"none", "wrong_target", "baseline"}
     assert {row["attribution"] for row in rows} <= {"", "user", "decoder"}
     assert [row["lapse_kind"] for row in rows] == [str(r.lapse_kind.value) for r in session.trials]
+
+
+def test_the_table_is_the_csv_writer_s_bytes_for_any_cells(tmp_path) -> None:
+    # write_table joins plain rows itself; the file is what csv.writer writes, quoted cells and non-strings included.
+    session = run_session(get_scenario("paper-exp1"), seed=0)
+    attribution = attribute_session(session)
+    names = ("left, or west", 'say "right"')  # action names that need quoting
+    table = tmp_path / "m.csv"
+    write_table(table, session.trials, names, attribution=attribution)
+    expected = io.StringIO()
+    writer = csv.writer(expected, lineterminator="\n")
+    writer.writerow(metrics_columns(names))
+    for record in session.trials:
+        writer.writerow(metrics_row(record, names, attribution=attribution.cells(record.trial)))
+    assert table.read_bytes() == expected.getvalue().encode()
+    for cells in ([], [""], ["a"], ["a", ""], ["x\ny", "1"], ["\r"], [1, None, 2.5], ["é", " b "]):
+        line = io.StringIO()
+        csv.writer(line, lineterminator="\n").writerow(cells)
+        assert _csv_line(cells) == line.getvalue()
 
 
 def test_the_live_snapshot_labels_every_trial_as_the_causal_attribution_does() -> None:

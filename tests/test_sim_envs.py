@@ -140,6 +140,25 @@ def test_step_order_is_enforced(two_target: TwoTargetEnv) -> None:
         two_target.reset(options={"lapse_kind": "asleep"})
 
 
+@pytest.mark.parametrize("env_factory", [TwoTargetEnv, CenterOutEnv])
+def test_step_accepts_exactly_the_actions_gymnasium_contains(env_factory) -> None:
+    # step's own fast check of a plain int agrees with Discrete.contains on every kind of action.
+    env = env_factory()
+    try:
+        n = int(env.action_space.n)
+        candidates = [-1, 0, 1, n - 1, n, 2**70, True, False, 1.0, "1", None, np.int64(1), np.int32(0), np.uint8(1)]
+        candidates += [np.uint64(1), np.int64(n), np.array(1), np.array([1]), np.float64(1.0), np.bool_(True)]
+        for action in candidates:
+            env.reset(seed=0)
+            if env.action_space.contains(action):
+                env.step(action)
+            else:
+                with pytest.raises(ValueError, match="action must be"):
+                    env.step(action)
+    finally:
+        env.close()
+
+
 # -- sessions -------------------------------------------------------------------------------------------------------
 
 

@@ -343,16 +343,28 @@ class MetricsObserver:
         return None
 
 
+PROGRESS_STEPS = 1000
+"""The bar moves in at most this many steps: a tqdm update per trial is a microsecond or two of a long run's."""
+
+
 class ProgressObserver:
-    """The progress bar (shown on runs longer than a couple of seconds)."""
+    """The progress bar (shown on runs longer than a couple of seconds), moved every ``every`` trials."""
 
     def __init__(self, n_trials: int, *, enabled: bool) -> None:
         self.bar = tqdm(total=n_trials, unit="trial", delay=2.0, disable=not enabled, leave=False)
+        self.every = max(1, n_trials // PROGRESS_STEPS)
+        self._pending = 0
 
     def observe(self) -> None:
-        self.bar.update(1)
+        self._pending += 1
+        if self._pending >= self.every:
+            self.bar.update(self._pending)
+            self._pending = 0
 
     def close(self) -> None:
+        if self._pending:
+            self.bar.update(self._pending)
+            self._pending = 0
         self.bar.close()
 
 

@@ -10,13 +10,15 @@ command imports what it needs when it runs, the scenario presets (which import `
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import gc
 import os
 import signal
 import sys
 import tempfile
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
@@ -455,6 +457,18 @@ def cmd_scenarios() -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _frozen_heap() -> Iterator[None]:
+    """Keep what exists so far (mostly the imported modules' objects: torch alone has ~10^5) out of the cyclic
+    garbage collector's full passes during a run: a long run makes a few, each of which would scan all of it
+    (~0.1 s apiece). Results are unaffected; the objects are handed back to the collector afterwards."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from app.cli.driver import run_recorded
     from app.experiment.scenarios import get_scenario
@@ -467,7 +481,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise UsageError(str(error)) from None
     try:
-        session = run_recorded(scenario, seed=args.seed, options=options)
+        with _frozen_heap():
+            session = run_recorded(scenario, seed=args.seed, options=options)
     except PlanError as error:
         raise UsageError(str(error)) from None
     except DivergenceError as error:

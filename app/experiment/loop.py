@@ -35,6 +35,16 @@ from sim import TWO_TARGETS, Arm, ArmConfig, CenterOutConfig, CenterOutEnv, TwoT
 # Independent streams of one session seed: the environment (subject, holds), the target order, the decoder.
 _STREAM_TARGETS, _STREAM_DECODER = 1, 2
 
+_LAPSE_KINDS = {kind.value: kind for kind in LapseKind}
+
+
+def _lapse_kind(value: str) -> LapseKind:
+    """``LapseKind(value)``, by a dict lookup for the known kinds (the enum's constructor is a few microseconds)."""
+    try:
+        return _LAPSE_KINDS[value]
+    except KeyError:
+        return LapseKind(value)  # raises its own ValueError
+
 
 def derived_seed(seed: int, stream: int) -> int:
     """A seed for one stream of a session, independent of the others (numpy SeedSequence)."""
@@ -257,8 +267,8 @@ def _run_trial(
         kernel_size=dec.kernel_size_,
         n_centers=dec.n_centers,
         lapse=bool(info["lapse"]),
-        lapse_kind=LapseKind(info["lapse_kind"]),
-        states=np.stack(states),
+        lapse_kind=_lapse_kind(info["lapse_kind"]),
+        states=np.array(states),  # the equal-length states stacked, as np.stack would, at a fraction of its cost
         actions=np.asarray(actions),
         td_errors=np.asarray(td_errors),
         infos=infos,

@@ -6,8 +6,9 @@ Written once per run, whole and atomically, by ``write_metrics`` when the sessio
 from __future__ import annotations
 
 import csv
+import io
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +44,12 @@ def _number(value: float) -> str:
     return "" if math.isnan(value) else repr(float(value))
 
 
+def _numbers(values: Iterable[float]) -> list[str]:
+    """``_number`` of each value, in one pass (a float's repr is "nan" exactly when it is NaN): a row's numbers
+    without a Python call per number, over the 5 x 10^4 of a long session's table."""
+    return ["" if text == "nan" else text for text in map(repr, map(float, values))]
+
+
 def metrics_row(
     record: TrialRecord,
     action_names: tuple[str, ...],
@@ -53,23 +60,48 @@ def metrics_row(
     """One row; ``attribution`` = (hindsight, causal) labels of a failed trial (``app.analysis.attribution``), else
     empty."""
     known = record.lapse_kind != NO_GROUND_TRUTH
-    recorded_success = record.recorded_success
-    return [
+    reward, td_error, *q, kernel_size = _numbers((record.reward, record.td_error, *record.q, record.kernel_size))
+    row = [
         str(record.trial),
         action_names[record.target],
         action_names[record.action],
-        _number(record.reward),
+        reward,
         str(int(record.success)),
-        _number(record.td_error),
-        *(_number(q) for q in record.q),
-        _number(record.kernel_size),
+        td_error,
+        *q,
+        kernel_size,
         "" if record.n_centers is None else str(record.n_centers),
         str(int(record.lapse)) if known else "",
         record.lapse_kind,
         str(record.steps),
         *attribution,
-        *([("" if recorded_success is None else str(int(recorded_success)))] if recorded else []),
     ]
+    if recorded:
+        recorded_success = record.recorded_success
+        row.append("" if recorded_success is None else str(int(recorded_success)))
+    return row
+
+
+def _csv_line(cells: list[str]) -> str:
+    """The line ``csv.writer(..., lineterminator="\\n")`` writes for ``cells``, joined here when it is plain: with no
+    comma, quote or line break in any cell (the table's numbers and names) the writer quotes nothing, and the
+    join is several times cheaper than its per-field scan over 10^4 rows."""
+    try:
+        line = ",".join(cells)
+    except TypeError:  # a cell that is not a string: the writer's str() of it
+        line = None
+    if (
+        line is not None
+        and len(cells) > 1  # the writer quotes a lone empty cell
+        and line.count(",") == len(cells) - 1
+        and '"' not in line
+        and "\n" not in line
+        and "\r" not in line
+    ):
+        return line + "\n"
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerow(cells)
+    return buffer.getvalue()
 
 
 def write_metrics(session: Session, path: Path, *, attribution: Any = None) -> None:
@@ -94,9 +126,9 @@ def write_table(
     the hindsight cells empty. Raises ``OutputError`` (one line naming the file) when the file cannot be written,
     e.g. on a full disk.
     """
+    lines = [_csv_line(metrics_columns(action_names, recorded=recorded))]
+    for record in records:
+        cells = attribution.cells(record.trial)
+        lines.append(_csv_line(metrics_row(record, action_names, recorded=recorded, attribution=cells)))
     with atomic_text(path, what="the metrics table") as handle:
-        writer = csv.writer(handle, lineterminator="\n")
-        writer.writerow(metrics_columns(action_names, recorded=recorded))
-        for record in records:
-            cells = attribution.cells(record.trial)
-            writer.writerow(metrics_row(record, action_names, recorded=recorded, attribution=cells))
+        handle.write("".join(lines))
