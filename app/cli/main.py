@@ -10,13 +10,15 @@ command imports what it needs when it runs, the scenario presets (which import `
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import gc
 import os
 import signal
 import sys
 import tempfile
 import threading
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
@@ -478,6 +480,18 @@ def cmd_scenarios() -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _frozen_heap() -> Iterator[None]:
+    """Keep what exists so far (mostly the imported modules' objects: torch alone has ~10^5) out of the cyclic
+    garbage collector's full passes during a run: a long run makes a few, each of which would scan all of it
+    (~0.1 s apiece). Results are unaffected; the objects are handed back to the collector afterwards."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from app.cli.driver import run_recorded
     from app.experiment.scenarios import get_scenario
@@ -492,7 +506,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     _check_inert_flags(given, scenario.decoder)
     try:
-        session = run_recorded(scenario, seed=args.seed, options=options)
+        with _frozen_heap():
+            session = run_recorded(scenario, seed=args.seed, options=options)
     except PlanError as error:
         raise UsageError(str(error)) from None
     except DivergenceError as error:
@@ -558,14 +573,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if recording.outcomes is not None:
         options = dataclasses.replace(options, recorded_outcomes=True)
     try:
-        session = run_recorded(
-            scenario,
-            seed=args.seed,
-            options=options,
-            loop=replay_loop(recording, seed=args.seed, decoder_settings=overrides),
-            action_names=recording.action_names,
-            description=describe_replay(recording, scenario),
-        )
+        with _frozen_heap():
+            session = run_recorded(
+                scenario,
+                seed=args.seed,
+                options=options,
+                loop=replay_loop(recording, seed=args.seed, decoder_settings=overrides),
+                action_names=recording.action_names,
+                description=describe_replay(recording, scenario),
+            )
     except PlanError as error:
         raise UsageError(str(error)) from None
     except DivergenceError as error:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +43,12 @@ def _number(value: float) -> str:
     return "" if math.isnan(value) else repr(float(value))
 
 
+def _numbers(values: Iterable[float]) -> list[str]:
+    """``_number`` of each value, in one pass (a float's repr is "nan" exactly when it is NaN): a row's numbers
+    without a Python call per number, over the 5 x 10^4 of a long session's table."""
+    return ["" if text == "nan" else text for text in map(repr, map(float, values))]
+
+
 def metrics_row(
     record: TrialRecord,
     action_names: tuple[str, ...],
@@ -53,23 +59,26 @@ def metrics_row(
     """One row; ``attribution`` = (hindsight, causal) labels of a failed trial (``app.analysis.attribution``), else
     empty."""
     known = record.lapse_kind != NO_GROUND_TRUTH
-    recorded_success = record.recorded_success
-    return [
+    reward, td_error, *q, kernel_size = _numbers((record.reward, record.td_error, *record.q, record.kernel_size))
+    row = [
         str(record.trial),
         action_names[record.target],
         action_names[record.action],
-        _number(record.reward),
+        reward,
         str(int(record.success)),
-        _number(record.td_error),
-        *(_number(q) for q in record.q),
-        _number(record.kernel_size),
+        td_error,
+        *q,
+        kernel_size,
         "" if record.n_centers is None else str(record.n_centers),
         str(int(record.lapse)) if known else "",
         record.lapse_kind,
         str(record.steps),
         *attribution,
-        *([("" if recorded_success is None else str(int(recorded_success)))] if recorded else []),
     ]
+    if recorded:
+        recorded_success = record.recorded_success
+        row.append("" if recorded_success is None else str(int(recorded_success)))
+    return row
 
 
 def write_metrics(session: Session, path: Path, *, attribution: Any = None) -> None:
@@ -97,6 +106,7 @@ def write_table(
     with atomic_text(path, what="the metrics table") as handle:
         writer = csv.writer(handle, lineterminator="\n")
         writer.writerow(metrics_columns(action_names, recorded=recorded))
-        for record in records:
-            cells = attribution.cells(record.trial)
-            writer.writerow(metrics_row(record, action_names, recorded=recorded, attribution=cells))
+        writer.writerows(
+            metrics_row(record, action_names, recorded=recorded, attribution=attribution.cells(record.trial))
+            for record in records
+        )
