@@ -35,7 +35,6 @@ import numpy as np
 import torch
 
 from checks import check_choice
-
 from decoder.base import Z_NORMALIZATIONS, OnlineDecoder, RunningMoments, check_int, check_real
 
 __all__ = ["LinearQ"]

@@ -13,8 +13,8 @@ The network (one or more hidden layers, linear output units, one per action):
 
 with f = tanh (default) or relu, z(x) the state z-scored by running statistics of the states learned from before
 (``normalization="zscore"``, the default, as in ``decoder.linear``), hidden weights drawn uniformly in
-+-1/sqrt(fan_in) from a generator seeded by ``seed`` (torch.nn.Linear's default range) and zero output weights (every Q value is 0 at
-the start, as for Q-KTD: the first act is action 0).
++-1/sqrt(fan_in) from a generator seeded by ``seed`` (torch.nn.Linear's default range) and zero output weights
+(every Q value is 0 at the start, as for Q-KTD: the first act is action 0).
 
 Updates are online, one per step, by the semi-gradient TD rule on all the weights theta (Sutton & Barto 2018,
 Sections 10.1 and 12.10); the gradient of Q_a(x) is computed by back-propagation, written out here so that one
@@ -40,7 +40,6 @@ import numpy as np
 import torch
 
 from checks import check_choice
-
 from decoder.base import Z_NORMALIZATIONS, OnlineDecoder, RunningMoments, check_device, check_int, check_real
 
 __all__ = ["ACTIVATIONS", "MLPQ"]

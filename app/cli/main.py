@@ -460,7 +460,9 @@ def _check_inert_flags(
         problems.append("--kernel-size-factor scales the lab rule only: add --kernel-size-rule lab")
     adaptive = settings.get("kernel_size", "adaptive") == "adaptive"
     if not adaptive and ("kernel_size_rule" in given or "kernel_size_factor" in given):
-        problems.append("--kernel-size-rule and --kernel-size-factor set the adaptive kernel size, not a fixed --kernel-size")
+        problems.append(
+            "--kernel-size-rule and --kernel-size-factor set the adaptive kernel size, not a fixed --kernel-size"
+        )
     decays = [DECODER_FLAGS[key] for key in ("epsilon_decay", "epsilon_decay_every") if key in given]
     if epsilon_decay_epochs:
         decays.append("--epsilon-decay-epochs")
@@ -761,9 +763,8 @@ def _report_comparison(args: argparse.Namespace) -> int:
 
 
 def cmd_live(args: argparse.Namespace) -> int:
-    from app.live.session import LiveConfig, run_live
-
     from app.experiment.scenarios import PAPER_DECODER
+    from app.live.session import LiveConfig, run_live
 
     options = _run_options(args)
     if args.nwb is not None:
