@@ -143,7 +143,6 @@ def test_default_options_leave_the_paper_decoder_unchanged() -> None:
     ("flags", "message"),
     [
         (["--kernel-size-factor", "0.5"], "--kernel-size-factor scales the lab rule only: add --kernel-size-rule lab"),
-        (["--kernel-size", "5", "--kernel-size-rule", "lab"], "not a fixed --kernel-size"),
         (["--epsilon-decay", "0.9"], "--epsilon-decay decays epsilon, which is 0 here (greedy): add --epsilon"),
         (["--epsilon-decay-every", "5", "--epsilon-decay", "0.5"], "decay epsilon, which is 0 here"),
     ],
@@ -156,8 +155,6 @@ def test_a_flag_the_other_settings_make_inert_is_refused_not_ignored(flags, mess
     assert message in capsys.readouterr().err and not metrics.exists()
     # With the setting that gives the flag its effect, the same flags run.
     fix = ["--epsilon", "0.1"] if "epsilon" in message else ["--kernel-size-rule", "lab"]
-    if "fixed" in message:
-        flags = flags[2:]
     assert main(["run", "--trials", "3", "--headless", "--metrics", str(metrics), *flags, *fix]) == 0
     assert metrics.exists()
 

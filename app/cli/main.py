@@ -451,18 +451,14 @@ def _decoder_overrides(args: argparse.Namespace) -> dict[str, object]:
 def _check_inert_flags(
     given: Mapping[str, object], settings: Mapping[str, object], *, epsilon_decay_epochs: int | None = None
 ) -> None:
-    """Refuse a decoder flag that the run's other settings make do nothing (it would be silently ignored).
+    """Refuse a decoder flag that the run's other settings make do nothing (it would be silently ignored); the lab
+    rule with a fixed kernel size is refused by Q-KTD itself.
 
     ``given``: the flags given (``_decoder_overrides``); ``settings``: the decoder settings the run ends up with (the
     scenario's or protocol's, overridden by the flags); ``epsilon_decay_epochs``: ``--epsilon-decay-epochs``."""
     problems = []
     if "kernel_size_factor" in given and settings.get("kernel_size_rule", "paper") != "lab":
         problems.append("--kernel-size-factor scales the lab rule only: add --kernel-size-rule lab")
-    adaptive = settings.get("kernel_size", "adaptive") == "adaptive"
-    if not adaptive and ("kernel_size_rule" in given or "kernel_size_factor" in given):
-        problems.append(
-            "--kernel-size-rule and --kernel-size-factor set the adaptive kernel size, not a fixed --kernel-size"
-        )
     decays = [DECODER_FLAGS[key] for key in ("epsilon_decay", "epsilon_decay_every") if key in given]
     if epsilon_decay_epochs:
         decays.append("--epsilon-decay-epochs")
