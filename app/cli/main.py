@@ -490,10 +490,24 @@ def _frozen_heap() -> Iterator[None]:
         gc.unfreeze()
 
 
+@contextlib.contextmanager
+def _collector_paused() -> Iterator[None]:
+    """The cyclic garbage collector off while a command's heavy modules import: they make ~10^5 long-lived objects
+    and almost no garbage, and the full passes over them it would make meanwhile cost ~0.1 s."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    from app.cli.driver import run_recorded
-    from app.experiment.scenarios import get_scenario
-    from decoder.qktd import DivergenceError
+    with _collector_paused():
+        from app.cli.driver import run_recorded
+        from app.experiment.scenarios import get_scenario
+        from decoder.qktd import DivergenceError
 
     scenario: Scenario = get_scenario(args.scenario)
     options = _run_options(args)
@@ -538,11 +552,12 @@ def _run_options(args: argparse.Namespace, *, inputs: Sequence[Path] = ()) -> Ru
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from app.cli.driver import describe_replay, run_recorded
-    from app.experiment.datasets import RecordingError, load_recording
-    from app.experiment.replay import replay_loop, replay_scenario, replay_summary_line
-    from app.viz.styles import check_action_count
-    from decoder.qktd import DivergenceError
+    with _collector_paused():
+        from app.cli.driver import describe_replay, run_recorded
+        from app.experiment.datasets import RecordingError, load_recording
+        from app.experiment.replay import replay_loop, replay_scenario, replay_summary_line
+        from app.viz.styles import check_action_count
+        from decoder.qktd import DivergenceError
 
     options = _run_options(args, inputs=[args.file])
     try:
@@ -964,10 +979,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def console() -> int:
     """The ``rlbmi`` console script: ``main``, then signals ignored while the interpreter shuts down (a Ctrl-C
-    in the atexit handlers of torch would print a traceback after the run has ended cleanly)."""
+    in the atexit handlers of torch would print a traceback after the run has ended cleanly) and the heap frozen."""
     code = main()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    gc.freeze()  # the interpreter's last collection at exit would scan every object (~0.06 s) of a process ending
     return code
 
 
