@@ -183,12 +183,6 @@ def check_int(name: str, value: Any, *, low: int) -> int:
     return int(value)
 
 
-Z_NORMALIZATIONS = ("none", "zscore")
-"""Input normalizations of the decoders with running statistics (``linear``, ``mlp``): the raw state, or the state
-z-scored per unit by the running mean and standard deviation of the states learned from before it (their default).
-Q-KTD's own are ``decoder.qktd.NORMALIZATIONS`` (none, minmax)."""
-
-
 def check_bool(name: str, value: Any) -> bool:
     if not isinstance(value, bool | np.bool_):
         raise ValueError(f"{name} must be True or False, got {value!r}")

@@ -35,7 +35,8 @@ import numpy as np
 import torch
 
 from checks import check_choice
-from decoder.base import Z_NORMALIZATIONS, OnlineDecoder, RunningMoments, check_int, check_real
+from decoder.base import OnlineDecoder, RunningMoments, check_int, check_real
+from decoder.names import Z_NORMALIZATIONS
 
 __all__ = ["LinearQ"]
 

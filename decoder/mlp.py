@@ -40,11 +40,10 @@ import numpy as np
 import torch
 
 from checks import check_choice
-from decoder.base import Z_NORMALIZATIONS, OnlineDecoder, RunningMoments, check_device, check_int, check_real
+from decoder.base import OnlineDecoder, RunningMoments, check_device, check_int, check_real
+from decoder.names import ACTIVATIONS, Z_NORMALIZATIONS
 
-__all__ = ["ACTIVATIONS", "MLPQ"]
-
-ACTIVATIONS = ("tanh", "relu")
+__all__ = ["MLPQ"]
 
 
 class MLPQ(OnlineDecoder):

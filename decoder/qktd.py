@@ -80,15 +80,9 @@ from checks import check_choice as _check_choice
 from checks import check_int as _check_int
 from checks import check_real as _check_real
 from decoder.base import Decoder, as_float_array, rng_state_from_strings, rng_state_to_strings
+from decoder.names import KERNEL_SIZE_RULES, QKTD_NORMALIZATIONS, TIE_BREAKING
 
-__all__ = ["KERNEL_SIZE_RULES", "NORMALIZATIONS", "QKTD", "TIE_BREAKING"]
-
-KERNEL_SIZE_RULES = ("paper", "lab")
-"""Rules of the adaptive kernel size (module docstring)."""
-TIE_BREAKING = ("lowest", "random")
-"""How the greedy action is chosen among equal maxima of Q."""
-NORMALIZATIONS = ("none", "minmax")
-"""Input normalizations: none (the paper) or per-state min-max to [-1, 1] (the lab's code)."""
+__all__ = ["QKTD"]
 
 _FORMAT_VERSION = 1
 # Elements of one (states x centres) block in q_values; bounds the temporary memory to ~128 MiB in float64.
@@ -218,7 +212,7 @@ class QKTD(Decoder):
         self.tie_breaking = _check_choice("tie_breaking", tie_breaking, TIE_BREAKING)
         self.epsilon_decay = _check_real("epsilon_decay", epsilon_decay, low=0.0, high=1.0, low_open=True)
         self.epsilon_decay_every = _check_int("epsilon_decay_every", epsilon_decay_every, low=0)
-        self.normalization = _check_choice("normalization", normalization, NORMALIZATIONS)
+        self.normalization = _check_choice("normalization", normalization, QKTD_NORMALIZATIONS)
         self._lab = self.kernel_size_rule == "lab"
         self._reset()
 

@@ -26,7 +26,14 @@ from app.cli.options import RunOptions
 from app.cli.signals import StopNow, install_startup_handlers
 from app.experiment.outputs import OutputError, PlanError, check_outputs, viewer_url
 from checks import MAX_TRIALS, STEP_SIZE_MAX, parse_int, parse_real
-from decoder.names import DECODER_NAMES, DEFAULT_DECODER
+from decoder.names import (
+    ACTIVATIONS,
+    DECODER_NAMES,
+    DEFAULT_DECODER,
+    KERNEL_SIZE_RULES,
+    NORMALIZATIONS,
+    TIE_BREAKING,
+)
 
 if TYPE_CHECKING:
     from app.experiment.scenarios import Scenario
@@ -197,21 +204,21 @@ def add_decoder_args(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--quantization", type=nonnegative_float, help="QKLMS merge distance in Hz; 0 = off (paper)")
     group.add_argument("--epsilon", type=unit_float, help="exploration rate; 0 = greedy (paper)")
     group.add_argument("--hidden-sizes", type=layer_sizes, help="mlp: units per hidden layer, e.g. 16 or 32,16")
-    group.add_argument("--activation", choices=("tanh", "relu"), help="mlp: hidden activation (default tanh)")
+    group.add_argument("--activation", choices=ACTIVATIONS, help="mlp: hidden activation (default tanh)")
     group.add_argument("--replay-size", type=nonnegative_int, help="mlp: experience replay buffer (extension; 0 = off)")
     group.add_argument("--shrinkage", type=unit_float, help="supervised: LDA covariance shrinkage in [0, 1] (0.1)")
     group.add_argument(
         "--kernel-size-rule",
-        choices=("paper", "lab"),
+        choices=KERNEL_SIZE_RULES,
         help="adaptive kernel size: paper (default) or lab (factor x RMS distance from the state to the dictionary)",
     )
     group.add_argument("--kernel-size-factor", type=positive_float, help="factor of the lab rule (lab: 0.3)")
-    group.add_argument("--tie-breaking", choices=("lowest", "random"), help="greedy ties: lowest (default) or random")
+    group.add_argument("--tie-breaking", choices=TIE_BREAKING, help="greedy ties: lowest (default) or random")
     group.add_argument("--epsilon-decay", type=unit_float, help="factor applied to epsilon at each decay (1 = none)")
     group.add_argument("--epsilon-decay-every", type=positive_int, help="decay epsilon after every N trials learned")
     group.add_argument(
         "--normalization",
-        choices=("none", "minmax", "zscore"),
+        choices=NORMALIZATIONS,
         help="input: none (the paper's Q-KTD), minmax (qktd: each trial's state to [-1, 1], the lab's code) or zscore "
         "(linear, mlp: running z-score, their default)",
     )

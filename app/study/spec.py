@@ -30,7 +30,7 @@ from app.experiment.datasets import FORMATS
 from app.experiment.loop import make_decoder
 from app.experiment.scenarios import DECODER_NAME, PAPER_DECODER, SCENARIOS, Scenario, get_scenario
 from checks import MAX_TRIALS, STEP_SIZE_MAX
-from decoder.names import DECODER_NAMES
+from decoder.names import ACTIVATIONS, DECODER_NAMES, KERNEL_SIZE_RULES, NORMALIZATIONS, TIE_BREAKING
 
 SCENARIO, RECORDING = "scenario", "recording"
 """``RunKey.source_kind``: a simulated scenario (closed loop) or a recorded session (replay)."""
@@ -169,13 +169,13 @@ DECODER_SETTINGS: dict[str, Setting] = {
     "epsilon": Setting(_unit, BOTH, True, "exploration rate in [0, 1]"),
     DECODER_NAME: Setting(_choice(*DECODER_NAMES), BOTH, True, "the decoder: " + ", ".join(DECODER_NAMES)),
     "hidden_sizes": Setting(_layer_sizes, BOTH, True, "mlp: units per hidden layer, e.g. 16 or [32, 16]"),
-    "activation": Setting(_choice("tanh", "relu"), BOTH, True, "mlp: hidden activation"),
-    "normalization": Setting(_choice("none", "minmax", "zscore"), BOTH, True, "input normalization"),
+    "activation": Setting(_choice(*ACTIVATIONS), BOTH, True, "mlp: hidden activation"),
+    "normalization": Setting(_choice(*NORMALIZATIONS), BOTH, True, "input normalization"),
     "replay_size": Setting(_whole_nonnegative, BOTH, True, "mlp: experience replay buffer, 0 = off"),
     "shrinkage": Setting(_unit, BOTH, True, "supervised: LDA covariance shrinkage in [0, 1]"),
-    "kernel_size_rule": Setting(_choice("paper", "lab"), BOTH, True, "adaptive kernel size rule"),
+    "kernel_size_rule": Setting(_choice(*KERNEL_SIZE_RULES), BOTH, True, "adaptive kernel size rule"),
     "kernel_size_factor": Setting(_positive, BOTH, True, "factor of the lab rule"),
-    "tie_breaking": Setting(_choice("lowest", "random"), BOTH, True, "greedy ties"),
+    "tie_breaking": Setting(_choice(*TIE_BREAKING), BOTH, True, "greedy ties"),
     "epsilon_decay": Setting(_unit, BOTH, True, "factor applied to epsilon at each decay"),
     "epsilon_decay_every": Setting(_whole_positive, BOTH, True, "decay epsilon after every N trials learned"),
 }
