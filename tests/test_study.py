@@ -336,3 +336,31 @@ def test_run_key_order_is_the_sort_key() -> None:
     assert sorted(keys, key=RunKey.sort_key)[0] == RunKey("a", "x", 2)
     assert SCENARIO != RECORDING
     assert failed_run("e")["status"] == FAILED
+
+
+def test_duckdb_joins_the_trials_to_their_grid_values_as_the_readme_shows(tmp_path: Path, capsys) -> None:
+    duckdb = pytest.importorskip("duckdb")
+    spec = spec_from_args(scenarios=["paper-exp1"], recordings=[], seeds="0-2", grid=["step_size=0.1,0.5"])
+    folder = StudyDir(tmp_path / "s")
+    folder.prepare(spec)
+    results = _results(spec, [t.key for t in spec.tasks()])
+    for result in results:  # the runs at step_size 0.5 succeed on their second trial, those at 0.1 never
+        for row in result.trials:
+            row["success"] = result.key.condition == "step_size=0.5" and row["trial"] == 2
+    folder.write_batch(spec, results)
+    runs, trials = folder.consolidate(spec)
+    query = f"""
+        SELECT r.step_size, count(*) AS trials, avg(t.success::INTEGER) AS success
+        FROM '{folder.trials_path}' t JOIN '{folder.runs_path}' r USING (source, condition, seed)
+        GROUP BY r.step_size ORDER BY r.step_size"""
+    assert duckdb.sql(query).fetchall() == [(0.1, 6, 0.0), (0.5, 6, 0.5)]  # 3 seeds x 2 trials per condition
+    # The README's form: rlbmi study query, with the tables as views.
+    from app.cli.main import main
+
+    assert main(["study", "query", str(tmp_path / "s"), query.replace(f"'{folder.trials_path}'", "trials")
+                 .replace(f"'{folder.runs_path}'", "runs")]) == 0  # fmt: skip
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split() for line in lines[-2:]] == [["0.1", "6", "0"], ["0.5", "6", "0.5"]]
+    # The same counts from the tables themselves.
+    frame = trials.to_pandas().merge(runs.to_pandas(), on=["source", "condition", "seed"])
+    assert frame.groupby("step_size").size().to_dict() == {0.1: 6, 0.5: 6}
