@@ -235,15 +235,21 @@ def test_the_dictionary_grows_by_doubling() -> None:
     assert capacities == {64, 128, 256, 512, 1024}
 
 
+def _two_trained_alike(states: np.ndarray) -> tuple[QKTD, QKTD]:
+    """Two Q-KTD decoders (quantized) that learned the same ``states``: one to exercise a cache, one fresh."""
+    pair = QKTD(n_actions=2, quantization=0.3), QKTD(n_actions=2, quantization=0.3)
+    for dec in pair:
+        for x in states:
+            dec.update(x, int(x[0] > 0), 1.0)
+    return pair
+
+
 def test_the_kernel_sum_act_keeps_is_never_stale() -> None:
     # act caches the state's kernel sum for the update that follows; the results must be those of an update
     # computed afresh, whether the update is on the same state, on another one, or after an update in between.
     rng = np.random.default_rng(8)
     warm = rng.normal(size=(10, 4))
-    cached, fresh = QKTD(n_actions=2, quantization=0.3), QKTD(n_actions=2, quantization=0.3)
-    for dec in (cached, fresh):
-        for x in warm:
-            dec.update(x, int(x[0] > 0), 1.0)
+    cached, fresh = _two_trained_alike(warm)
     x, y = rng.normal(size=4), rng.normal(size=4)
     action = cached.act(x)
     assert cached.update(x, action, 1.0) == fresh.update(x, action, 1.0)  # same state: the cached sum
@@ -262,10 +268,7 @@ def test_a_state_changed_in_place_is_validated_and_evaluated_again() -> None:
     # shape or dtype) between the calls is checked and evaluated afresh, with the same errors as a new array.
     rng = np.random.default_rng(9)
     warm = rng.normal(size=(6, 4))
-    dec, fresh = QKTD(n_actions=2, quantization=0.3), QKTD(n_actions=2, quantization=0.3)
-    for d in (dec, fresh):
-        for x in warm:
-            d.update(x, int(x[0] > 0), 1.0)
+    dec, fresh = _two_trained_alike(warm)
     x = rng.normal(size=4)
     dec.q_of(x)
     x[1] += 1.0
