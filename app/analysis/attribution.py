@@ -1252,6 +1252,20 @@ def _none_share(u: np.ndarray, weights: np.ndarray, spread: float, n_eff: float,
 
 
 # --------------------------------------------------------------------------- a whole session
+def _session_inputs(
+    states: Any, targets: Any, success: Any, form: str, trials: Any
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, np.ndarray]:
+    """A session's arrays checked: (states (n, d), targets (n,), success (n,), form, trial numbers (n,), 1..n by
+    default)."""
+    x = _as_states(states)
+    y = _as_targets(targets, len(x))
+    ok = _as_success(success, len(x))
+    numbers = np.arange(1, len(x) + 1) if trials is None else np.asarray(trials, dtype=np.int64)
+    if numbers.shape != (len(x),):
+        raise ValueError(f"trials must have one entry per state ({len(x)}), got shape {numbers.shape}")
+    return x, y, ok, _check_form(form), numbers
+
+
 def attribute_failures(
     states: Any,
     targets: Any,
@@ -1267,13 +1281,7 @@ def attribute_failures(
     ``states`` (n, d), ``targets`` (n,) assigned target indices, ``success`` (n,) bools, ``trials`` (n,) trial
     numbers (default 1..n). Hindsight: the references of trial t are all other trials; causal: trials before t.
     """
-    x = _as_states(states)
-    y = _as_targets(targets, len(x))
-    ok = _as_success(success, len(x))
-    form = _check_form(form)
-    numbers = np.arange(1, len(x) + 1) if trials is None else np.asarray(trials, dtype=np.int64)
-    if numbers.shape != (len(x),):
-        raise ValueError(f"trials must have one entry per state ({len(x)}), got shape {numbers.shape}")
+    x, y, ok, form, numbers = _session_inputs(states, targets, success, form, trials)
     min_states = _check_min_states(min_states_per_target)
     tau = _check_positive("time_constant_trials", time_constant_trials)
     if form == "causal":
@@ -1312,11 +1320,7 @@ def reference_attribute_failures(
     """``attribute_failures`` in the batch form (``attribute_state`` per failure on its window's references,
     three trimmed fits each, steps 1-4): the implementation the incremental form replaced, kept as its reference
     (tests, ``benchmarks/attribution.py --compare``). O(window^2) per failure."""
-    x = _as_states(states)
-    y = _as_targets(targets, len(x))
-    ok = _as_success(success, len(x))
-    form = _check_form(form)
-    numbers = np.arange(1, len(x) + 1) if trials is None else np.asarray(trials, dtype=np.int64)
+    x, y, ok, form, numbers = _session_inputs(states, targets, success, form, trials)
     out = []
     for i in np.flatnonzero(~ok):
         near = np.flatnonzero(np.abs(numbers - numbers[i]) <= REFERENCE_WINDOW_TRIALS)
