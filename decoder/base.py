@@ -273,18 +273,36 @@ class RunningMoments:
         self.m2 = None if state["m2"] is None else torch.as_tensor(state["m2"]).double().numpy().copy()
 
 
+def as_state_batch(states: Any, dim: int | None, name: str = "states") -> np.ndarray:
+    """``states`` as a checked (n, d) float array: one state (d,) of a decoder of dimension ``dim`` becomes (1, d);
+    a clear ``ValueError`` names a wrong shape, a dimension other than ``dim`` (None: any) or NaN / inf."""
+    array = as_float_array(states, name)
+    if array.ndim == 1 and dim is not None and array.shape[0] == dim:
+        array = array[None, :]
+    if array.ndim != 2:
+        raise ValueError(f"{name} must be a (n, d) array, got shape {array.shape}")
+    if dim is not None and array.shape[1] != dim:
+        raise ValueError(f"{name} have dimension {array.shape[1]}, the decoder's states have {dim}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"{name} contain NaN or infinite values")
+    return array
+
+
 class OnlineDecoder(Decoder):
     """What the non-kernel decoders share: validated inputs, epsilon-greedy acts, checkpoints.
 
     A subclass sets ``self._dim`` (None until the first state), ``self._rng`` (``_new_rng(seed)``) and
-    ``self.epsilon`` in its constructor, and implements ``_q(x)`` (one validated state), ``q_values``,
-    ``_learned_state`` / ``_load_learned_state`` (what it has learned, as tensors and plain values).
+    ``self.epsilon`` in its constructor, keeps ``self._traces`` (None between trials) and ``self._n_states`` (states
+    learned from), and implements ``_q(x)`` (one validated state), ``q_values``, ``_learned_state`` /
+    ``_load_learned_state`` (what it has learned, as tensors and plain values).
     """
 
     epsilon: float = 0.0
     seed: int | None = None
     _dim: int | None = None
     _rng: np.random.Generator
+    _traces: Any = None
+    _n_states: int = 0
 
     @staticmethod
     def _new_rng(seed: int | None) -> np.random.Generator:
@@ -293,6 +311,14 @@ class OnlineDecoder(Decoder):
     @property
     def n_features(self) -> int | None:
         return self._dim
+
+    @property
+    def in_trial(self) -> bool:
+        return self._traces is not None
+
+    @property
+    def n_states_seen(self) -> int:
+        return self._n_states
 
     # ------------------------------------------------------------- validation
     def _as_state(self, state: Any, *, name: str = "state") -> np.ndarray:
@@ -308,16 +334,7 @@ class OnlineDecoder(Decoder):
         return array
 
     def _as_states(self, states: Any, *, name: str = "states") -> np.ndarray:
-        array = as_float_array(states, name)
-        if array.ndim == 1 and self._dim is not None and array.shape[0] == self._dim:
-            array = array[None, :]
-        if array.ndim != 2:
-            raise ValueError(f"{name} must be a (n, d) array, got shape {array.shape}")
-        if self._dim is not None and array.shape[1] != self._dim:
-            raise ValueError(f"{name} have dimension {array.shape[1]}, the decoder's states have {self._dim}")
-        if not np.isfinite(array).all():
-            raise ValueError(f"{name} contain NaN or infinite values")
-        return array
+        return as_state_batch(states, self._dim, name)
 
     def _check_step(self, state: Any, action: Any, reward: Any, next_state: Any, terminal: Any):
         """The validated (x, action, reward, x_next or None) of a ``learn_step``, before any state changes."""

@@ -91,14 +91,6 @@ class LinearQ(OnlineDecoder):
         )
 
     @property
-    def in_trial(self) -> bool:
-        return self._traces is not None
-
-    @property
-    def n_states_seen(self) -> int:
-        return self._n_states
-
-    @property
     def weights(self) -> np.ndarray:
         """w, (n_actions, d + 1) float64 copy (the last column is the bias); zeros before the first state."""
         d = self._dim or 0

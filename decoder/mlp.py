@@ -122,14 +122,6 @@ class MLPQ(OnlineDecoder):
         )
 
     @property
-    def in_trial(self) -> bool:
-        return self._traces is not None
-
-    @property
-    def n_states_seen(self) -> int:
-        return self._n_states
-
-    @property
     def parameters(self) -> list[np.ndarray]:
         """[W_1, b_1, ..., W_o, b_o] as float64 copies (empty before the first state)."""
         return [p.double().cpu().numpy().copy() for p in self._params]

@@ -79,7 +79,7 @@ import torch
 from checks import check_choice as _check_choice
 from checks import check_int as _check_int
 from checks import check_real as _check_real
-from decoder.base import Decoder, as_float_array, rng_state_from_strings, rng_state_to_strings
+from decoder.base import Decoder, as_float_array, as_state_batch, rng_state_from_strings, rng_state_to_strings
 from decoder.names import KERNEL_SIZE_RULES, QKTD_NORMALIZATIONS, TIE_BREAKING
 
 __all__ = ["QKTD"]
@@ -379,15 +379,7 @@ class QKTD(Decoder):
         return live[1], live[2], live[3]
 
     def _as_states(self, states: Any, *, name: str = "states") -> np.ndarray:
-        array = as_float_array(states, name)
-        if array.ndim == 1 and self._dim is not None and array.shape[0] == self._dim:
-            array = array[None, :]
-        if array.ndim != 2:
-            raise ValueError(f"{name} must be a (n, d) array, got shape {array.shape}")
-        if self._dim is not None and array.shape[1] != self._dim:
-            raise ValueError(f"{name} have dimension {array.shape[1]}, the decoder's states have {self._dim}")
-        if not np.isfinite(array).all():
-            raise ValueError(f"{name} contain NaN or infinite values")
+        array = as_state_batch(states, self._dim, name)
         if self.normalization == "minmax" and array.size:
             array = _minmax(array)
         return array
