@@ -71,6 +71,25 @@ class Decoder(abc.ABC):
             raise ValueError(f"{name} must be finite, got {value}")
         return value
 
+    def _as_state(self, state: Any, *, name: str = "state") -> np.ndarray:
+        """One state, checked (and normalized) as the decoder takes it; a clear ``ValueError`` otherwise."""
+        raise NotImplementedError
+
+    def _check_step(self, state: Any, action: Any, reward: Any, next_state: Any, terminal: Any):
+        """The validated (x, action, reward, x_next or None) of a ``learn_step``, before any state changes
+        (``_as_state``: the decoder's own check of one state)."""
+        x = self._as_state(state)
+        action = self._check_action(action)
+        reward = self._check_reward(reward)
+        if not isinstance(terminal, bool | np.bool_):
+            raise ValueError(f"terminal must be a bool, got {terminal!r}")
+        if next_state is None and not terminal:
+            raise ValueError("next_state is required unless terminal=True")
+        x_next = self._as_state(next_state, name="next_state") if next_state is not None else None
+        if x_next is not None and x_next.shape != x.shape:
+            raise ValueError(f"next_state has dimension {x_next.shape[0]}, state has {x.shape[0]}")
+        return x, action, reward, x_next
+
     # ------------------------------------------------------------ required
     @property
     @abc.abstractmethod
@@ -335,20 +354,6 @@ class OnlineDecoder(Decoder):
 
     def _as_states(self, states: Any, *, name: str = "states") -> np.ndarray:
         return as_state_batch(states, self._dim, name)
-
-    def _check_step(self, state: Any, action: Any, reward: Any, next_state: Any, terminal: Any):
-        """The validated (x, action, reward, x_next or None) of a ``learn_step``, before any state changes."""
-        x = self._as_state(state)
-        action = self._check_action(action)
-        reward = self._check_reward(reward)
-        if not isinstance(terminal, bool | np.bool_):
-            raise ValueError(f"terminal must be a bool, got {terminal!r}")
-        if next_state is None and not terminal:
-            raise ValueError("next_state is required unless terminal=True")
-        x_next = self._as_state(next_state, name="next_state") if next_state is not None else None
-        if x_next is not None and x_next.shape != x.shape:
-            raise ValueError(f"next_state has dimension {x_next.shape[0]}, state has {x.shape[0]}")
-        return x, action, reward, x_next
 
     # ------------------------------------------------------------- acting
     @abc.abstractmethod

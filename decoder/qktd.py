@@ -528,16 +528,7 @@ class QKTD(Decoder):
         Values come from the decoder as it was when the trial began; the trial's states enter the dictionary
         when it ends, with coefficients eta * sum_{t>=k} lambda^(t-k) e_TD(t).
         """
-        x = self._as_state(state)
-        action = self._check_action(action)
-        reward = self._check_reward(reward)
-        if not isinstance(terminal, bool | np.bool_):
-            raise ValueError(f"terminal must be a bool, got {terminal!r}")
-        if next_state is None and not terminal:
-            raise ValueError("next_state is required unless terminal=True")
-        x_next = self._as_state(next_state, name="next_state") if next_state is not None else None
-        if x_next is not None and x_next.shape != x.shape:
-            raise ValueError(f"next_state has dimension {x_next.shape[0]}, state has {x.shape[0]}")
+        x, action, reward, x_next = self._check_step(state, action, reward, next_state, terminal)
         if self._dim is None:
             self._dim = x.shape[0]
         # x first: after act(x) its kernel sum is cached; x_next's stays cached for the next step's act.
