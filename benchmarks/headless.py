@@ -75,6 +75,11 @@ def decoder_floor(states: np.ndarray, targets: np.ndarray, settings: dict, n_act
     return time.perf_counter() - start
 
 
+def against(value: float, limit: float, unit: str) -> str:
+    """`` (target <= LIMIT UNIT: met)`` or ``... MISSED``: each figure says where it stands against issue 12's."""
+    return f" (target <= {limit:g}{unit}: {'met' if value <= limit else 'MISSED'})"
+
+
 def load() -> str:
     return "load average " + " ".join(f"{v:.2f}" for v in os.getloadavg())
 
@@ -134,10 +139,14 @@ def main() -> None:
         seconds, floor = replay_in_process(npz, folder / "warm.csv")  # warm: imports, first calls
         seconds, floor = replay_in_process(npz, folder / "replay.csv")
         print(f"replay 800 trials x 98 units x 8 targets, headless with the table ({load()}):")
-        print(f"  in-process {seconds * 1e3:.0f} ms, floor (decoder only) {floor * 1e3:.0f} ms: {seconds / floor:.2f}x")
+        print(
+            f"  in-process {seconds * 1e3:.0f} ms, floor (decoder only) {floor * 1e3:.0f} ms: {seconds / floor:.2f}x"
+            + against(seconds / floor, 3.0, "x")
+        )
         if not args.skip_cli:
             wall, cpu, _, _ = cli(["replay", str(npz), "--headless", "--metrics", str(folder / "cli.csv")])
-            print(f"  command line {wall:.2f} s wall, {cpu:.2f} s user+sys ({cpu / wall:.2f}x wall) ({load()})")
+            print(f"  command line {wall:.2f} s wall{against(wall, 3.0, ' s')}, {cpu:.2f} s user+sys")
+            print(f"  user+sys {cpu / wall:.2f}x wall{against(cpu / wall, 1.2, 'x')} ({load()})")
 
         # ---------------------------------------------------------------- paper-exp2, second and later sessions
         scenario = SCENARIOS["paper-exp2"]
@@ -156,7 +165,8 @@ def main() -> None:
         print(f"paper-exp2 headless in one process ({load()}):")
         print(
             f"  first session {first * 1e3:.1f} ms; later ones median {np.median(times) * 1e3:.1f} ms "
-            f"(max {max(times) * 1e3:.1f}), floor median {np.median(floors) * 1e3:.1f} ms"
+            f"(max {max(times) * 1e3:.1f}){against(float(np.median(times)) * 1e3, 30.0, ' ms')}, "
+            f"floor median {np.median(floors) * 1e3:.1f} ms"
         )
 
         # ---------------------------------------------------------------- long-session
@@ -167,7 +177,8 @@ def main() -> None:
                 ["run", "--scenario", "long-session", "--seed", "0", "--headless", "--metrics", str(table)]
             )
             print(f"long-session, {long_session.n_trials} trials, headless with the table ({load()}):")
-            print(f"  command line {wall:.2f} s wall, {cpu:.2f} s user+sys, peak RSS {peak:.0f} MB")
+            print(f"  command line {wall:.2f} s wall{against(wall, 5.0, ' s')}, {cpu:.2f} s user+sys")
+            print(f"  peak RSS {peak:.0f} MB{against(peak, 300.0, ' MB')}")
         session = run_session(long_session, seed=0)
         states, targets, success, numbers = session_arrays(session)
         floor = decoder_floor(states, targets, long_session.decoder, 2, seed=session.decoder.seed or 0)
