@@ -387,8 +387,13 @@ def _weighted_medians(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """(m,) weighted median of ``values`` (n,) under each row of ``weights`` (m, n): the smallest value at
     which the cumulative weight reaches half."""
     order = values.argsort(kind="stable")
-    cumulative = weights[:, order].cumsum(axis=1)
-    return values[order][(cumulative >= 0.5 * cumulative[:, -1:]).argmax(axis=1)]
+    return _reaching_half(values[order], weights[:, order].cumsum(axis=1))
+
+
+def _reaching_half(ordered: np.ndarray, cumulative: np.ndarray) -> np.ndarray:
+    """(m,) the first of the sorted ``ordered`` values (n,) at which each row of ``cumulative`` (m, n), the
+    cumulative weights in that order, reaches half its total: the weighted medians."""
+    return ordered[(cumulative >= 0.5 * cumulative[:, -1:]).argmax(axis=1)]
 
 
 def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
@@ -412,8 +417,7 @@ def _time_weighted_medians(values: np.ndarray, trials: np.ndarray, at: np.ndarra
     """(m,) ``_weighted_medians`` of ``values`` (n,) at trials ``trials`` under the time weights at each of ``at``
     (m,): the weights are made directly in the values' sorted order (no (m, n) reordering copy)."""
     order = values.argsort(kind="stable")
-    cumulative = _time_weights(at, trials[order], tau).cumsum(axis=1)
-    return values[order][(cumulative >= 0.5 * cumulative[:, -1:]).argmax(axis=1)]
+    return _reaching_half(values[order], _time_weights(at, trials[order], tau).cumsum(axis=1))
 
 
 def ledoit_wolf_covariance(residuals: np.ndarray) -> np.ndarray:
@@ -597,16 +601,11 @@ def attribute_state(
     return _verdict(trial, target, form, float(z[0] / typical), spread, n_eff, int(competitor[0]), n_refs)
 
 
-def _t_logpdf(u: float, dof: float, loc: float, scale: float) -> float:
-    """log density of Student's t with ``dof`` degrees of freedom at ``u`` (scipy.stats.t.logpdf, written out:
-    scipy's per-call overhead is most of a failure's cost in the incremental form)."""
-    return _t_logpdfs(u, dof, (loc,), scale)[0]
-
-
 def _t_logpdfs(u: float, dof: float, locs: tuple[float, ...], scale: float) -> tuple[float, ...]:
-    """``_t_logpdf`` at each of ``locs``: lgamma((dof + 1) / 2) - lgamma(dof / 2) - log(dof pi) / 2 - log(scale)
-    - (dof + 1) / 2 log1p(r^2 / dof), r = (u - loc) / scale, summed left to right; the terms that do not depend on
-    the location computed once."""
+    """log density of Student's t with ``dof`` degrees of freedom at ``u``, for each location of ``locs``
+    (scipy.stats.t.logpdf, written out: scipy's per-call overhead is most of a failure's cost in the incremental
+    form): lgamma((dof + 1) / 2) - lgamma(dof / 2) - log(dof pi) / 2 - log(scale) - (dof + 1) / 2 log1p(r^2 / dof),
+    r = (u - loc) / scale, summed left to right; the terms that do not depend on the location computed once."""
     constant = math.lgamma(0.5 * (dof + 1.0)) - math.lgamma(0.5 * dof) - 0.5 * math.log(dof * math.pi) - math.log(scale)
     out = []
     for loc in locs:
