@@ -877,7 +877,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.decoders is not None:
         return _report_comparison(args)
 
-    rerun = [args.scenario, args.seed, args.trials, args.trial, *_decoder_overrides(args).values()]
+    given = _decoder_overrides(args)  # checked once, for every branch below
+    rerun = [args.scenario, args.seed, args.trials, args.trial, *given.values()]
     if args.metrics is not None and any(value is not None for value in rerun):
         raise UsageError(
             "--metrics draws Fig. 2 from a table; --scenario, --seed, --trials, --trial and the decoder flags "
@@ -895,12 +896,10 @@ def cmd_report(args: argparse.Namespace) -> int:
             recording = load_recording(args.replay)
         except RecordingError as error:
             raise UsageError(str(error)) from None
-        given = _decoder_overrides(args)
         scenario = replay_scenario(recording, decoder=given)
         _check_inert_flags(given, scenario.decoder)
     elif args.metrics is None:
         try:
-            given = _decoder_overrides(args)
             scenario = get_scenario(args.scenario or "paper-exp2").with_overrides(n_trials=args.trials, decoder=given)
         except ValueError as error:
             raise UsageError(str(error)) from None
