@@ -154,19 +154,25 @@ def test_run_does_not_import_ray(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------- a run's row = rlbmi run
-def test_run_row_equals_rlbmi_run(tmp_path: Path) -> None:
-    """The study's run of (lapses, kernel_size 5, 30 trials, seed 3) is what ``rlbmi run`` reports for it."""
-    spec = spec_from_args(scenarios=["lapses"], recordings=[], seeds="3", grid=["kernel_size=5", "trials=30"])
-    (task,) = spec.tasks()
+def _study_run_and_rlbmi_run(
+    tmp_path: Path, scenario: str, seed: int, grid: list[str], flags: list[str]
+) -> tuple[RunResult, subprocess.CompletedProcess[str], pd.DataFrame]:
+    """The study worker's run of (``scenario``, ``grid``, ``seed``), and ``rlbmi run`` of the same with ``flags``
+    (its process and its metrics table): both must have succeeded."""
+    (task,) = spec_from_args(scenarios=[scenario], recordings=[], seeds=str(seed), grid=grid).tasks()
     result = StudyWorker().run(task)
     assert result.run["status"] == OK, result.run
     table = tmp_path / "m.csv"
-    cli = rlbmi(
-        "run", "--scenario", "lapses", "--seed", "3", "--trials", "30", "--kernel-size", "5", "--headless",
-        "--metrics", str(table),
-    )  # fmt: skip
+    cli = rlbmi("run", "--scenario", scenario, "--seed", str(seed), *flags, "--headless", "--metrics", str(table))
     assert cli.returncode == 0, cli.stderr
-    csv = pd.read_csv(table, keep_default_na=True)
+    return result, cli, pd.read_csv(table)
+
+
+def test_run_row_equals_rlbmi_run(tmp_path: Path) -> None:
+    """The study's run of (lapses, kernel_size 5, 30 trials, seed 3) is what ``rlbmi run`` reports for it."""
+    result, cli, csv = _study_run_and_rlbmi_run(
+        tmp_path, "lapses", 3, ["kernel_size=5", "trials=30"], ["--trials", "30", "--kernel-size", "5"]
+    )
     ours = pd.DataFrame(result.trials)
     assert list(ours.columns) == list(csv.columns)
     assert len(ours) == len(csv) == 30
@@ -210,18 +216,10 @@ def test_the_decoder_and_its_flags_are_grid_keys(tmp_path: Path) -> None:
 
 
 def test_an_mlp_run_row_equals_rlbmi_run_with_that_decoder(tmp_path: Path) -> None:
-    spec = spec_from_args(scenarios=["paper-exp1"], recordings=[], seeds="2", grid=["decoder=mlp", "epsilon=0.1"])
-    (task,) = spec.tasks()
-    result = StudyWorker().run(task)
-    assert result.run["status"] == OK, result.run
+    result, _, csv = _study_run_and_rlbmi_run(
+        tmp_path, "paper-exp1", 2, ["decoder=mlp", "epsilon=0.1"], ["--decoder", "mlp", "--epsilon", "0.1"]
+    )
     assert result.run["final_n_centers"] is None  # a decoder without a dictionary
-    table = tmp_path / "m.csv"
-    cli = rlbmi(
-        "run", "--scenario", "paper-exp1", "--seed", "2", "--decoder", "mlp", "--epsilon", "0.1", "--headless",
-        "--metrics", str(table),
-    )  # fmt: skip
-    assert cli.returncode == 0, cli.stderr
-    csv = pd.read_csv(table)
     ours = pd.DataFrame(result.trials)
     assert ours["action"].tolist() == csv["action"].tolist()
     np.testing.assert_array_equal(ours["td_error"].to_numpy(float), csv["td_error"].to_numpy(float))
