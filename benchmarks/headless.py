@@ -88,9 +88,9 @@ def cli(args: list[str]) -> tuple[float, float, float, str]:
     """(wall s, user + sys s, peak RSS MB, stderr) of ``python -m app ARGS`` in a subprocess. The child is reaped
     with ``os.wait4``, whose usage is that child's alone (``RUSAGE_CHILDREN``'s peak is the largest of every child
     so far: an earlier, larger run would stand in for a later one's)."""
-    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+    with tempfile.TemporaryFile() as err:
         start = time.perf_counter()
-        child = subprocess.Popen([sys.executable, "-m", "app", *args], stdout=out, stderr=err)
+        child = subprocess.Popen([sys.executable, "-m", "app", *args], stdout=subprocess.DEVNULL, stderr=err)
         _, status, usage = os.wait4(child.pid, 0)
         wall = time.perf_counter() - start
         child.returncode = os.waitstatus_to_exitcode(status)
