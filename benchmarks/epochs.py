@@ -3,7 +3,7 @@
 The dataset is ``synthetic_recording()``: 800 trials x 98 cosine-tuned units x 8 targets (seeded). Two figures:
 
 1. one epoch over the 800 trials (target: under 2 s), ``rlbmi replay``'s epoch path end to end without imports
-   (``app.cli.epochs.run_epochs``: the loop, the records, the per-trial table), beside the floor: the bare
+   (``app.runs.epochs.run_epochs``: the loop, the records, the per-trial table), beside the floor: the bare
    decoder steps (``q_of``, ``act``, ``update``) over the same trials in the same order;
 2. 10 runs x 20 epochs (target: under 5 minutes), beside the floor of one run's decoder steps times the runs.
 
@@ -28,12 +28,12 @@ import torch
 # Run as a script, this folder is sys.path[0]; the repository root must come first for the packages.
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from app.cli.epochs import run_epochs  # noqa: E402
-from app.cli.options import RunOptions  # noqa: E402
 from app.experiment.datasets import synthetic_recording  # noqa: E402
 from app.experiment.epochs import PROTOCOLS, EpochPlan, _stream  # noqa: E402
 from app.experiment.loop import make_decoder  # noqa: E402
 from app.experiment.replay import replay_scenario  # noqa: E402
+from app.runs.epochs import run_epochs  # noqa: E402
+from app.runs.options import RunOptions  # noqa: E402
 
 
 def decoder_floor(recording, plan: EpochPlan, settings: dict, *, epochs: int) -> float:

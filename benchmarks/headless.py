@@ -34,14 +34,15 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 import numpy as np  # noqa: E402
 
 from app.analysis.attribution import FORMS, CausalAttributor, attribute_failures, session_arrays  # noqa: E402
-from app.cli.driver import run_recorded  # noqa: E402
-from app.cli.options import RunOptions  # noqa: E402
 from app.experiment.datasets import load_recording  # noqa: E402
 from app.experiment.loop import SessionCache, make_decoder, run_session  # noqa: E402
-from app.experiment.replay import replay_loop, replay_scenario  # noqa: E402
+from app.experiment.replay import replay_scenario  # noqa: E402
 from app.experiment.scenarios import SCENARIOS  # noqa: E402
 from app.experiment.threads import apply_thread_policy  # noqa: E402
 from app.experiment.validation import VALIDATION_SCENARIOS, validate  # noqa: E402
+from app.runs.options import RunOptions  # noqa: E402
+from app.runs.pipeline import run_recorded  # noqa: E402
+from app.runs.sources import ReplaySource  # noqa: E402
 
 
 def write_synthetic_recording(
@@ -109,13 +110,7 @@ def replay_in_process(path: Path, table: Path) -> tuple[float, float]:
         recording.states, recording.targets, scenario.decoder, len(recording.target_labels), seed=make_seed(scenario)
     )
     start = time.perf_counter()
-    run_recorded(
-        scenario,
-        seed=0,
-        options=RunOptions(headless=True, metrics=table, progress=False),
-        loop=replay_loop(recording, seed=0),
-        action_names=recording.action_names,
-    )
+    run_recorded(ReplaySource(recording, seed=0), options=RunOptions(headless=True, metrics=table, progress=False))
     return time.perf_counter() - start, floor
 
 

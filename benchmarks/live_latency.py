@@ -40,11 +40,11 @@ os.environ["LSLAPICFG"] = str(write_machine_config(_FOLDER / "lsl_api.cfg", sess
 
 import numpy as np  # noqa: E402
 
-from app.cli.options import RunOptions  # noqa: E402
 from app.experiment.loop import make_decoder  # noqa: E402
 from app.experiment.replay import decide  # noqa: E402
 from app.live.lsl import local_clock, marker_outlet  # noqa: E402
 from app.live.session import LiveConfig, latency_summary, live_scenario, run_live  # noqa: E402
+from app.runs.options import RunOptions  # noqa: E402
 
 
 def floor_secs(states: np.ndarray, targets: np.ndarray, config: LiveConfig) -> list[float]:

@@ -13,7 +13,8 @@ import pytest
 from rerun.chunk import RrdReader
 
 from app.cli.main import main
-from app.experiment.compare import parse_decoders, run_comparison, trials_to_success
+from app.experiment.compare import parse_decoders, trials_to_success
+from app.runs.compare import run_comparison
 from app.experiment.datasets import load_recording
 from app.experiment.scenarios import get_scenario
 from app.viz.recorder import rerun_binary

@@ -31,7 +31,6 @@ os.environ["LSLAPICFG"] = str(
 import pylsl  # noqa: E402  (after LSLAPICFG: liblsl reads its configuration once)
 from conftest import rrd_verify  # noqa: E402
 
-from app.cli.options import RunOptions  # noqa: E402
 from app.experiment.datasets import load_recording  # noqa: E402
 from app.experiment.loop import run_session  # noqa: E402
 from app.experiment.replay import replay_session  # noqa: E402
@@ -41,6 +40,7 @@ from app.live.lsl import local_clock, marker_outlet, neural_outlet, resolve  # n
 from app.live.nwb import spike_times_of_bins  # noqa: E402
 from app.live.session import LiveConfig, LiveSession, latency_summary, run_live  # noqa: E402
 from app.live.stream import ScenarioSubject, StreamConfig, run_stream  # noqa: E402
+from app.runs.options import RunOptions  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 

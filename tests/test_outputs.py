@@ -21,15 +21,20 @@ import pytest
 from conftest import rrd_verify
 from rerun.chunk import RrdReader
 
-from app.cli import driver
 from app.cli.main import main
-from app.cli.signals import hold_signals, install_startup_handlers
+from app.experiment import loop as loop_module
 from app.experiment.datasets import RecordingError, load_recording
+from app.experiment.live_attribution import LiveAttribution
 from app.experiment.loop import run_session
 from app.experiment.metrics import metrics_columns, write_metrics
 from app.experiment.outputs import atomic_text, check_outputs
 from app.experiment.scenarios import get_scenario
+from app.runs import plan as plan_module
+from app.runs.observers import AttributionObserver, Ending, MetricsObserver, Step
+from app.runs.options import RunOptions
+from app.runs.signals import StopNow, hold_signals, install_startup_handlers
 from app.viz.recorder import RecorderProcess, Stream
+from app.viz.recording import build_blueprint
 from decoder.qktd import QKTD, DivergenceError
 
 PY = sys.executable
@@ -178,15 +183,15 @@ def test_a_run_that_crashes_at_trial_2_keeps_the_old_outputs(tmp_path, monkeypat
     metrics.write_text("old table\n")
     rrd.write_bytes(b"old recording")
 
-    real_trials = driver.trials
+    real_trials = loop_module.trials
 
-    def crashing(scenario, seed):
-        for number, item in enumerate(real_trials(scenario, seed), start=1):
+    def crashing(scenario, seed, **kwargs):
+        for number, item in enumerate(real_trials(scenario, seed, **kwargs), start=1):
             if number == 2:
                 raise RuntimeError("the loop crashed")
             yield item
 
-    monkeypatch.setattr(driver, "trials", crashing)
+    monkeypatch.setattr(loop_module, "trials", crashing)
     with pytest.raises(RuntimeError, match="crashed"):
         main([*RUN, "--metrics", str(metrics), "--save", str(rrd)])
     assert metrics.read_text() == "old table\n" and rrd.read_bytes() == b"old recording"
@@ -443,7 +448,7 @@ def test_a_start_up_signal_inside_hold_signals_lands_once_the_block_is_left(tmp_
     install_startup_handlers()
     steps = []
     try:
-        with pytest.raises(driver.StopNow) as stopped:
+        with pytest.raises(StopNow) as stopped:
             with hold_signals():
                 os.kill(os.getpid(), signal.SIGTERM)
                 time.sleep(0.2)
@@ -460,13 +465,13 @@ def test_a_start_up_signal_inside_hold_signals_lands_once_the_block_is_left(tmp_
 def test_a_signal_during_the_hindsight_attribution_skips_it_and_writes_a_whole_table(
     tmp_path, monkeypatch, capsys
 ) -> None:
-    original = driver.LiveAttribution.session_attribution
+    original = LiveAttribution.session_attribution
 
     def interrupted(self, session):
         os.kill(os.getpid(), signal.SIGINT)  # arrives while the hindsight form is computed
         return original(self, session)
 
-    monkeypatch.setattr(driver.LiveAttribution, "session_attribution", interrupted)
+    monkeypatch.setattr(LiveAttribution, "session_attribution", interrupted)
     table = tmp_path / "m.csv"
     assert main(["run", "--scenario", "reorganization", "--trials", "30", "--headless", "--metrics", str(table)]) == 130
     assert "hindsight attribution is skipped" in capsys.readouterr().err
@@ -477,19 +482,19 @@ def test_a_signal_during_the_hindsight_attribution_skips_it_and_writes_a_whole_t
 
 
 def test_a_signal_during_the_trials_keeps_the_hindsight_column(tmp_path, monkeypatch) -> None:
-    real_trials = driver.trials
+    full = run_session(get_scenario("reorganization"), seed=0)  # before the loop is patched
+    real_trials = loop_module.trials
 
-    def stop_at_trial_10(scenario, seed):
-        for item in real_trials(scenario, seed):
+    def stop_at_trial_10(scenario, seed, **kwargs):
+        for item in real_trials(scenario, seed, **kwargs):
             if item[0].trial == 10:
                 os.kill(os.getpid(), signal.SIGTERM)
             yield item
 
-    monkeypatch.setattr(driver, "trials", stop_at_trial_10)
+    monkeypatch.setattr(loop_module, "trials", stop_at_trial_10)
     table = tmp_path / "m.csv"
     assert main(["run", "--scenario", "reorganization", "--headless", "--metrics", str(table)]) == 143
     rows = rows_of(table)
-    full = run_session(get_scenario("reorganization"), seed=0)
     assert len(rows) - 1 in (10, 11)
     failed = [r for r, t in zip(rows[1:], full.trials, strict=False) if not t.success]
     assert all(r[-2] in ("user", "decoder") for r in failed)
@@ -524,7 +529,7 @@ def test_a_grid_too_large_for_the_free_memory_is_refused(tmp_path, monkeypatch, 
     class Little:
         available = 1 << 30
 
-    monkeypatch.setattr(driver.psutil, "virtual_memory", lambda: Little())
+    monkeypatch.setattr(plan_module.psutil, "virtual_memory", lambda: Little())
     assert main([*RUN, "--grid-size", "4096", "--save", str(tmp_path / "g.rrd")]) == 2
     err = one_line_error(capsys)
     assert "free memory" in err and "at most" in err
@@ -606,21 +611,22 @@ def test_serve_on_a_port_in_use_is_one_line_exit_1(tmp_path, capsys) -> None:
 # ------------------------------------------------------------------ the plan and the observers, each alone
 def test_the_metrics_observer_writes_the_trials_it_saw_once(tmp_path) -> None:
     session = run_session(get_scenario("lapses").with_overrides(n_trials=25), seed=3)
-    who = driver.LiveAttribution()
-    observer = driver.MetricsObserver(tmp_path / "m.csv", session.action_names)
+    who = AttributionObserver()
+    observer = MetricsObserver(tmp_path / "m.csv", session.action_names)
     for record in session.trials[:20]:
-        who.observe(record)
-        observer.observe(record)
+        step = Step(record, session.decoder, session)
+        who.observe(step)
+        observer.observe(step)
     assert not (tmp_path / "m.csv").exists()  # nothing is written before the end
     cut = dataclasses.replace(session, trials=session.trials[:20])
-    attribution = who.session_attribution(cut)
-    assert observer.write(attribution) is None
+    attribution = who.final(cut)
+    assert observer.finish(Ending(cut, attribution)) is None
     rows = rows_of(tmp_path / "m.csv")
     assert [int(r[0]) for r in rows[1:]] == list(range(1, 21))
     assert [r[-2] for r in rows[1:]] == attribution.labels("hindsight")
     assert [r[-1] for r in rows[1:]] == attribution.labels("causal")
     skipped = who.causal_only(cut)
-    assert observer.write(skipped) is None
+    assert observer.finish(Ending(cut, skipped)) is None
     assert [r[-2] for r in rows_of(tmp_path / "m.csv")[1:]] == [""] * 20
     assert partials(tmp_path) == []
 
@@ -628,8 +634,8 @@ def test_the_metrics_observer_writes_the_trials_it_saw_once(tmp_path) -> None:
 def test_the_plan_makes_its_temporary_file_beside_the_destination(tmp_path, monkeypatch) -> None:
     monkeypatch.delenv("RERUN", raising=False)
     scenario = get_scenario("long-session").with_overrides(n_trials=1200)
-    options = driver.RunOptions(save=tmp_path / "r.rrd", headless=True, grid_size=16)
-    plan = driver.plan_outputs(scenario, seed=0, options=options, names=("left", "right"))
+    options = RunOptions(save=tmp_path / "r.rrd", headless=True, grid_size=16)
+    plan = _plan(scenario, options)
     try:
         assert plan.save == tmp_path / "r.rrd" and plan.save_temp.parent == tmp_path
         assert plan.save_temp.name.startswith(".r.rrd.") and plan.save_temp.name.endswith(".partial")
@@ -638,5 +644,16 @@ def test_the_plan_makes_its_temporary_file_beside_the_destination(tmp_path, monk
     finally:
         plan.discard()
     assert list(tmp_path.iterdir()) == []
-    bare = driver.plan_outputs(scenario, seed=0, options=driver.RunOptions(headless=True), names=("left", "right"))
+    bare = _plan(scenario, RunOptions(headless=True))
     assert bare.stream is None and not bare.recording and bare.save_temp is None
+
+
+def _plan(scenario, options: RunOptions) -> plan_module.OutputPlan:
+    return plan_module.plan_outputs(
+        name=scenario.name,
+        seed=0,
+        options=options,
+        n_trials=scenario.n_trials,
+        n_actions=2,
+        blueprint=lambda: build_blueprint(("left", "right")),
+    )

@@ -19,10 +19,11 @@ from rerun.chunk import RrdReader
 from rerun.encodings import ChannelDatatype
 
 from app.analysis.projection import ProjectionTracker
-from app.cli.driver import run_recorded
 from app.cli.main import main
-from app.cli.options import RunOptions
 from app.experiment.scenarios import SCENARIOS
+from app.runs.options import RunOptions
+from app.runs.pipeline import run_recorded
+from app.runs.sources import ScenarioSource
 from app.viz import styles
 from app.viz.recorder import rerun_binary
 from app.viz.recording import (
@@ -378,7 +379,7 @@ def test_scenario_events_lapses_and_uncertain_attributions_are_shown(tmp_path) -
     assert scenario_events(scenario) == ((5, "reorganization: 50% of the channels go silent, 20% swap their tuning"),)
     rrd, table = tmp_path / "events.rrd", tmp_path / "events.csv"
     options = RunOptions(save=rrd, headless=True, grid_size=16, metrics=table, progress=False)
-    run_recorded(scenario, seed=3, options=options)
+    run_recorded(ScenarioSource(scenario, 3), options=options)
     rows = read_table(table)
     # The reorganization: a line in the events log and a marker on the success series, at its trial.
     texts: dict[int, list[str]] = defaultdict(list)

@@ -12,11 +12,11 @@ from pathlib import Path
 import pytest
 from conftest import free_port, read_rows, rrd_compare, rrd_trials, rrd_verify
 
-from app.cli.driver import AUTO_FRAMES
 from app.cli.main import main
 from app.experiment.loop import run_session
 from app.experiment.metrics import metrics_columns
 from app.experiment.scenarios import get_scenario
+from app.runs.plan import AUTO_FRAMES
 from app.viz.recorder import open_stream
 
 

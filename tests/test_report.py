@@ -17,6 +17,7 @@ from app.experiment.datasets import load_recording
 from app.experiment.loop import run_session
 from app.experiment.metrics import write_metrics
 from app.experiment.scenarios import SCENARIOS
+from app.runs.report import write_report
 from app.viz import styles
 from app.viz.report import (
     FIGURE3_NEEDS_SESSION,
@@ -24,7 +25,6 @@ from app.viz.report import (
     read_metrics,
     series_from_session,
     summary_table,
-    write_report,
 )
 from decoder import QKTD
 

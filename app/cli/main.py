@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
 import gc
 import os
 import signal
@@ -22,9 +21,9 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
-from app.cli.options import RunOptions
-from app.cli.signals import StopNow, install_startup_handlers
 from app.experiment.outputs import OutputError, PlanError, check_outputs, viewer_url
+from app.runs.options import RunOptions
+from app.runs.signals import StopNow, install_startup_handlers
 from checks import MAX_TRIALS, STEP_SIZE_MAX, parse_int, parse_real
 from decoder.names import (
     ACTIVATIONS,
@@ -512,8 +511,9 @@ def _collector_paused() -> Iterator[None]:
 
 def cmd_run(args: argparse.Namespace) -> int:
     with _collector_paused():
-        from app.cli.driver import run_recorded
         from app.experiment.scenarios import get_scenario
+        from app.runs.pipeline import run_recorded
+        from app.runs.sources import ScenarioSource
         from decoder.qktd import DivergenceError
 
     scenario: Scenario = get_scenario(args.scenario)
@@ -526,7 +526,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     _check_inert_flags(given, scenario.decoder)
     try:
         with _frozen_heap():
-            session = run_recorded(scenario, seed=args.seed, options=options)
+            session = run_recorded(ScenarioSource(scenario, args.seed), options=options)
     except PlanError as error:
         raise UsageError(str(error)) from None
     except DivergenceError as error:
@@ -539,7 +539,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _run_options(args: argparse.Namespace, *, inputs: Sequence[Path] = ()) -> RunOptions:
-    outputs = {flag: path for flag, path in (("--metrics", args.metrics), ("--save", args.save)) if path is not None}
+    given = (("--metrics", getattr(args, "metrics", None)), ("--save", args.save))
+    outputs = {flag: path for flag, path in given if path is not None}
     try:
         check_outputs(outputs, inputs=inputs)
     except ValueError as error:
@@ -554,15 +555,16 @@ def _run_options(args: argparse.Namespace, *, inputs: Sequence[Path] = ()) -> Ru
         projection=args.projection.replace("-", "_"),
         grid_size=args.grid_size,
         frame_every=args.frame_every,
-        metrics=args.metrics,
+        metrics=getattr(args, "metrics", None),
     )
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
     with _collector_paused():
-        from app.cli.driver import describe_replay, run_recorded
         from app.experiment.datasets import RecordingError, load_recording
-        from app.experiment.replay import replay_loop, replay_scenario, replay_summary_line
+        from app.experiment.replay import replay_summary_line
+        from app.runs.pipeline import run_recorded
+        from app.runs.sources import ReplaySource
         from app.viz.styles import check_action_count
         from decoder.qktd import DivergenceError
 
@@ -589,19 +591,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     plan, overrides = _epoch_plan(args, recording)
     if not plan.single_pass or args.summary is not None:
         return _replay_epochs(args, recording, plan, overrides, options)
-    scenario = replay_scenario(recording, decoder=overrides)
-    if recording.outcomes is not None:
-        options = dataclasses.replace(options, recorded_outcomes=True)
     try:
         with _frozen_heap():
-            session = run_recorded(
-                scenario,
-                seed=args.seed,
-                options=options,
-                loop=replay_loop(recording, seed=args.seed, decoder_settings=overrides),
-                action_names=recording.action_names,
-                description=describe_replay(recording, scenario),
-            )
+            session = run_recorded(ReplaySource(recording, seed=args.seed, decoder=overrides), options=options)
     except PlanError as error:
         raise UsageError(str(error)) from None
     except DivergenceError as error:
@@ -666,8 +658,8 @@ def _epoch_plan(args: argparse.Namespace, recording: object) -> tuple[object, di
 def _replay_epochs(
     args: argparse.Namespace, recording: object, plan: object, overrides: dict[str, object], options: RunOptions
 ) -> int:
-    from app.cli.epochs import print_outcome, run_epochs
     from app.experiment.datasets import RecordingError
+    from app.runs.epochs import print_outcome, run_epochs
 
     if args.summary is not None:
         _check_output_path(args.summary, "--summary")
@@ -681,6 +673,8 @@ def _replay_epochs(
             draw_runs=args.draw_runs,
             name=f"replay-{recording.source.stem}",
         )
+    except PlanError as error:
+        raise UsageError(str(error)) from None
     except RecordingError as error:
         raise UsageError(str(error)) from None
     print(
@@ -694,67 +688,88 @@ def _replay_epochs(
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from app.experiment.compare import parse_decoders, run_comparison
+    from app.experiment.compare import parse_decoders
     from app.experiment.datasets import RecordingError, load_recording
     from app.experiment.scenarios import get_scenario
-    from app.viz.compare import record_comparison, write_figures
-    from app.viz.display import has_display
+    from app.runs.compare import run_comparison
+    from app.runs.plan import plan_outputs
+    from app.viz.compare import write_figures
 
     try:
         names = parse_decoders(args.decoders)
     except ValueError as error:
         raise UsageError(str(error)) from None
-    if args.save is not None:
-        _check_output_path(args.save, "--save")
     if args.recording is not None and args.trials is not None:
         raise UsageError("--trials applies to a scenario; a recording is replayed whole")
+    options = _run_options(args, inputs=[args.recording] if args.recording is not None else [])
     scenario = recording = None
     if args.recording is not None:
         try:
             recording = load_recording(args.recording, window_secs=args.window_secs)
         except RecordingError as error:
             raise UsageError(str(error)) from None
-        source = f"{recording.source.stem}"
+        source, n_trials, n_actions = recording.source.stem, recording.n_trials, len(recording.target_labels)
     else:
         try:
             scenario = get_scenario(args.scenario or "paper-exp2").with_overrides(n_trials=args.trials)
         except ValueError as error:
             raise UsageError(str(error)) from None
-        source = scenario.name
-    save, spawn = args.save, False
-    if not args.headless and save is None and args.serve is None and args.connect is None:
-        if has_display():
-            spawn = True
-        else:
-            save = Path("recordings") / f"compare-{source}-seed{args.seed}.rrd"
-            save.parent.mkdir(exist_ok=True)
-            print(f"no display for the viewer here: saving the recording to {save} instead", file=sys.stderr)
-    recorded = save is not None or spawn or args.serve is not None or args.connect is not None
-    comparison = run_comparison(
-        names,
-        scenario=scenario,
-        recording=recording,
+        source, n_trials, n_actions = scenario.name, scenario.n_trials, scenario.n_targets
+    # The layout needs the comparison (one row of maps per decoder): set on the stream once it is run.
+    plan = plan_outputs(
+        name=f"compare-{source}",
         seed=args.seed,
-        frames=recorded or args.out is not None,
-        projection=args.projection.replace("-", "_"),
-        grid_size=args.grid_size,
-        frame_every=args.frame_every or 1,
+        options=options,
+        n_trials=n_trials,
+        n_actions=n_actions,
+        blueprint=lambda: None,
     )
-    print(comparison.table())
-    print(f"how: {comparison.handling()}; one pass over the trials")
-    if args.out is not None:
-        for path in write_figures(comparison, args.out):
-            print(f"figure: {path}" if path.suffix == ".png" else f"table: {path}")
-    wrote = recorded and record_comparison(comparison, save=save, serve=args.serve, connect=args.connect, spawn=spawn)
-    if wrote and save is not None:
-        print(f"recording: {save}")
+    try:
+        plan.say_notices()
+        comparison = run_comparison(
+            names,
+            scenario=scenario,
+            recording=recording,
+            seed=args.seed,
+            frames=plan.recording or args.out is not None,
+            projection=args.projection.replace("-", "_"),
+            grid_size=args.grid_size,
+            frame_every=args.frame_every or 1,
+        )
+        print(comparison.table())
+        print(f"how: {comparison.handling()}; one pass over the trials")
+        if args.out is not None:
+            for path in write_figures(comparison, args.out):
+                print(f"figure: {path}" if path.suffix == ".png" else f"table: {path}")
+        error = _record_comparison(comparison, plan)
+    except BaseException:
+        plan.discard()
+        raise
+    plan.serve_until_stopped(stopped=error is not None)
+    if error is not None:
+        raise RunFailed(error)
     return 0
+
+
+def _record_comparison(comparison: Any, plan: Any) -> str | None:
+    """Log the comparison to the planned stream and commit the saved file; an error line or None."""
+    if not plan.recording:
+        return None
+    from app.runs.plan import commit_recording
+    from app.viz.compare import build_compare_blueprint, record_comparison
+
+    plan.stream.blueprint = build_compare_blueprint(comparison)
+    error = commit_recording(plan, record_comparison(comparison, plan.stream), started=True)
+    if error is None and plan.save is not None:
+        print(f"recording: {plan.save}")
+    return error
 
 
 def _report_comparison(args: argparse.Namespace) -> int:
     """``rlbmi report --decoders``: the comparison's figures (Fig. 2 overlaid, Fig. 3 per decoder) as PNG."""
-    from app.experiment.compare import parse_decoders, run_comparison
+    from app.experiment.compare import parse_decoders
     from app.experiment.scenarios import get_scenario
+    from app.runs.compare import run_comparison
     from app.viz.compare import write_figures
 
     if args.metrics is not None or args.trial is not None or _decoder_overrides(args):
@@ -811,11 +826,10 @@ def cmd_live(args: argparse.Namespace) -> int:
         print(live.session.summary_line())
     if options.metrics is not None:
         print(f"metrics: {options.metrics} ({len(live.session.trials)} trials)")
-    stream = live.stream
-    if stream is not None and stream.saved_to is not None:
-        print(f"recording: {stream.saved_to}")
-    if stream is not None:  # a session that failed or was stopped by a signal is not served
-        stream.serve_until_interrupted(stopped=live.failure is not None or live.session.stop_signal is not None)
+    if live.plan.save is not None and live.plan.recording:
+        print(f"recording: {live.plan.save}")
+    # A session that failed or was stopped by a signal is not served.
+    live.plan.serve_until_stopped(stopped=live.failure is not None or live.session.stop_signal is not None)
     if live.failure is not None:
         print(f"rlbmi live: error: {live.failure}", file=sys.stderr)
         return EXIT_FAILED
@@ -872,7 +886,7 @@ def _stop_on_signal() -> tuple[threading.Event, list[int]]:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from app.experiment.scenarios import get_scenario
-    from app.viz.report import write_report
+    from app.runs.report import write_report
 
     if args.decoders is not None:
         return _report_comparison(args)
@@ -937,12 +951,14 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 def cmd_default() -> int:
     """``rlbmi`` alone: record paper-exp2 to recordings/ and open it in the viewer where a display exists."""
-    from app.cli.driver import open_in_viewer, run_recorded
     from app.experiment.scenarios import get_scenario
+    from app.runs.pipeline import run_recorded
+    from app.runs.plan import open_in_viewer
+    from app.runs.sources import ScenarioSource
 
     path = Path("recordings") / "paper-exp2.rrd"
     path.parent.mkdir(exist_ok=True)
-    session = run_recorded(get_scenario("paper-exp2"), seed=0, options=RunOptions(save=path, headless=True))
+    session = run_recorded(ScenarioSource(get_scenario("paper-exp2"), 0), options=RunOptions(save=path, headless=True))
     print(session.summary_line())
     open_in_viewer(path)
     return 0

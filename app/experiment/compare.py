@@ -10,25 +10,20 @@ Two sources:
   projection (refitted on the same states at every trial) is the same for all, and the Q views compare directly.
 
 One pass over the trials (no epochs). The supervised reference learns from the true target and is marked as
-not a reinforcement learner everywhere. Pure experiment layer: numpy, the analysis, the loop (no Rerun).
+not a reinforcement learner everywhere. Plain data here: the sessions are run by ``app.runs.compare``.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
-from app.analysis.attribution import SessionAttribution, attribute_session
-from app.analysis.projection import AnalysisFrame, ProjectionTracker
-from app.experiment.datasets import RecordedSession
-from app.experiment.loop import trials
+from app.analysis.attribution import SessionAttribution
+from app.analysis.projection import AnalysisFrame
 from app.experiment.records import Session
-from app.experiment.replay import replay_loop
-from app.experiment.scenarios import DECODER_NAME, Scenario
 from decoder import DECODERS
 
 __all__ = [
@@ -38,7 +33,6 @@ __all__ = [
     "DecoderRun",
     "SummaryRow",
     "parse_decoders",
-    "run_comparison",
     "trials_to_success",
 ]
 
@@ -178,62 +172,3 @@ class Comparison:
             "subject co-adapts to the decoder's actions, so states differ between decoders after trial 1 and "
             "each is drawn on the projection of its own states"
         )
-
-
-def run_comparison(
-    decoders: Sequence[str],
-    *,
-    scenario: Scenario | None = None,
-    recording: RecordedSession | None = None,
-    seed: int = 0,
-    decoder_settings: Mapping[str, Mapping[str, Any]] | None = None,
-    frames: bool = True,
-    projection: str = "pca",
-    grid_size: int = 64,
-    frame_every: int = 1,
-) -> Comparison:
-    """Run every decoder in ``decoders`` on ``scenario`` (own closed loop, same seed) or ``recording`` (replay).
-
-    ``decoder_settings[name]`` overrides a decoder's settings (beyond the scenario's task settings, which every
-    decoder that has them keeps; ``Scenario.with_overrides``). ``frames``: compute the Section III frame of
-    every ``frame_every``-th trial and of the last, per decoder (what the recording and Fig. 3 draw).
-    """
-    if (scenario is None) == (recording is None):
-        raise ValueError("give a scenario or a recording, not both nor neither")
-    names = tuple(decoders)
-    if not names:
-        raise ValueError("no decoder to compare")
-    settings = decoder_settings or {}
-    runs: list[DecoderRun] = []
-    for name in names:
-        own = {DECODER_NAME: name, **settings.get(name, {})}
-        if recording is not None:
-            loop = replay_loop(recording, seed=seed, decoder_settings=own)
-            n_trials = recording.n_trials
-        else:
-            assert scenario is not None
-            loop = trials(scenario.with_overrides(decoder=own), seed)
-            n_trials = scenario.n_trials
-        tracker = ProjectionTracker(projection, grid_size=grid_size) if frames else None
-        computed: dict[int, AnalysisFrame] = {}
-        session = None
-        try:
-            for record, dec, current in loop:
-                session = current
-                if tracker is not None:
-                    tracker.observe(record.state, target=record.target, success=record.success)
-                    if record.trial % frame_every == 0 or record.trial == n_trials:
-                        computed[record.trial] = tracker.frame(dec, trial=record.trial)
-        finally:
-            loop.close()
-        assert session is not None
-        runs.append(DecoderRun(name=name, session=session, attribution=attribute_session(session), frames=computed))
-    first = runs[0].session
-    return Comparison(
-        source=recording.source.name if recording is not None else scenario.name,
-        seed=seed,
-        replay=recording is not None,
-        action_names=tuple(first.action_names),
-        target_labels=tuple(first.target_labels),
-        runs=runs,
-    )

@@ -1,6 +1,6 @@
 """Who failed, as a run goes (``LiveAttribution``: the causal attribution of each failed trial and the performance
 series a recording shows), and the session's closing summary (``summary_markdown``). Used by every command that
-runs trials: ``rlbmi run`` / ``replay`` (``app.cli.driver``) and ``rlbmi live`` (``app.live``).
+runs trials: ``rlbmi run`` / ``replay`` and ``rlbmi live``, through the session pipeline's ``app.runs.observers``.
 """
 
 from __future__ import annotations

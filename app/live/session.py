@@ -15,13 +15,9 @@ session ends, whichever way it ends (the end marker, ``--trials``, Ctrl-C, SIGTE
 
 from __future__ import annotations
 
-import contextlib
-import csv
+import dataclasses
 import math
-import multiprocessing
-import os
 import queue
-import signal
 import sys
 import threading
 from collections import deque
@@ -32,30 +28,26 @@ from typing import Any
 
 import numpy as np
 
-from app.analysis.projection import ProjectionTracker
-from app.cli.options import RunOptions
-from app.cli.signals import StopOnSignal
-from app.experiment.datasets import REPLAY_TASK
-from app.experiment.live_attribution import LiveAttribution, summary_markdown
-from app.experiment.loop import derived_seed, make_decoder
-from app.experiment.metrics import metrics_columns, metrics_row, write_metrics
-from app.experiment.records import Session, TrialRecord
+from app.experiment.loop import make_decoder
+from app.experiment.records import Session
 from app.experiment.replay import decide, learn_trial
-from app.experiment.scenarios import PAPER_DECODER, Scenario
+from app.experiment.scenarios import PAPER_DECODER, REPLAY_TASK, Scenario
 from app.live.assembler import Marker, MarkerKind, ReadyTrial, SkippedTrial, TrialAssembler, parse_marker
 from app.live.lsl import ACTIONS_STREAM, InletReader, StreamEvent, local_clock, marker_outlet
 from app.live.nwb import write_live_nwb
-from app.viz.display import has_display, recording_disabled_by_env
-from app.viz.recorder import RecorderProcess, Stream, open_stream
+from app.live.observer import ObserverProcess
+from app.runs.describe import decoder_description
+from app.runs.options import RunOptions
+from app.runs.plan import OutputPlan, plan_outputs
+from app.runs.signals import StopOnSignal
+from app.viz.recorder import Stream
 from app.viz.recording import build_blueprint
-from decoder import QKTD
+from decoder import Decoder
 from sim import TWO_TARGETS
 
 __all__ = ["LiveConfig", "LiveSession", "action_names_of", "latency_summary", "run_live", "sorted_labels"]
 
 _PAPER_ACTIONS = {spec.label: spec.action_name for spec in TWO_TARGETS}
-OBSERVER_NICENESS = 10
-"""How much lower the observer process (analysis, Rerun, metrics) runs than the decode loop (``os.nice``)."""
 
 
 def sorted_labels(labels: tuple[str, ...]) -> tuple[str, ...]:
@@ -134,6 +126,8 @@ class LiveSession:
     """The NWB file written, if any."""
     stream: Stream | None = None
     """Where the recording went (a ``--serve`` web server to keep alive, then close)."""
+    plan: OutputPlan | None = None
+    """The session's output plan (``serve_until_stopped`` keeps a ``--serve`` web viewer up, then ends it)."""
     failure: str | None = None
     """Why the session ended before the rig did (no stream found in time, a reader failed), or None."""
 
@@ -159,12 +153,12 @@ def live_scenario(config: LiveConfig, labels: tuple[str, ...]) -> Scenario:
         task=REPLAY_TASK,
         n_trials=config.trials or 1,
         n_targets=len(labels),
-        decoder={**PAPER_DECODER, **dict(config.decoder)},
-    )
+        decoder=dict(PAPER_DECODER),
+    ).with_overrides(decoder=dict(config.decoder))
 
 
 def describe_live(config: LiveConfig, scenario: Scenario) -> str:
-    settings = ", ".join(f"{k} = {v}" for k, v in scenario.decoder.items())
+    """The markdown description of a live session's recording."""
     return f"""# Live session over Lab Streaming Layer
 
 Neural stream `{config.neural}` (binned spike counts), markers `{config.markers}`, actions out on
@@ -172,164 +166,11 @@ Neural stream `{config.neural}` (binned spike counts), markers `{config.markers}
 cue, in Hz; the decoder decides as soon as that window has closed and learns from the reward (the go marker's
 target, else the rig's reward marker).
 
-- **Decoder**: Q-learning via KTD(lambda); {settings}.
+- **Decoder**: {decoder_description(scenario.decoder)}.
 - No ground-truth lapse for real data; no arm is simulated.
 
 The Q, policy and series views read as for a simulated run (see `rlbmi run`); they grow trial by trial.
 """
-
-
-# ------------------------------------------------------------------ observer
-class Observer:
-    """The forked child that turns each decided trial into the table, the analysis and the recording.
-
-    The decode thread only puts each message on an unbounded queue; a sender thread of this process pickles it
-    into the pipe, so a child that falls behind (a heavy frame) never holds up a decision.
-    """
-
-    def __init__(
-        self,
-        *,
-        stream: Stream,
-        options: RunOptions,
-        scenario: Scenario,
-        seed: int,
-        action_names: tuple[str, ...],
-        target_labels: tuple[str, ...],
-        description: str,
-    ) -> None:
-        context = multiprocessing.get_context("fork")
-        reader, self._writer = context.Pipe(duplex=False)
-        self.recording = stream.enabled
-        self.frame_every = options.frame_every or 1
-        self._process = context.Process(
-            target=_observer_main,
-            args=(reader, self._writer, stream, options, scenario, seed, action_names, target_labels, description),
-            name="rlbmi-live-observer",
-        )
-        self._process.start()
-        reader.close()
-        self._outbox: queue.SimpleQueue[tuple[Any, ...] | None] = queue.SimpleQueue()
-        self._sender = threading.Thread(target=self._send_all, name="rlbmi-live-sender", daemon=True)
-        self._sender.start()
-
-    def _send_all(self) -> None:
-        while (message := self._outbox.get()) is not None:
-            try:
-                self._writer.send(message)
-            except (BrokenPipeError, ConnectionResetError, EOFError):
-                return  # the child is gone (it reported nothing more can be logged); the loop goes on
-
-    def wants_decoder(self, trial: int) -> bool:
-        return self.recording and trial % self.frame_every == 0
-
-    def trial(self, record: TrialRecord, decoder_state: dict[str, Any] | None) -> None:
-        self._outbox.put(("trial", record, decoder_state))
-
-    def close(self, decoder_state: dict[str, Any] | None) -> None:
-        """Send what is queued and the final decoder, then wait for the child to finish its files."""
-        self._outbox.put(("close", decoder_state))
-        self._outbox.put(None)
-        self._sender.join()
-        self._writer.close()
-        self._process.join(timeout=600)
-        if self._process.exitcode not in (0, None):
-            raise RuntimeError(f"the live observer process failed (exit code {self._process.exitcode})")
-
-
-def _observer_main(
-    reader: Any,
-    writer: Any,
-    stream: Stream,
-    options: RunOptions,
-    scenario: Scenario,
-    seed: int,
-    action_names: tuple[str, ...],
-    target_labels: tuple[str, ...],
-    description: str,
-) -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when the session ends
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    writer.close()
-    # Below the decode loop for the CPU (the recorder process it starts inherits this): a busy machine runs the
-    # decisions first and the views when it can.
-    os.nice(OBSERVER_NICENESS)
-    decoder = make_decoder(scenario, seed, len(target_labels))
-    session = Session(scenario, seed, action_names, target_labels, decoder)
-    recorder = None
-    if stream.enabled:
-        recorder = RecorderProcess(
-            stream, action_names=action_names, target_labels=target_labels, arm=None, description=description
-        )
-    tracker = ProjectionTracker(options.projection, grid_size=options.grid_size) if recorder is not None else None
-    table = _GrowingTable(options.metrics, action_names) if options.metrics is not None else None
-    who = LiveAttribution()
-    inbox: deque[tuple[Any, ...]] = deque()
-    closing = False
-    try:
-        while not closing:
-            if not inbox:
-                try:
-                    inbox.append(reader.recv())
-                except (EOFError, OSError):
-                    break  # the parent is gone: keep what was sent
-            with contextlib.suppress(EOFError, OSError):
-                while reader.poll():  # everything already sent, so a frame is drawn only for the latest trial
-                    inbox.append(reader.recv())
-            message = inbox.popleft()
-            if message[0] == "close":
-                if message[1] is not None:
-                    decoder.load_state_dict(message[1])
-                closing = True
-                continue
-            _, record, state = message
-            session.trials.append(record)
-            causal = who.observe(record)
-            if table is not None:
-                table.write(record, causal=causal or "")
-            if recorder is not None and tracker is not None:
-                tracker.observe(record.state, target=record.target, success=record.success)
-                frame = None
-                # Behind the session (a later trial already waits): this trial's heavy frame is left out, so the
-                # views stay current; the series and the table still get every trial.
-                latest = not any(item[0] == "trial" for item in inbox)
-                if state is not None and latest:
-                    decoder.load_state_dict(state)
-                    frame = tracker.frame(decoder, trial=record.trial)
-                recorder.log_trial(record, frame, attribution=who.live(with_separability=frame is not None))
-        if session.trials:
-            attribution = who.session_attribution(session)
-            if table is not None:
-                table.close()
-                write_metrics(session, table.path, attribution=attribution)  # whole, with the hindsight cells
-            if recorder is not None:
-                recorder.log_summary(summary_markdown(session, attribution), trial=session.trials[-1].trial)
-    finally:
-        if table is not None:
-            table.close()
-        if recorder is not None:
-            recorder.close()
-
-
-class _GrowingTable:
-    """A live session's table as it runs: one row per decided trial, flushed as it is written, so that a session
-    of hours keeps what it decided even if the machine fails; at the end it is rewritten whole and atomically with
-    the hindsight attribution (``write_metrics``). Unlike ``rlbmi run`` and ``replay``, whose tables are written
-    once, a live table is there to be read (and kept) while the experiment goes on."""
-
-    def __init__(self, path: Path, action_names: tuple[str, ...]) -> None:
-        self.path, self.action_names = path, action_names
-        self._file = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115 (closed in close())
-        self._writer = csv.writer(self._file, lineterminator="\n")
-        self._writer.writerow(metrics_columns(action_names))
-        self._file.flush()
-
-    def write(self, record: TrialRecord, *, causal: str) -> None:
-        self._writer.writerow(metrics_row(record, self.action_names, attribution=("", causal)))
-        self._file.flush()
-
-    def close(self) -> None:
-        self._file.close()
 
 
 # ---------------------------------------------------------------- the loop
@@ -343,27 +184,18 @@ class _Awaiting:
     deadline: float
 
 
-def plan_stream(config: LiveConfig, options: RunOptions, log: Callable[[str], None]) -> Stream:
-    """Rerun's sinks as ``rlbmi run`` plans them (a viewer where a display exists, else a file)."""
-    save = options.save
-    spawn = False
-    if not options.headless and options.serve is None and options.connect is None and save is None:
-        if has_display():
-            spawn = True
-        else:
-            save = Path("recordings") / f"live-{config.neural}-seed{config.seed}.rrd"
-            save.parent.mkdir(exist_ok=True)
-            log(f"no display for the viewer here: saving the recording to {save} instead")
-    if recording_disabled_by_env() and (save or options.serve or options.connect or spawn):
-        log("RERUN=off: nothing is recorded")
-    labels = sorted_labels(config.target_labels)
-    return open_stream(
-        recording_id=f"live-{config.neural}-seed{config.seed}-{derived_seed(config.seed, 99):08x}",
-        blueprint=build_blueprint(action_names_of(labels), arm=False),
-        save=None if save is None else str(save),
-        serve=options.serve,
-        connect=options.connect,
-        spawn=spawn,
+def plan_recording(config: LiveConfig, options: RunOptions, labels: tuple[str, ...]) -> OutputPlan:
+    """The session's output plan, as every command's (``app.runs.plan``); the recording is written in place as the
+    session goes, so that whatever ends it, what it recorded stays."""
+    names = action_names_of(labels)
+    return plan_outputs(
+        name=f"live-{config.neural}",
+        seed=config.seed,
+        options=dataclasses.replace(options, frame_every=options.frame_every or 1),
+        n_trials=config.trials or 1,
+        n_actions=len(names),
+        blueprint=lambda: build_blueprint(names, arm=False),
+        atomic=False,
     )
 
 
@@ -373,12 +205,11 @@ def run_live(
     *,
     stop: threading.Event | None = None,
     log: Callable[[str], None] | None = None,
-    stream: Stream | None = None,
 ) -> LiveSession:
     """Run a live session until the ``end`` marker, ``config.trials`` decided trials, a signal or ``stop``.
 
-    ``log`` gets every message (default: stderr). ``stream``: Rerun's sinks (default: ``plan_stream``). Never
-    raises on bad data from the rig: each fault is a message and, where it touches a trial, a skipped trial.
+    ``log`` gets every message (default: stderr). Never raises on bad data from the rig: each fault is a message
+    and, where it touches a trial, a skipped trial.
     """
     messages: list[str] = []
 
@@ -389,13 +220,16 @@ def run_live(
     labels = sorted_labels(config.target_labels)
     names = action_names_of(labels)
     scenario = live_scenario(config, labels)
-    stream = stream if stream is not None else plan_stream(config, options, say)
-    stream.announce()  # before waiting for the rig's streams: the viewer can be opened at once
+    plan = plan_recording(config, options, labels)
+    for notice in plan.notices:
+        say(notice)
+    if plan.stream is not None:
+        plan.stream.announce()  # before waiting for the rig's streams: the viewer can be opened at once
     observer = None
-    if stream.enabled or options.metrics is not None:
+    if plan.recording or options.metrics is not None:
         # Forked before this session's threads (the inlet readers, liblsl's) start: the child inherits none.
-        observer = Observer(
-            stream=stream,
+        observer = ObserverProcess(
+            plan=plan,
             options=options,
             scenario=scenario,
             seed=config.seed,
@@ -414,22 +248,11 @@ def run_live(
         loop.shutdown()
         try:
             if config.nwb is not None:  # written while the observer finishes its own files
-                assembler = loop.assembler
-                nwb = write_live_nwb(
-                    config.nwb,
-                    timestamps=assembler.timestamps,
-                    counts=assembler.counts,
-                    go_secs=loop.go_secs,
-                    trials=session.trials,
-                    target_labels=labels,
-                    window_secs=config.window_secs,
-                    skipped=loop.skipped,
-                    description=f"rlbmi live session: {config.neural} + {config.markers}",
-                )
-                say(f"nwb: {nwb} ({len(session.trials)} trials, {assembler.n_bins} bins)")
+                nwb = _write_nwb(config, loop, labels)
+                say(f"nwb: {nwb} ({len(session.trials)} trials, {loop.assembler.n_bins} bins)")
         finally:
             if observer is not None:
-                learned = decoder.n_centers > 0 and not decoder.in_trial  # (an empty decoder has nothing to send)
+                learned = decoder.n_states_seen > 0 and not decoder.in_trial  # an empty decoder has nothing to send
                 observer.close(decoder.state_dict() if learned else None)
     say(f"latency (window closed -> action pushed): {latency_summary(loop.latencies)}")
     return LiveSession(
@@ -441,8 +264,24 @@ def run_live(
         counts=loop.assembler.counts.copy(),
         messages=messages,
         nwb=nwb,
-        stream=stream,
+        stream=plan.stream,
+        plan=plan,
         failure=loop.failure,
+    )
+
+
+def _write_nwb(config: LiveConfig, loop: _LiveLoop, labels: tuple[str, ...]) -> Path:
+    assembler = loop.assembler
+    return write_live_nwb(
+        config.nwb,
+        timestamps=assembler.timestamps,
+        counts=assembler.counts,
+        go_secs=loop.go_secs,
+        trials=loop.session.trials,
+        target_labels=labels,
+        window_secs=config.window_secs,
+        skipped=loop.skipped,
+        description=f"rlbmi live session: {config.neural} + {config.markers}",
     )
 
 
@@ -456,9 +295,9 @@ class _LiveLoop:
         config: LiveConfig,
         labels: tuple[str, ...],
         names: tuple[str, ...],
-        decoder: QKTD,
+        decoder: Decoder,
         session: Session,
-        observer: Observer | None,
+        observer: ObserverProcess | None,
         say: Callable[[str], None],
     ) -> None:
         self.config = config

@@ -1,8 +1,8 @@
 """The runs of a study, as a worker process does them (no Ray here: ``app.study.execute`` sends batches).
 
 A run is what ``rlbmi run --scenario S --seed N --headless --metrics`` (or ``rlbmi replay FILE``) does, with the
-condition's settings as its flags: the same session (``run_session`` / ``replay_session``), the same attribution
-(``attribute_session``: hindsight and causal), the same per-trial table (``metrics_columns``), typed. A run that
+condition's settings as its flags: the same source and pipeline (``app.runs``: the session and both forms of its
+attribution), the same per-trial table (``metrics_columns``), typed. A run that
 raises is a row with status ``failed`` and its one-line error; the batch goes on.
 
 One ``StudyWorker`` lives per worker process, across every batch the process is given (``process_worker``):
@@ -20,11 +20,12 @@ from typing import Any
 
 import torch
 
-from app.analysis.attribution import attribute_session, score_attributions
+from app.analysis.attribution import SessionAttribution, attribute_session, score_attributions
 from app.experiment.datasets import RecordedSession, load_recording
-from app.experiment.loop import SessionCache, run_session
+from app.experiment.loop import SessionCache
 from app.experiment.records import NO_GROUND_TRUTH, Session, TrialRecord
-from app.experiment.replay import replay_session
+from app.runs.pipeline import drive
+from app.runs.sources import ReplaySource, ScenarioSource, Source
 from app.study.spec import RECORDING, RunKey, RunTask
 
 OK, FAILED = "ok", "failed"
@@ -83,9 +84,12 @@ def trial_row(record: TrialRecord, action_names: Sequence[str], cells: tuple[str
     return row
 
 
-def session_rows(session: Session) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """A finished session's measures (its row of ``runs.parquet``) and its per-trial rows."""
-    attribution = attribute_session(session)
+def session_rows(
+    session: Session, attribution: SessionAttribution | None = None
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """A finished session's measures (its row of ``runs.parquet``) and its per-trial rows (``attribution``: the
+    pipeline's, computed here when not given)."""
+    attribution = attribute_session(session) if attribution is None else attribution
     trials = [trial_row(r, session.action_names, attribution.cells(r.trial)) for r in session.trials]
     n = len(trials)
     successes = sum(row["success"] for row in trials)
@@ -131,18 +135,20 @@ class StudyWorker:
             self._recordings[key] = load_recording(path, window_secs=window_secs)
         return self._recordings[key]
 
-    def session(self, task: RunTask) -> Session:
+    def source(self, task: RunTask) -> Source:
+        """The run's source, as ``rlbmi run`` / ``rlbmi replay`` build theirs."""
         if task.source_kind == RECORDING:
             window = float(task.run_settings().get("window_secs", WINDOW_SECS))
             recording = self.recording(task.key.source, window_secs=window)
-            return replay_session(recording, seed=task.key.seed, decoder_settings=task.decoder_settings())
+            return ReplaySource(recording, seed=task.key.seed, decoder=task.decoder_settings())
         # The session (and its decoder, the cache's) is read by ``session_rows`` before the next run resets it.
-        return run_session(task.scenario(), seed=task.key.seed, cache=self._cache)
+        return ScenarioSource(task.scenario(), task.key.seed, cache=self._cache)
 
     def run(self, task: RunTask) -> RunResult:
         start = time.perf_counter()
         try:
-            run, trials = session_rows(self.session(task))
+            result = drive(self.source(task).steps())
+            run, trials = session_rows(result.session, result.attribution)
         except Exception as error:  # a run's own failure is its row; the study goes on
             return RunResult(task.key, failed_run(one_line(error), wall_secs=time.perf_counter() - start))
         run.update(status=OK, error=None, wall_secs=time.perf_counter() - start)

@@ -31,7 +31,7 @@ from matplotlib.figure import Figure
 from app.analysis.projection import AnalysisFrame, Marker
 from app.experiment.compare import SUCCESS_WINDOW_TRIALS, Comparison, DecoderRun
 from app.viz import styles
-from app.viz.recorder import open_stream
+from app.viz.recorder import Stream
 from app.viz.recording import TRIAL
 from app.viz.report import figure3, save_figure
 
@@ -213,34 +213,20 @@ def _log_frame(rec: rr.RecordingStream, run: DecoderRun, frame: AnalysisFrame, a
     )
 
 
-def record_comparison(
-    comparison: Comparison,
-    *,
-    save: Path | None = None,
-    serve: str | None = None,
-    connect: str | None = None,
-    spawn: bool = False,
-) -> bool:
-    """Record ``comparison`` to the sinks asked for; False when nothing is recorded (no sink, or RERUN=off)."""
-    stream = open_stream(
-        recording_id=f"compare-{comparison.source}-seed{comparison.seed}",
-        blueprint=build_compare_blueprint(comparison),
-        save=None if save is None else str(save),
-        serve=serve,
-        connect=connect,
-        spawn=spawn,
-    )
+def record_comparison(comparison: Comparison, stream: Stream) -> str | None:
+    """Log ``comparison`` to a planned stream (``app.runs.plan``: its sinks and layout); returns why the recording
+    failed (one line) or None. The caller commits the saved file."""
     if not stream.enabled:
-        return False
-    stream.announce()
+        return None
     rec = stream.open()
     try:
         log_comparison(rec, comparison)
+    except Exception as error:  # said in one line; the summary table and figures are still written
+        return str(error)
     finally:
         rec.flush()
         rec.disconnect()  # closes the file sink: writes the .rrd footer
-    stream.serve_until_interrupted()
-    return True
+    return None
 
 
 # ------------------------------------------------------------------ PNG

@@ -148,23 +148,6 @@ class Stream:
             print(f"web viewer: {self.served_at}", flush=True)
             self.announced = True
 
-    def serve_until_interrupted(self, *, stopped: bool = False) -> None:
-        """With ``--serve``: keep the web viewer up until Ctrl-C, then stop it (nothing without). ``stopped``: the
-        run was stopped by a signal or failed: the web viewer ends with it, at once."""
-        if self.served_at is None:
-            return
-        if stopped:
-            self.close()
-            return
-        self.announce()
-        print("serving the recording (Ctrl-C to stop)", file=sys.stderr, flush=True)
-        try:
-            self.server.wait()
-        except KeyboardInterrupt:
-            pass
-        finally:
-            self.close()
-
 
 def open_stream(
     *,

@@ -1,4 +1,5 @@
-"""``rlbmi report``: the paper's Figures 2 and 3 as PNG files, and a summary table of who failed.
+"""The figures of ``rlbmi report``: the paper's Figures 2 and 3 as PNG files, and a summary table of who failed
+(the command itself, which runs the session, is ``app.runs.report``).
 
 Figure 2 of the paper ([Bae2013] in docs/references.md, Section IV) is three stacked panels sharing
 the trial axis: "the success (+1) and failure (-1) index of each trial (top), the change of TD error (middle),
@@ -24,9 +25,8 @@ from __future__ import annotations
 
 import csv
 import math
-import os
-from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,19 +48,13 @@ from app.analysis.attribution import (
     attribute_session,
     score_attributions,
     separability,
-    session_performance,
 )
-from app.analysis.projection import AXIS_NAMES, PROJECTIONS, TARGET_A, TARGET_B, AnalysisFrame, ProjectionTracker
-from app.experiment.datasets import RecordedSession
-from app.experiment.loop import trials
+from app.analysis.projection import AXIS_NAMES, TARGET_A, TARGET_B, AnalysisFrame
 from app.experiment.records import NO_GROUND_TRUTH
-from app.experiment.replay import replay_loop
-from app.experiment.scenarios import Scenario
 from app.viz import styles
 
 __all__ = [
     "FIGURE3_NEEDS_SESSION",
-    "Report",
     "TrialSeries",
     "figure2",
     "figure3",
@@ -68,7 +62,6 @@ __all__ = [
     "save_figure",
     "series_from_session",
     "summary_table",
-    "write_report",
 ]
 
 _ATTRIBUTION_COLORS = {USER: styles.hex_color(styles.USER), DECODER: styles.hex_color(styles.DECODER)}
@@ -509,113 +502,3 @@ def summary_table(
     elif series.attribution is None:
         lines.append("no attribution columns in this table: user/dec counts need the session (--scenario/--seed)")
     return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------- the command
-@dataclass(frozen=True, eq=False)
-class Report:
-    """What ``write_report`` made."""
-
-    summary: str
-    """The summary table, as printed."""
-    paths: tuple[Path, ...]
-    """The PNG files written."""
-    figures: dict[str, Figure] = field(repr=False)
-    """"figure2" and, from a session, "figure3"."""
-    messages: tuple[str, ...] = ()
-    """Notes for the user (e.g. why Figure 3 was not drawn)."""
-
-
-def _session_and_frame(
-    loop: Iterator[tuple[Any, Any, Any]], *, trial: int, projection: str, grid_size: int
-) -> tuple[Any, AnalysisFrame]:
-    """Run the session (a re-run or a replay); the frame of ``trial`` is taken with the decoder as it was right
-    after that trial."""
-    tracker = ProjectionTracker(projection, grid_size=grid_size)
-    frame, session = None, None
-    for record, decoder, current in loop:
-        session = current
-        if record.trial <= trial:
-            tracker.observe(record.state, target=record.target, success=record.success)
-        if record.trial == trial:
-            frame = tracker.frame(decoder, trial=trial)
-    assert session is not None and frame is not None
-    return session, frame
-
-
-def write_report(
-    *,
-    out_dir: str | Path,
-    scenario: Scenario | None = None,
-    seed: int = 0,
-    metrics: str | Path | None = None,
-    replay: RecordedSession | None = None,
-    trial: int | None = None,
-    projection: str = "pca",
-    grid_size: int = 128,
-    block_trials: int = 10,
-) -> Report:
-    """Write Figure 2 (and from a session Figure 3 at ``trial``, default the last) as PNGs into ``out_dir``.
-
-    Give one source: ``scenario`` (re-run with ``seed``), ``replay`` (a recorded session replayed through the
-    decoder, its exploration seeded with ``seed``; ``scenario`` may then carry its decoder settings) or
-    ``metrics`` (a table of ``rlbmi run --metrics``). Bad input (no source or two, a trial out of range, a bad
-    table) is a ValueError before anything is written; ``out_dir`` is created when missing.
-    """
-    sources = (scenario is not None and replay is None) + (metrics is not None) + (replay is not None)
-    if sources != 1:
-        raise ValueError("give one source: a scenario (with a seed), a recording to replay, or a metrics table")
-    if projection not in PROJECTIONS:
-        raise ValueError(f"projection must be one of {PROJECTIONS}, got {projection!r}")
-    if not isinstance(grid_size, int) or grid_size < 8:
-        raise ValueError(f"grid_size must be an integer >= 8, got {grid_size!r}")
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"output folder {out} is a file")
-    existing = next(p for p in (out, *out.resolve().parents) if p.exists())
-    if not os.access(existing, os.W_OK):
-        raise ValueError(f"output folder {out} cannot be written ({existing} is not writable)")
-    figures: dict[str, Figure] = {}
-    messages: list[str] = []
-    if metrics is not None:
-        if trial is not None:
-            raise ValueError("a trial for Figure 3 needs a scenario and seed: " + FIGURE3_NEEDS_SESSION)
-        series = read_metrics(metrics)
-        stem = Path(metrics).stem
-        summary = summary_table(series, block_trials=block_trials)
-        messages.append(FIGURE3_NEEDS_SESSION)
-    else:
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-        n_trials = replay.n_trials if replay is not None else scenario.n_trials
-        trial = n_trials if trial is None else trial
-        if isinstance(trial, bool) or not isinstance(trial, int) or not 3 <= trial <= n_trials:
-            raise ValueError(
-                f"trial must be a trial number in [3, {n_trials}] (Figure 3 projects at least 3 states), got {trial!r}"
-            )
-        if replay is not None:
-            settings = {} if scenario is None else dict(scenario.decoder)
-            loop = replay_loop(replay, seed=seed, decoder_settings=settings)
-            stem = f"replay-{replay.source.stem}-seed{seed}"
-        else:
-            loop = trials(scenario, seed)
-            stem = f"{scenario.name}-seed{seed}"
-        session, frame = _session_and_frame(loop, trial=trial, projection=projection, grid_size=grid_size)
-        attribution = attribute_session(session)
-        series = series_from_session(session, attribution)
-        summary = summary_table(
-            series, performance=session_performance(session), attribution=attribution, block_trials=block_trials
-        )
-        figures["figure3"] = figure3(
-            frame,
-            action_names=session.action_names,
-            target_labels=session.target_labels,
-            attribution=attribution.hindsight,
-            first_trial=int(series.trial[0]),
-        )
-    figures["figure2"] = figure2(series)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = [save_figure(figures["figure2"], out / f"{stem}-fig2.png")]
-    if "figure3" in figures:
-        paths.append(save_figure(figures["figure3"], out / f"{stem}-fig3-trial{trial}.png"))
-    return Report(summary=summary, paths=tuple(paths), figures=figures, messages=tuple(messages))

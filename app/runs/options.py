@@ -28,5 +28,3 @@ class RunOptions:
     """Write the per-trial table here."""
     progress: bool = True
     """Show a progress bar on runs longer than a few seconds."""
-    recorded_outcomes: bool = False
-    """The trials carry recorded outcomes (a replay): the table gains ``recorded_success``."""
