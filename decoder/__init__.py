@@ -4,7 +4,8 @@
 Section IV, plus QKLMS quantization to bound the dictionary in long sessions. ``LinearQ`` (linear Q-learning),
 ``MLPQ`` (Q-learning with an MLP value function, after DiGiovanna et al. 2009) and ``SupervisedLDA`` (LDA refit
 from the true target: a reference, not a reinforcement learner) implement the same ``Decoder`` interface
-(``decoder.base``); ``make_decoder(name, n_actions=..., **params)`` builds any of them by name.
+(``decoder.base``); ``make_decoder(name, n_actions=..., **params)`` builds any of them by name. Each declares its
+hyperparameters once (``decoder.specs``, torch-free); ``register_decoder`` adds a decoder to the registry.
 """
 
 from __future__ import annotations
@@ -12,14 +13,14 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from decoder.names import DECODER_NAMES, DEFAULT_DECODER
+from decoder.names import DECODER_NAMES, DEFAULT_DECODER, register_decoder
 
 if TYPE_CHECKING:
     from decoder.base import Decoder
     from decoder.linear import LinearQ
     from decoder.mlp import MLPQ
     from decoder.qktd import QKTD
-    from decoder.registry import DECODERS, decoder_params, load_decoder, make_decoder
+    from decoder.registry import DECODERS, decoder_class, decoder_params, load_decoder, make_decoder
     from decoder.supervised import SupervisedLDA
 
 # The decoders import torch (about a second): loaded on first use (PEP 562), so that the names above and
@@ -31,6 +32,7 @@ _LAZY = {
     "QKTD": "decoder.qktd",
     "SupervisedLDA": "decoder.supervised",
     "DECODERS": "decoder.registry",
+    "decoder_class": "decoder.registry",
     "decoder_params": "decoder.registry",
     "load_decoder": "decoder.registry",
     "make_decoder": "decoder.registry",
@@ -54,7 +56,9 @@ __all__ = [
     "Decoder",
     "LinearQ",
     "SupervisedLDA",
+    "decoder_class",
     "decoder_params",
     "load_decoder",
     "make_decoder",
+    "register_decoder",
 ]

@@ -34,6 +34,8 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from decoder.params import Param
+
 __all__ = ["Decoder", "OnlineDecoder", "RunningMoments"]
 
 CHECKPOINT_FORMAT = 1
@@ -45,7 +47,10 @@ class Decoder(abc.ABC):
     name: ClassVar[str] = ""
     """Registry name ("qktd", "linear", "mlp", "supervised")."""
     label: ClassVar[str] = ""
-    """What outputs call the decoder (CLI lines, tables, recordings)."""
+    """What outputs call the decoder (CLI lines, tables, recordings): its declaration's (``decoder.specs``)."""
+    hyperparameters: ClassVar[tuple[Param, ...]] = ()
+    """The declaration of every constructor keyword but ``n_actions`` (``decoder.params.Param``): the flags,
+    grid keys and constructor checks all read it."""
     reinforcement: ClassVar[bool] = True
     """False for a decoder that learns from the true target (not a reinforcement learner)."""
 

@@ -34,9 +34,8 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from checks import check_choice
-from decoder.base import OnlineDecoder, RunningMoments, check_int, check_real
-from decoder.names import Z_NORMALIZATIONS
+from decoder.base import OnlineDecoder, RunningMoments, check_int
+from decoder.specs import LINEAR_SPEC
 
 __all__ = ["LinearQ"]
 
@@ -53,8 +52,9 @@ class LinearQ(OnlineDecoder):
     seed:        seed of the exploration generator.
     """
 
-    name: ClassVar[str] = "linear"
-    label: ClassVar[str] = "linear Q"
+    name: ClassVar[str] = LINEAR_SPEC.name
+    label: ClassVar[str] = LINEAR_SPEC.label
+    hyperparameters = LINEAR_SPEC.params
 
     def __init__(
         self,
@@ -67,15 +67,14 @@ class LinearQ(OnlineDecoder):
         epsilon: float = 0.0,
         seed: int | None = None,
     ) -> None:
+        param = LINEAR_SPEC.param  # the declared checks and messages (decoder.specs)
         self.n_actions = check_int("n_actions", n_actions, low=1)
-        self.step_size = check_real("step_size", step_size, low=0.0, high=2.0, low_open=True)
-        if self.step_size == 2.0:
-            raise ValueError("step_size must be < 2 (the normalized step diverges at 2)")
-        self.discount = check_real("discount", discount, low=0.0, high=1.0)
-        self.trace_decay = check_real("trace_decay", trace_decay, low=0.0, high=1.0)
-        self.normalization = check_choice("normalization", normalization, Z_NORMALIZATIONS)
-        self.epsilon = check_real("epsilon", epsilon, low=0.0, high=1.0)
-        self.seed = None if seed is None else check_int("seed", seed, low=0)
+        self.step_size = param("step_size").check(step_size)
+        self.discount = param("discount").check(discount)
+        self.trace_decay = param("trace_decay").check(trace_decay)
+        self.normalization = param("normalization").check(normalization)
+        self.epsilon = param("epsilon").check(epsilon)
+        self.seed = param("seed").check(seed)
         self._dim = None
         self._rng = self._new_rng(self.seed)
         self._weights: np.ndarray | None = None  # (n_actions, d + 1), allocated at the first state

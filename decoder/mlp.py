@@ -39,9 +39,8 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from checks import check_choice
-from decoder.base import OnlineDecoder, RunningMoments, check_device, check_int, check_real
-from decoder.names import ACTIVATIONS, Z_NORMALIZATIONS
+from decoder.base import OnlineDecoder, RunningMoments, check_device, check_int
+from decoder.specs import MLP_SPEC
 
 __all__ = ["MLPQ"]
 
@@ -64,8 +63,9 @@ class MLPQ(OnlineDecoder):
     device:       "cpu" (default) or a CUDA device where one is present.
     """
 
-    name: ClassVar[str] = "mlp"
-    label: ClassVar[str] = "MLP Q"
+    name: ClassVar[str] = MLP_SPEC.name
+    label: ClassVar[str] = MLP_SPEC.label
+    hyperparameters = MLP_SPEC.params
 
     def __init__(
         self,
@@ -84,23 +84,18 @@ class MLPQ(OnlineDecoder):
         dtype: torch.dtype = torch.float64,
         device: str | torch.device = "cpu",
     ) -> None:
+        param = MLP_SPEC.param  # the declared checks and messages (decoder.specs)
         self.n_actions = check_int("n_actions", n_actions, low=1)
-        if isinstance(hidden_sizes, int | str) or not isinstance(hidden_sizes, Sequence):
-            raise ValueError(f"hidden_sizes must be a sequence of layer sizes, got {hidden_sizes!r}")
-        self.hidden_sizes = tuple(check_int("hidden_sizes", n, low=1) for n in hidden_sizes)
-        if not self.hidden_sizes:
-            raise ValueError("hidden_sizes must name at least one hidden layer (use the linear decoder for none)")
-        if activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {activation!r}")
-        self.activation = activation
-        self.step_size = check_real("step_size", step_size, low=0.0, low_open=True)
-        self.discount = check_real("discount", discount, low=0.0, high=1.0)
-        self.trace_decay = check_real("trace_decay", trace_decay, low=0.0, high=1.0)
-        self.normalization = check_choice("normalization", normalization, Z_NORMALIZATIONS)
-        self.epsilon = check_real("epsilon", epsilon, low=0.0, high=1.0)
-        self.replay_size = check_int("replay_size", replay_size, low=0)
-        self.replay_batch = check_int("replay_batch", replay_batch, low=1)
-        self.seed = None if seed is None else check_int("seed", seed, low=0)
+        self.hidden_sizes: tuple[int, ...] = param("hidden_sizes").check(hidden_sizes)
+        self.activation = param("activation").check(activation)
+        self.step_size = param("step_size").check(step_size)
+        self.discount = param("discount").check(discount)
+        self.trace_decay = param("trace_decay").check(trace_decay)
+        self.normalization = param("normalization").check(normalization)
+        self.epsilon = param("epsilon").check(epsilon)
+        self.replay_size = param("replay_size").check(replay_size)
+        self.replay_batch = param("replay_batch").check(replay_batch)
+        self.seed = param("seed").check(seed)
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype}")
         self.dtype = dtype

@@ -76,11 +76,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from checks import check_choice as _check_choice
 from checks import check_int as _check_int
 from checks import check_real as _check_real
 from decoder.base import Decoder, as_float_array, as_state_batch, rng_state_from_strings, rng_state_to_strings
-from decoder.names import KERNEL_SIZE_RULES, QKTD_NORMALIZATIONS, TIE_BREAKING
+from decoder.specs import QKTD_SPEC
 
 __all__ = ["QKTD"]
 
@@ -97,10 +96,6 @@ class _Evaluation:
     q: np.ndarray  # (n_actions,) float64
     nearest: int  # index of the nearest centre, -1 when there is none
     nearest_sqdist: float
-
-
-KERNEL_SIZE_MIN = 1e-150
-"""The smallest fixed kernel size: below about 1e-154, h * h underflows to 0 and 1 / (2 h^2) is undefined."""
 
 
 class DivergenceError(ValueError):
@@ -156,8 +151,9 @@ class QKTD(Decoder):
     device:       "cpu" (default) or a CUDA device where one is present.
     """
 
-    name = "qktd"
-    label = "Q-KTD"
+    name = QKTD_SPEC.name
+    label = QKTD_SPEC.label
+    hyperparameters = QKTD_SPEC.params
 
     def __init__(
         self,
@@ -179,21 +175,16 @@ class QKTD(Decoder):
         epsilon_decay_every: int = 0,
         normalization: str = "none",
     ) -> None:
+        param = QKTD_SPEC.param  # the declared checks and messages (decoder.specs)
         self.n_actions = _check_int("n_actions", n_actions, low=1)
+        # Any eta > 0: the divergence guard is the decoder's own (the flags and grids refuse eta >= 2).
         self.step_size = _check_real("step_size", step_size, low=0.0, low_open=True)
-        self.discount = _check_real("discount", discount, low=0.0, high=1.0)
-        self.trace_decay = _check_real("trace_decay", trace_decay, low=0.0, high=1.0)
-        if isinstance(kernel_size, str):
-            if kernel_size != "adaptive":
-                raise ValueError(f"kernel_size must be a positive number or 'adaptive', got {kernel_size!r}")
-            self.kernel_size: float | str = "adaptive"
-        else:
-            self.kernel_size = _check_real("kernel_size", kernel_size, low=KERNEL_SIZE_MIN)
-        self.quantization = _check_real("quantization", quantization, low=0.0)
-        self.epsilon = _check_real("epsilon", epsilon, low=0.0, high=1.0)
-        if seed is not None:
-            seed = _check_int("seed", seed, low=0)
-        self.seed = seed
+        self.discount = param("discount").check(discount)
+        self.trace_decay = param("trace_decay").check(trace_decay)
+        self.kernel_size: float | str = param("kernel_size").check(kernel_size)
+        self.quantization = param("quantization").check(quantization)
+        self.epsilon = param("epsilon").check(epsilon)
+        self.seed = param("seed").check(seed)
         if isinstance(dtype, str):  # by name, as get_params gives it
             dtype = {"float32": torch.float32, "float64": torch.float64}.get(dtype.removeprefix("torch."), dtype)
         if dtype not in (torch.float32, torch.float64):
@@ -205,14 +196,14 @@ class QKTD(Decoder):
             raise ValueError(f"device {device!r} is not a torch device: {error}") from None
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"device {device!r} was asked for, but torch sees no CUDA device here")
-        self.kernel_size_rule = _check_choice("kernel_size_rule", kernel_size_rule, KERNEL_SIZE_RULES)
+        self.kernel_size_rule = param("kernel_size_rule").check(kernel_size_rule)
         if self.kernel_size_rule == "lab" and self.kernel_size != "adaptive":
             raise ValueError("kernel_size_rule 'lab' forms the kernel size itself: it needs kernel_size='adaptive'")
-        self.kernel_size_factor = _check_real("kernel_size_factor", kernel_size_factor, low=0.0, low_open=True)
-        self.tie_breaking = _check_choice("tie_breaking", tie_breaking, TIE_BREAKING)
-        self.epsilon_decay = _check_real("epsilon_decay", epsilon_decay, low=0.0, high=1.0, low_open=True)
-        self.epsilon_decay_every = _check_int("epsilon_decay_every", epsilon_decay_every, low=0)
-        self.normalization = _check_choice("normalization", normalization, QKTD_NORMALIZATIONS)
+        self.kernel_size_factor = param("kernel_size_factor").check(kernel_size_factor)
+        self.tie_breaking = param("tie_breaking").check(tie_breaking)
+        self.epsilon_decay = param("epsilon_decay").check(epsilon_decay)
+        self.epsilon_decay_every = param("epsilon_decay_every").check(epsilon_decay_every)
+        self.normalization = param("normalization").check(normalization)
         self._lab = self.kernel_size_rule == "lab"
         self._reset()
 

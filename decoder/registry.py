@@ -1,53 +1,62 @@
 """The decoders by name: ``make_decoder("mlp", n_actions=2, hidden_sizes=(32,))``, and their checkpoints.
 
 Names: "qktd" (the paper's Q-KTD, ``decoder.qktd``), "linear" (``decoder.linear``), "mlp" (``decoder.mlp``),
-"supervised" (``decoder.supervised``: learns from the true target, not a reinforcement learner).
+"supervised" (``decoder.supervised``: learns from the true target, not a reinforcement learner), and any decoder
+registered with ``decoder.names.register_decoder``. Which parameters a decoder has is its declaration's
+(``decoder.specs``), read without torch from ``decoder.names``.
 """
 
 from __future__ import annotations
 
-import inspect
+from collections.abc import Iterator, Mapping
 from os import PathLike
 from typing import Any
 
 import torch
 
 from decoder.base import Decoder, read_checkpoint
-from decoder.linear import LinearQ
-from decoder.mlp import MLPQ
-from decoder.names import DECODER_NAMES, DEFAULT_DECODER
-from decoder.qktd import QKTD
-from decoder.supervised import SupervisedLDA
+from decoder.names import DEFAULT_DECODER, decoder_names, decoder_spec, load_decoder_class
 
-__all__ = ["DECODERS", "DEFAULT_DECODER", "decoder_params", "load_decoder", "make_decoder"]
+__all__ = ["DECODERS", "DEFAULT_DECODER", "decoder_class", "decoder_params", "load_decoder", "make_decoder"]
 
-DECODERS: dict[str, type[Decoder]] = {"qktd": QKTD, "linear": LinearQ, "mlp": MLPQ, "supervised": SupervisedLDA}
-"""Registry name -> class, in the order of ``decoder.names.DECODER_NAMES``."""
-if tuple(DECODERS) != DECODER_NAMES:  # the light list the parser reads must not drift from the registry
-    raise ImportError(f"decoder.names.DECODER_NAMES {DECODER_NAMES} differs from the registry {tuple(DECODERS)}")
+
+class _Classes(Mapping[str, type[Decoder]]):
+    """Registry name -> class, over the registry as it is now (the built-in decoders first)."""
+
+    def __getitem__(self, name: str) -> type[Decoder]:
+        if name not in decoder_names():
+            raise KeyError(name)
+        return load_decoder_class(name)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(decoder_names())
+
+    def __len__(self) -> int:
+        return len(decoder_names())
+
+
+DECODERS: Mapping[str, type[Decoder]] = _Classes()
+"""Registry name -> class, in the order of ``decoder.names.decoder_names()``."""
 
 
 def decoder_class(name: str) -> type[Decoder]:
-    try:
-        return DECODERS[name]
-    except KeyError:
-        raise ValueError(f"unknown decoder {name!r}; choose one of: {', '.join(DECODERS)}") from None
+    """The class of decoder ``name``; an unknown name is a one-line ValueError."""
+    return load_decoder_class(name)
 
 
 def decoder_params(name: str) -> tuple[str, ...]:
-    """The keyword parameters of decoder ``name``'s constructor, besides n_actions."""
-    signature = inspect.signature(decoder_class(name).__init__)
-    return tuple(p for p in signature.parameters if p not in ("self", "n_actions"))
+    """The keyword parameters of decoder ``name``'s constructor, besides n_actions (its declaration's)."""
+    return decoder_spec(name).names
 
 
 def make_decoder(name: str, *, n_actions: int, **params: Any) -> Decoder:
     """A new decoder ``name`` with ``params``; an unknown name or parameter is a one-line ValueError."""
     cls = decoder_class(name)
-    unknown = sorted(set(params) - set(decoder_params(name)))
+    accepted = decoder_params(name)
+    unknown = sorted(set(params) - set(accepted))
     if unknown:
         raise ValueError(
-            f"the {name} decoder has no parameter {', '.join(unknown)}; its parameters: "
-            f"{', '.join(decoder_params(name))}"
+            f"the {name} decoder has no parameter {', '.join(unknown)}; its parameters: {', '.join(accepted)}"
         )
     if isinstance(params.get("dtype"), str):
         params["dtype"] = getattr(torch, params["dtype"])
@@ -58,6 +67,6 @@ def load_decoder(path: str | PathLike[str], *, device: str | None = None) -> Dec
     """Any decoder's checkpoint (a Q-KTD checkpoint has no decoder name: it is read as Q-KTD)."""
     state = read_checkpoint(path)
     name = state.get("decoder", DEFAULT_DECODER) if isinstance(state, dict) else None
-    if name not in DECODERS:
+    if name not in decoder_names():
         raise ValueError(f"checkpoint {path} is of an unknown decoder {name!r}")
-    return DECODERS[name].load(path, device=device)
+    return decoder_class(name).load(path, device=device)

@@ -25,7 +25,8 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
-from decoder.base import OnlineDecoder, check_int, check_real
+from decoder.base import OnlineDecoder, check_int
+from decoder.specs import SUPERVISED_SPEC
 
 __all__ = ["SupervisedLDA"]
 
@@ -38,14 +39,15 @@ class SupervisedLDA(OnlineDecoder):
     seed:      kept for the interface (every decoder is seedable); the decoder draws nothing.
     """
 
-    name: ClassVar[str] = "supervised"
-    label: ClassVar[str] = "supervised LDA (not RL)"
+    name: ClassVar[str] = SUPERVISED_SPEC.name
+    label: ClassVar[str] = SUPERVISED_SPEC.label
+    hyperparameters = SUPERVISED_SPEC.params
     reinforcement: ClassVar[bool] = False
 
     def __init__(self, *, n_actions: int, shrinkage: float = 0.1, seed: int | None = None) -> None:
         self.n_actions = check_int("n_actions", n_actions, low=1)
-        self.shrinkage = check_real("shrinkage", shrinkage, low=0.0, high=1.0)
-        self.seed = None if seed is None else check_int("seed", seed, low=0)
+        self.shrinkage = SUPERVISED_SPEC.param("shrinkage").check(shrinkage)
+        self.seed = SUPERVISED_SPEC.param("seed").check(seed)
         self.epsilon = 0.0
         self._dim = None
         self._rng = self._new_rng(self.seed)

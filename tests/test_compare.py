@@ -142,7 +142,7 @@ def test_decoder_flags_on_the_command_line(tmp_path, capsys) -> None:
     assert main(["compare", "--decoders", "qktd,svm", "--headless"]) == 2
     assert "unknown decoder svm" in capsys.readouterr().err
     data = write_npz(tmp_path / "s.npz")
-    assert main(["replay", str(data), "--decoder", "mlp", "--hidden-sizes", "4,3", "--headless"]) == 0
+    assert main(["replay", str(data), "--decoder", "mlp", "--hidden-sizes", "4x3", "--headless"]) == 0
     assert "MLP Q" in capsys.readouterr().out
     assert main(["report", "--scenario", "paper-exp1", "--trials", "6", "--decoders", "linear,qktd", "--out",
                  str(tmp_path / "r"), "--grid-size", "16"]) == 0  # fmt: skip

@@ -18,7 +18,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -36,7 +36,8 @@ from app.experiment.outputs import OutputError, PlanError, check_outputs, commit
 from app.experiment.records import Session, TrialRecord
 from app.experiment.scenarios import REPLAY_TASK, TWO_TARGET_TASK, Scenario, decoder_name
 from app.viz.display import has_display, recording_disabled_by_env
-from decoder import DECODERS, Decoder
+from decoder import Decoder
+from decoder.names import decoder_spec
 from sim import center_out_targets
 
 if TYPE_CHECKING:
@@ -68,15 +69,10 @@ Q_IMAGE_COPIES = 8
 """Copies of one frame's Q images alive at once (torch, numpy, pickled, unpickled, Rerun's encoding...)."""
 
 
-def decoder_description(settings: dict[str, object]) -> str:
-    """What the recording's description says of the decoder: its kind and its settings."""
-    name = decoder_name(settings)
-    kind = {
-        "qktd": "Q-learning via KTD(lambda) with a Gaussian kernel",
-        "linear": "Q-learning with a linear value function per action",
-        "mlp": "Q-learning with an MLP value function (DiGiovanna et al. 2009)",
-        "supervised": "supervised LDA refit from the true targets, NOT a reinforcement learner (the data's bound)",
-    }.get(name, DECODERS[name].label if name in DECODERS else name)
+def decoder_description(settings: Mapping[str, object]) -> str:
+    """What the recording's description says of the decoder: its kind (its declaration's description) and its
+    settings."""
+    kind = decoder_spec(decoder_name(settings)).description  # the declaration's (decoder.specs)
     values = ", ".join(f"{k} = {v}" for k, v in settings.items() if k != "decoder")
     return f"{kind}; {values}" if values else kind
 

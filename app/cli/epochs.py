@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from app.analysis.attribution import CausalAttributor, SessionAttribution, attribute_failures
 from app.analysis.projection import ProjectionTracker
-from app.cli.driver import open_in_viewer
+from app.cli.driver import decoder_description, open_in_viewer
 from app.cli.options import RunOptions
 from app.cli.signals import StopOnSignal, hold_signals
 from app.experiment.datasets import RecordedSession
@@ -127,7 +127,9 @@ def _attribute_epoch(trials: list[EpochTrial]) -> SessionAttribution:
 
 def describe_epochs(recording: RecordedSession, plan: EpochPlan, settings: dict[str, object]) -> str:
     """The markdown description of a multi-epoch replay's recording."""
-    decoder = ", ".join(f"{k} = {v}" for k, v in settings.items()) or "the paper's settings"
+    decoder = decoder_description(settings)
+    if set(settings) <= {"decoder"}:
+        decoder += "; the protocol's settings"
     test = (
         f"{plan.test_fraction:g} of the trials held out per run (stratified)" if plan.test_fraction else "no test set"
     )
@@ -136,7 +138,7 @@ def describe_epochs(recording: RecordedSession, plan: EpochPlan, settings: dict[
 {recording.n_trials} recorded trials of {recording.n_units} units, targets {", ".join(recording.target_labels)};
 {test}; order: {plan.trial_order}; rewards {plan.rewards[0]:g} / {plan.rewards[1]:g}; seed {plan.seed}.
 
-- **Decoder**: Q-learning via KTD(lambda); {decoder}.
+- **Decoder**: {decoder}.
 - **Learning curves** (`epochs/success`): success per epoch of every run, training and held-out, on the `epoch`
   timeline, and their mean over runs.
 - **Frame by frame**: the drawn runs' trials on the `trial` timeline (`run` and `epoch` timelines beside it);

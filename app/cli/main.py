@@ -18,22 +18,19 @@ import signal
 import sys
 import tempfile
 import threading
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
+from app.cli.decoder_args import add_decoder_args
+from app.cli.decoder_args import check_inert_flags as _check_inert_flags
+from app.cli.decoder_args import decoder_overrides as _decoder_overrides
+from app.cli.errors import UsageError
 from app.cli.options import RunOptions
 from app.cli.signals import StopNow, install_startup_handlers
 from app.experiment.outputs import OutputError, PlanError, check_outputs, viewer_url
-from checks import MAX_TRIALS, STEP_SIZE_MAX, parse_int, parse_real
-from decoder.names import (
-    ACTIVATIONS,
-    DECODER_NAMES,
-    DEFAULT_DECODER,
-    KERNEL_SIZE_RULES,
-    NORMALIZATIONS,
-    TIE_BREAKING,
-)
+from checks import MAX_TRIALS, parse_int, parse_real
+from decoder.names import DECODER_NAMES, DEFAULT_DECODER
 
 if TYPE_CHECKING:
     from app.experiment.scenarios import Scenario
@@ -45,10 +42,6 @@ EXIT_FAILED = 1
 MIN_GRID, MAX_GRID = 2, 4096
 """``--grid-size`` bounds: a Q image needs 2 nodes per axis; past 4096 one image is > 128 MiB (more is refused
 earlier still when the free memory cannot hold a frame's images, see ``app.cli.driver.plan_outputs``)."""
-
-
-class UsageError(Exception):
-    """A problem with what the user asked for: reported in one line, exit code 2."""
 
 
 class RunFailed(Exception):
@@ -101,53 +94,6 @@ def positive_float(text: str) -> float:
     return _typed(parse_real, text, low=0.0, low_open=True)
 
 
-def nonnegative_float(text: str) -> float:
-    return _typed(parse_real, text, low=0.0)
-
-
-def unit_float(text: str) -> float:
-    return _typed(parse_real, text, low=0.0, high=1.0)
-
-
-KERNEL_SIZE_MIN = 1e-150
-"""``--kernel-size`` at least this: below about 1e-154 its square underflows (the decoder's own bound)."""
-
-
-def kernel_size_arg(text: str) -> float | str:
-    if text == "adaptive":
-        return text
-    try:
-        value = positive_float(text)
-    except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(f"must be a number > 0 or 'adaptive', got {text!r}") from None
-    if value < KERNEL_SIZE_MIN:
-        raise argparse.ArgumentTypeError(f"must be >= {KERNEL_SIZE_MIN:g} (its square underflows), got {text}")
-    return value
-
-
-def step_size_arg(text: str) -> float:
-    value = positive_float(text)
-    if value >= STEP_SIZE_MAX:
-        raise argparse.ArgumentTypeError(
-            f"must be in (0, {STEP_SIZE_MAX:g}): larger steps make Q grow without bound, got {text}"
-        )
-    return value
-
-
-def layer_sizes(text: str) -> list[int]:
-    try:
-        sizes = [int(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected layer sizes like 16 or 32,16, got {text!r}") from None
-    if not sizes or min(sizes) <= 0:
-        raise argparse.ArgumentTypeError(f"expected positive layer sizes like 16 or 32,16, got {text!r}")
-    return sizes
-
-
-def nonnegative_int(text: str) -> int:
-    return _typed(parse_int, text, low=0)
-
-
 def window_ms_arg(text: str) -> tuple[int, int]:
     parts = text.split(":")
     if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
@@ -167,63 +113,6 @@ def scenario_name(text: str) -> str:
 
 
 # ---------------------------------------------------------------- parsers
-# Decoder flags -> the decoder parameter they set (``decoder_params`` says which decoder has which).
-DECODER_FLAGS = {
-    "step_size": "--step-size",
-    "discount": "--discount",
-    "trace_decay": "--trace-decay",
-    "kernel_size": "--kernel-size",
-    "quantization": "--quantization",
-    "epsilon": "--epsilon",
-    "hidden_sizes": "--hidden-sizes",
-    "activation": "--activation",
-    "replay_size": "--replay-size",
-    "shrinkage": "--shrinkage",
-    "kernel_size_rule": "--kernel-size-rule",
-    "kernel_size_factor": "--kernel-size-factor",
-    "tie_breaking": "--tie-breaking",
-    "epsilon_decay": "--epsilon-decay",
-    "epsilon_decay_every": "--epsilon-decay-every",
-    "normalization": "--normalization",
-}
-
-
-def add_decoder_args(parser: argparse.ArgumentParser) -> None:
-    """Decoder flags, named as the decoder's hyperparameters; unset ones take the scenario's values."""
-    group = parser.add_argument_group("decoder; defaults are the scenario's (the paper's Q-KTD)")
-    group.add_argument(
-        "--decoder",
-        choices=DECODER_NAMES,
-        help="qktd (the paper's, default), linear, mlp, or supervised (told the true targets: NOT reinforcement "
-        "learning, the data's bound)",
-    )
-    group.add_argument("--step-size", type=step_size_arg, help="eta in (0, 2) (paper: 0.5)")
-    group.add_argument("--discount", type=unit_float, help="gamma in [0, 1] (paper: 1)")
-    group.add_argument("--trace-decay", type=unit_float, help="lambda in [0, 1] (paper: 0)")
-    group.add_argument("--kernel-size", type=kernel_size_arg, help="h > 0, or 'adaptive' (paper's rule; default)")
-    group.add_argument("--quantization", type=nonnegative_float, help="QKLMS merge distance in Hz; 0 = off (paper)")
-    group.add_argument("--epsilon", type=unit_float, help="exploration rate; 0 = greedy (paper)")
-    group.add_argument("--hidden-sizes", type=layer_sizes, help="mlp: units per hidden layer, e.g. 16 or 32,16")
-    group.add_argument("--activation", choices=ACTIVATIONS, help="mlp: hidden activation (default tanh)")
-    group.add_argument("--replay-size", type=nonnegative_int, help="mlp: experience replay buffer (extension; 0 = off)")
-    group.add_argument("--shrinkage", type=unit_float, help="supervised: LDA covariance shrinkage in [0, 1] (0.1)")
-    group.add_argument(
-        "--kernel-size-rule",
-        choices=KERNEL_SIZE_RULES,
-        help="adaptive kernel size: paper (default) or lab (factor x RMS distance from the state to the dictionary)",
-    )
-    group.add_argument("--kernel-size-factor", type=positive_float, help="factor of the lab rule (lab: 0.3)")
-    group.add_argument("--tie-breaking", choices=TIE_BREAKING, help="greedy ties: lowest (default) or random")
-    group.add_argument("--epsilon-decay", type=unit_float, help="factor applied to epsilon at each decay (1 = none)")
-    group.add_argument("--epsilon-decay-every", type=positive_int, help="decay epsilon after every N trials learned")
-    group.add_argument(
-        "--normalization",
-        choices=NORMALIZATIONS,
-        help="input: none (the paper's Q-KTD), minmax (qktd: each trial's state to [-1, 1], the lab's code) or zscore "
-        "(linear, mlp: running z-score, their default)",
-    )
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="rlbmi", description="A closed-loop RLBMI workbench (Q-KTD decoder, simulated subject).")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -434,48 +323,6 @@ def _check_output_path(path: Path, what: str) -> None:
         raise UsageError(f"{what} folder {folder} is not writable ({error.strerror})") from None
 
 
-def _decoder_overrides(args: argparse.Namespace) -> dict[str, object]:
-    """The decoder flags given (and ``--decoder``), checked against the decoder they apply to."""
-    given = {name: getattr(args, name) for name in DECODER_FLAGS if getattr(args, name, None) is not None}
-    from app.experiment.scenarios import DECODER_NAME
-    from decoder import decoder_params, make_decoder  # the decoders import torch: only when a flag is checked
-
-    name = getattr(args, "decoder", None)
-    accepted = decoder_params(name or DEFAULT_DECODER)
-    wrong = [DECODER_FLAGS[key] for key in given if key not in accepted]
-    if wrong:
-        raise UsageError(f"{', '.join(wrong)} does not apply to the {name or DEFAULT_DECODER} decoder")
-    for key, value in given.items():  # a value the decoder refuses (e.g. --normalization minmax for linear)
-        try:
-            make_decoder(name or DEFAULT_DECODER, n_actions=2, **{key: value})
-        except ValueError as error:
-            raise UsageError(
-                f"{DECODER_FLAGS[key]} {value}: {error} for the {name or DEFAULT_DECODER} decoder"
-            ) from None
-    return {DECODER_NAME: name, **given} if name is not None else given
-
-
-def _check_inert_flags(
-    given: Mapping[str, object], settings: Mapping[str, object], *, epsilon_decay_epochs: int | None = None
-) -> None:
-    """Refuse a decoder flag that the run's other settings make do nothing (it would be silently ignored); the lab
-    rule with a fixed kernel size is refused by Q-KTD itself.
-
-    ``given``: the flags given (``_decoder_overrides``); ``settings``: the decoder settings the run ends up with (the
-    scenario's or protocol's, overridden by the flags); ``epsilon_decay_epochs``: ``--epsilon-decay-epochs``."""
-    problems = []
-    if "kernel_size_factor" in given and settings.get("kernel_size_rule", "paper") != "lab":
-        problems.append("--kernel-size-factor scales the lab rule only: add --kernel-size-rule lab")
-    decays = [DECODER_FLAGS[key] for key in ("epsilon_decay", "epsilon_decay_every") if key in given]
-    if epsilon_decay_epochs:
-        decays.append("--epsilon-decay-epochs")
-    if decays and not settings.get("epsilon", 0.0):
-        verb = "decays" if len(decays) == 1 else "decay"
-        problems.append(f"{', '.join(decays)} {verb} epsilon, which is 0 here (greedy): add --epsilon")
-    if problems:
-        raise UsageError("; ".join(problems))
-
-
 def cmd_scenarios() -> int:
     from app.experiment.scenarios import SCENARIOS
 
@@ -615,8 +462,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def _epoch_plan(args: argparse.Namespace, recording: object) -> tuple[object, dict[str, object]]:
     """The plan and the decoder settings: the protocol's, overridden by explicit flags; checked here."""
     from app.experiment.epochs import PROTOCOLS, EpochPlan
-    from app.experiment.scenarios import DECODER_NAME, PAPER_DECODER
-    from decoder import QKTD, make_decoder
+    from app.experiment.loop import make_decoder
+    from app.experiment.replay import replay_scenario
+    from app.experiment.scenarios import DECODER_NAME, merge_decoder_settings
 
     protocol = PROTOCOLS[args.protocol]
     flags = _decoder_overrides(args)
@@ -628,7 +476,7 @@ def _epoch_plan(args: argparse.Namespace, recording: object) -> tuple[object, di
                 f"--protocol and --epsilon-decay-epochs are Q-KTD's (the lab's code), not the {name} decoder's"
             )
         try:
-            make_decoder(name, n_actions=n_targets, **{k: v for k, v in flags.items() if k != DECODER_NAME})
+            make_decoder(replay_scenario(recording, decoder=flags), args.seed, n_targets)
         except (TypeError, ValueError) as error:
             raise UsageError(str(error)) from None
         return (
@@ -642,10 +490,11 @@ def _epoch_plan(args: argparse.Namespace, recording: object) -> tuple[object, di
             ),
             flags,
         )
-    overrides = {**protocol.decoder, **flags}
-    _check_inert_flags(flags, {**PAPER_DECODER, **overrides}, epsilon_decay_epochs=args.epsilon_decay_epochs)
+    overrides = merge_decoder_settings(protocol.decoder, flags)
+    scenario = replay_scenario(recording, decoder=overrides)  # the run's settings: the paper's, merged
+    _check_inert_flags(flags, scenario.decoder, epsilon_decay_epochs=args.epsilon_decay_epochs)
     try:
-        QKTD(n_actions=n_targets, **{**PAPER_DECODER, **overrides})  # a bad combination fails here, in one line
+        make_decoder(scenario, args.seed, n_targets)  # a bad combination fails here, in one line
         plan = EpochPlan(
             epochs=args.epochs or protocol.epochs,
             runs=args.runs or protocol.runs,
@@ -781,14 +630,14 @@ def _report_comparison(args: argparse.Namespace) -> int:
 
 
 def cmd_live(args: argparse.Namespace) -> int:
-    from app.experiment.scenarios import PAPER_DECODER
+    from app.experiment.scenarios import PAPER_DECODER, merge_decoder_settings
     from app.live.session import LiveConfig, run_live
 
     options = _run_options(args)
     if args.nwb is not None:
         _check_output_path(args.nwb, "--nwb")
     given = _decoder_overrides(args)
-    _check_inert_flags(given, {**PAPER_DECODER, **given})
+    _check_inert_flags(given, merge_decoder_settings(PAPER_DECODER, given))
     try:
         config = LiveConfig(
             neural=args.neural,

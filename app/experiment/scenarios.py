@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-import decoder as decoder_package  # lazy: its decoders (torch) load on first use
 from checks import check_choice, check_int, require
-from decoder.names import DEFAULT_DECODER
+from decoder.names import DEFAULT_DECODER, decoder_spec
 from sim import CoadaptationConfig, DriftConfig, LapseConfig, PopulationConfig, ReorganizationConfig, SubjectConfig
 
 TWO_TARGET_TASK = "two-target"
@@ -41,9 +41,26 @@ TASK_SETTINGS = ("discount", "trace_decay", "epsilon")
 ``with_overrides`` switches to another decoder that has them; the others (kernel size, step size...) are dropped."""
 
 
-def decoder_name(settings: dict[str, Any]) -> str:
+def decoder_name(settings: Mapping[str, Any]) -> str:
     """The decoder a settings dict names (Q-KTD when it names none)."""
     return str(settings.get(DECODER_NAME, DEFAULT_DECODER))
+
+
+def merge_decoder_settings(base: Mapping[str, Any], overrides: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Decoder settings ``base`` (a scenario's) with ``overrides`` (flags, a grid's condition) on top: the one merge
+    of decoder settings, for every decoder and command.
+
+    ``overrides`` may name another decoder (``{"decoder": "mlp", ...}``): ``base``'s settings of its own decoder
+    are then dropped except the task's (``TASK_SETTINGS``) that the new decoder declares (``decoder.specs``), so
+    the result is what the named decoder takes; an unknown decoder name is a ValueError.
+    """
+    if not overrides:
+        return dict(base)
+    name = decoder_name({**base, **overrides})
+    if name != decoder_name(base):
+        accepted = decoder_spec(name).names  # raises on an unknown name
+        base = {k: v for k, v in base.items() if k in TASK_SETTINGS and k in accepted}
+    return {**base, **overrides}
 
 
 @dataclass(frozen=True)
@@ -88,21 +105,15 @@ class Scenario:
     def with_overrides(self, *, n_trials: int | None = None, decoder: dict[str, Any] | None = None) -> Scenario:
         """A copy with a different length and/or decoder settings (a length change drops fixed target counts).
 
-        ``decoder`` may name another decoder (``{"decoder": "mlp", ...}``): the scenario's settings of its own
-        decoder are then dropped except the task's (``TASK_SETTINGS``) that the new decoder takes; an unknown
-        decoder name is a ValueError.
+        ``decoder`` is merged into the scenario's settings by ``merge_decoder_settings`` (it may name another
+        decoder; an unknown decoder name is a ValueError).
         """
         changes: dict[str, Any] = {}
         if n_trials is not None and n_trials != self.n_trials:
             check_int("trials", n_trials, low=0, low_open=True)
             changes.update(n_trials=n_trials, target_counts=None)
         if decoder:
-            base = self.decoder
-            name = decoder_name({**base, **decoder})
-            if name != decoder_name(base):
-                accepted = decoder_package.decoder_params(name)  # raises on an unknown name; loads the decoders (torch)
-                base = {k: v for k, v in base.items() if k in TASK_SETTINGS and k in accepted}
-            changes["decoder"] = {**base, **decoder}
+            changes["decoder"] = merge_decoder_settings(self.decoder, decoder)
         return dataclasses.replace(self, **changes) if changes else self
 
 

@@ -41,7 +41,7 @@ from app.experiment.loop import derived_seed, make_decoder
 from app.experiment.metrics import metrics_columns, metrics_row, write_metrics
 from app.experiment.records import Session, TrialRecord
 from app.experiment.replay import decide, learn_trial
-from app.experiment.scenarios import PAPER_DECODER, Scenario
+from app.experiment.scenarios import DECODER_NAME, PAPER_DECODER, Scenario, decoder_name, merge_decoder_settings
 from app.live.assembler import Marker, MarkerKind, ReadyTrial, SkippedTrial, TrialAssembler, parse_marker
 from app.live.lsl import ACTIONS_STREAM, InletReader, StreamEvent, local_clock, marker_outlet
 from app.live.nwb import write_live_nwb
@@ -49,6 +49,7 @@ from app.viz.display import has_display, recording_disabled_by_env
 from app.viz.recorder import RecorderProcess, Stream, open_stream
 from app.viz.recording import build_blueprint
 from decoder import QKTD
+from decoder.names import decoder_spec
 from sim import TWO_TARGETS
 
 __all__ = ["LiveConfig", "LiveSession", "action_names_of", "latency_summary", "run_live", "sorted_labels"]
@@ -159,12 +160,13 @@ def live_scenario(config: LiveConfig, labels: tuple[str, ...]) -> Scenario:
         task=REPLAY_TASK,
         n_trials=config.trials or 1,
         n_targets=len(labels),
-        decoder={**PAPER_DECODER, **dict(config.decoder)},
+        decoder=merge_decoder_settings(PAPER_DECODER, config.decoder),
     )
 
 
 def describe_live(config: LiveConfig, scenario: Scenario) -> str:
-    settings = ", ".join(f"{k} = {v}" for k, v in scenario.decoder.items())
+    kind = decoder_spec(decoder_name(scenario.decoder)).description
+    settings = ", ".join(f"{k} = {v}" for k, v in scenario.decoder.items() if k != DECODER_NAME)
     return f"""# Live session over Lab Streaming Layer
 
 Neural stream `{config.neural}` (binned spike counts), markers `{config.markers}`, actions out on
@@ -172,7 +174,7 @@ Neural stream `{config.neural}` (binned spike counts), markers `{config.markers}
 cue, in Hz; the decoder decides as soon as that window has closed and learns from the reward (the go marker's
 target, else the rig's reward marker).
 
-- **Decoder**: Q-learning via KTD(lambda); {settings}.
+- **Decoder**: {kind}; {settings}.
 - No ground-truth lapse for real data; no arm is simulated.
 
 The Q, policy and series views read as for a simulated run (see `rlbmi run`); they grow trial by trial.

@@ -17,9 +17,10 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import FrameType
+from typing import Any
 
 import ray
 from tqdm import tqdm
@@ -27,6 +28,7 @@ from tqdm import tqdm
 from app.study.results import StudyDir
 from app.study.spec import RunTask, StudySpec
 from app.study.worker import FAILED, RunResult, failed_run, one_line, run_batch
+from decoder.names import plugin_decoders
 
 MAX_RETRIES = 3
 """Times Ray re-runs a batch whose worker process died."""
@@ -37,8 +39,20 @@ BATCHES_PER_WORKER = 4
 
 
 @ray.remote(num_cpus=1, max_retries=MAX_RETRIES, retry_exceptions=False)
-def _batch_task(tasks: Sequence[RunTask]) -> list[RunResult]:
-    return run_batch(tasks)
+def _batch_task(tasks: Sequence[RunTask], plugins: Mapping[str, Any] | None = None) -> list[RunResult]:
+    return run_batch(tasks, plugins=plugins)
+
+
+def plugins_for_workers() -> dict[str, Any]:
+    """The decoders registered in this process beyond the built-in ones (``decoder.names.plugin_decoders``), for
+    the workers to register before their runs (they know only the built-in ones). A class defined in a script or a
+    test module goes by value: the workers could not import its module."""
+    plugins = plugin_decoders()
+    for cls, _ in plugins.values():
+        module = None if isinstance(cls, str) else sys.modules.get(cls.__module__)
+        if module is not None and module.__name__ != "__main__":  # __main__'s classes go by value anyway
+            ray.cloudpickle.register_pickle_by_value(module)
+    return plugins
 
 
 def batch_size_for(n_runs: int, workers: int) -> int:
@@ -133,10 +147,11 @@ def run_study(
             queue = iter([pending[i : i + size] for i in range(0, len(pending), size)])
             bar = tqdm(total=len(pending), unit="run", disable=not progress, file=sys.stderr, dynamic_ncols=True)
             in_flight: dict[ray.ObjectRef, list[RunTask]] = {}
+            plugins = ray.put(plugins_for_workers())
             try:
                 while stop.signum is None:
                     while len(in_flight) < in_flight_limit and (batch := next(queue, None)) is not None:
-                        in_flight[_batch_task.remote(batch)] = batch
+                        in_flight[_batch_task.remote(batch, plugins)] = batch
                     if not in_flight:
                         break
                     ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=WAIT_SECS)

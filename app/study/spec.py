@@ -29,8 +29,9 @@ from typing import Any
 from app.experiment.datasets import FORMATS
 from app.experiment.loop import make_decoder
 from app.experiment.scenarios import DECODER_NAME, PAPER_DECODER, SCENARIOS, Scenario, get_scenario
-from checks import MAX_TRIALS, STEP_SIZE_MAX
-from decoder.names import ACTIVATIONS, DECODER_NAMES, KERNEL_SIZE_RULES, NORMALIZATIONS, TIE_BREAKING
+from checks import MAX_TRIALS
+from decoder.names import declared_flags, decoder_names
+from decoder.params import Param, parse_declared
 
 SCENARIO, RECORDING = "scenario", "recording"
 """``RunKey.source_kind``: a simulated scenario (closed loop) or a recorded session (replay)."""
@@ -65,29 +66,6 @@ def _positive(key: str, value: Any) -> float:
     return number
 
 
-def _nonnegative(key: str, value: Any) -> float:
-    number = _number(key, value)
-    if number < 0:
-        raise SpecError(f"grid key {key!r}: must be >= 0, got {value!r}")
-    return number
-
-
-def _unit(key: str, value: Any) -> float:
-    number = _number(key, value)
-    if not 0.0 <= number <= 1.0:
-        raise SpecError(f"grid key {key!r}: must be in [0, 1], got {value!r}")
-    return number
-
-
-def _kernel_size(key: str, value: Any) -> float | str:
-    if value == "adaptive":
-        return "adaptive"
-    try:
-        return _positive(key, value)
-    except SpecError:
-        raise SpecError(f"grid key {key!r}: must be a number > 0 or 'adaptive', got {value!r}") from None
-
-
 def _whole(key: str, value: Any, *, low: int) -> int:
     """A whole number >= ``low`` (text from the command line accepted)."""
     if isinstance(value, str) and re.fullmatch(r"\+?\d+", value.strip()):
@@ -102,47 +80,11 @@ def _whole_positive(key: str, value: Any) -> int:
     return _whole(key, value, low=1)
 
 
-def _step_size(key: str, value: Any) -> float:
-    number = _positive(key, value)
-    if number >= STEP_SIZE_MAX:
-        raise SpecError(f"grid key {key!r}: must be in (0, {STEP_SIZE_MAX:g}), got {value!r}")
-    return number
-
-
 def _trial_count(key: str, value: Any) -> int:
     number = _whole_positive(key, value)
     if number > MAX_TRIALS:
         raise SpecError(f"grid key {key!r}: must be <= {MAX_TRIALS:,}, got {value!r}")
     return number
-
-
-def _whole_nonnegative(key: str, value: Any) -> int:
-    return _whole(key, value, low=0)
-
-
-def _choice(*choices: str) -> Callable[[str, Any], str]:
-    def parse(key: str, value: Any) -> str:
-        if value not in choices:
-            raise SpecError(f"grid key {key!r}: must be one of {', '.join(choices)}, got {value!r}")
-        return str(value)
-
-    return parse
-
-
-def _layer_sizes(key: str, value: Any) -> tuple[int, ...]:
-    """16, [32, 16] (TOML) or "32 16" / "32x16" (text): the units per hidden layer, canonically a tuple."""
-    if isinstance(value, str):
-        parts = [part for part in re.split(r"[\sx]+", value.strip()) if part]
-        value = [int(part) for part in parts] if all(part.isdigit() for part in parts) else value
-    elif isinstance(value, int) and not isinstance(value, bool):
-        value = [value]
-    if (
-        not isinstance(value, list)
-        or not value
-        or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in value)
-    ):
-        raise SpecError(f'grid key {key!r}: expected layer sizes such as 16, [32, 16] or "32x16", got {value!r}')
-    return tuple(value)
 
 
 @dataclass(frozen=True)
@@ -160,27 +102,39 @@ class Setting:
 
 
 BOTH = frozenset({SCENARIO, RECORDING})
-DECODER_SETTINGS: dict[str, Setting] = {
-    "step_size": Setting(_step_size, BOTH, True, "eta in (0, 2)"),
-    "discount": Setting(_unit, BOTH, True, "gamma in [0, 1]"),
-    "trace_decay": Setting(_unit, BOTH, True, "lambda in [0, 1]"),
-    "kernel_size": Setting(_kernel_size, BOTH, True, "h > 0 or 'adaptive'"),
-    "quantization": Setting(_nonnegative, BOTH, True, "QKLMS merge distance in Hz, 0 = off"),
-    "epsilon": Setting(_unit, BOTH, True, "exploration rate in [0, 1]"),
-    DECODER_NAME: Setting(_choice(*DECODER_NAMES), BOTH, True, "the decoder: " + ", ".join(DECODER_NAMES)),
-    "hidden_sizes": Setting(_layer_sizes, BOTH, True, "mlp: units per hidden layer, e.g. 16 or [32, 16]"),
-    "activation": Setting(_choice(*ACTIVATIONS), BOTH, True, "mlp: hidden activation"),
-    "normalization": Setting(_choice(*NORMALIZATIONS), BOTH, True, "input normalization"),
-    "replay_size": Setting(_whole_nonnegative, BOTH, True, "mlp: experience replay buffer, 0 = off"),
-    "shrinkage": Setting(_unit, BOTH, True, "supervised: LDA covariance shrinkage in [0, 1]"),
-    "kernel_size_rule": Setting(_choice(*KERNEL_SIZE_RULES), BOTH, True, "adaptive kernel size rule"),
-    "kernel_size_factor": Setting(_positive, BOTH, True, "factor of the lab rule"),
-    "tie_breaking": Setting(_choice(*TIE_BREAKING), BOTH, True, "greedy ties"),
-    "epsilon_decay": Setting(_unit, BOTH, True, "factor applied to epsilon at each decay"),
-    "epsilon_decay_every": Setting(_whole_positive, BOTH, True, "decay epsilon after every N trials learned"),
-}
-"""The decoder flags of ``rlbmi run`` / ``rlbmi replay`` and ``decoder`` (their values checked as the flags check
-them; which decoder takes which, and each combination, by building the condition's decoder: ``_check_decoders``)."""
+
+
+def _declared(params: Sequence[Param]) -> Callable[[str, Any], Any]:
+    """A decoder grid key's check: its declarations' (``decoder.params.parse_declared``), as its flag's."""
+
+    def parse(key: str, value: Any) -> Any:
+        try:
+            return parse_declared(params, value)
+        except ValueError as error:
+            raise SpecError(f"grid key {key!r}: {error}") from None
+
+    return parse
+
+
+def _decoder_choice(key: str, value: Any) -> str:
+    names = decoder_names()
+    if value not in names:
+        raise SpecError(f"grid key {key!r}: must be one of {', '.join(names)}, got {value!r}")
+    return str(value)
+
+
+def decoder_settings() -> dict[str, Setting]:
+    """The decoder's grid keys: ``decoder`` and every hyperparameter the registered decoders declare as a flag
+    (``decoder.specs``), their values checked as the ``rlbmi run`` / ``rlbmi replay`` flags check them; which
+    decoder takes which, and each combination, by building the condition's decoder (``_check_decoders``)."""
+    settings = {DECODER_NAME: Setting(_decoder_choice, BOTH, True, "the decoder: " + ", ".join(decoder_names()))}
+    for name, declarations in declared_flags().items():
+        params = [param for _, param in declarations]
+        who = ", ".join(decoder for decoder, _ in declarations)
+        settings[name] = Setting(_declared(params), BOTH, True, f"{who}: {params[0].help}")
+    return settings
+
+
 RUN_SETTINGS: dict[str, Setting] = {
     "trials": Setting(_trial_count, frozenset({SCENARIO}), False, "number of trials of a scenario"),
     "window_secs": Setting(_positive, frozenset({RECORDING}), False, "firing-rate window after the go cue (replay)"),
@@ -191,7 +145,7 @@ RUN_SETTINGS: dict[str, Setting] = {
 def known_settings(scenarios: Iterable[Scenario] = ()) -> dict[str, Setting]:
     """Every valid grid key: the run settings, the decoder flags and any other key of the scenarios' decoder
     settings (checked by building the decoder)."""
-    keys: dict[str, Setting] = {**RUN_SETTINGS, **DECODER_SETTINGS}
+    keys: dict[str, Setting] = {**RUN_SETTINGS, **decoder_settings()}
     for scenario in scenarios:
         for name in scenario.decoder:
             keys.setdefault(name, Setting(lambda key, value: value, BOTH, True, "a decoder setting"))

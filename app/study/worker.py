@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,6 +26,7 @@ from app.experiment.loop import SessionCache, run_session
 from app.experiment.records import NO_GROUND_TRUTH, Session, TrialRecord
 from app.experiment.replay import replay_session
 from app.study.spec import RECORDING, RunKey, RunTask
+from decoder.names import install_plugins
 
 OK, FAILED = "ok", "failed"
 """A run's ``status``."""
@@ -171,7 +172,9 @@ def _limit_threads() -> None:
     torch.set_num_threads(1)
 
 
-def run_batch(tasks: Sequence[RunTask]) -> list[RunResult]:
-    """Run ``tasks`` in order in this process (a Ray task's body)."""
+def run_batch(tasks: Sequence[RunTask], *, plugins: Mapping[str, Any] | None = None) -> list[RunResult]:
+    """Run ``tasks`` in order in this process (a Ray task's body); ``plugins``: the decoders the study's process
+    registered beyond the built-in ones (``app.study.execute.plugins_for_workers``), registered here first."""
+    install_plugins(plugins)
     worker = process_worker()
     return [worker.run(task) for task in tasks]
