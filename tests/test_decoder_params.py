@@ -173,18 +173,21 @@ def test_live_settings_of_another_decoder_are_the_ones_it_takes() -> None:
 
 # ------------------------------------------------------------------ a registered decoder works everywhere
 class BiasQ(OnlineDecoder):
-    """A toy decoder: Q(x, a) = b_a, one learned bias per action whatever the state, b_a += rate (r - b_a)."""
+    """A toy decoder: Q(x, a) = b_a, one learned bias per action whatever the state, from b_a = prior on by
+    b_a += eta (r - b_a); its eta has no upper bound (unlike the built-in decoders')."""
 
     name = "toy"
     label = "toy bias"
 
-    def __init__(self, *, n_actions: int, bias_rate: float = 0.5, seed: int | None = None) -> None:
+    def __init__(self, *, n_actions: int, prior: float = 0.0, step_size: float = 0.5, seed: int | None = None):
         self.n_actions = check_int("n_actions", n_actions, low=1)
-        self.bias_rate, self.seed = TOY_PARAMS[0].check(bias_rate), TOY_PARAMS[1].check(seed)
-        self._dim, self._rng, self._bias, self._n_states = None, self._new_rng(self.seed), np.zeros(n_actions), 0
+        self.prior, self.step_size = TOY_PARAMS[0].check(prior), TOY_PARAMS[1].check(step_size)
+        self.seed = TOY_PARAMS[2].check(seed)
+        self._dim, self._rng, self._n_states = None, self._new_rng(self.seed), 0
+        self._bias = np.full(n_actions, self.prior)
 
     def get_params(self) -> dict[str, Any]:
-        return {"n_actions": self.n_actions, "bias_rate": self.bias_rate, "seed": self.seed}
+        return {"n_actions": self.n_actions, "prior": self.prior, "step_size": self.step_size, "seed": self.seed}
 
     def _q(self, x: np.ndarray) -> np.ndarray:
         return self._bias.copy()
@@ -195,7 +198,7 @@ class BiasQ(OnlineDecoder):
     def update(self, state: Any, action: int, reward: float) -> float:
         x, action, reward = self._as_state(state), self._check_action(action), self._check_reward(reward)
         self._dim, delta = x.shape[0], reward - self._bias[action]
-        self._bias[action] += self.bias_rate * delta
+        self._bias[action] += self.step_size * delta
         self._n_states += 1
         return float(delta)
 
@@ -211,7 +214,8 @@ class BiasQ(OnlineDecoder):
 
 
 TOY_PARAMS = (
-    Param("bias_rate", REAL, 0.5, "rate of the bias update in (0, 1]", low=0.0, high=1.0, low_open=True),
+    Param("prior", REAL, 0.0, "every action's value before any trial"),
+    Param("step_size", REAL, 0.5, "eta > 0, the bias's step size", low=0.0, low_open=True),
     Param("seed", INT, None, "seed of the exploration generator", low=0, flag=False),
 )
 
@@ -225,33 +229,38 @@ def toy():
 
 
 def test_a_registered_decoder_has_its_flag_and_is_built(toy, capsys) -> None:
-    assert decoder_dests("run") == {"decoder", "bias_rate"} | declared_flags()
-    args = build_parser().parse_args(["run", "--decoder", "toy", "--bias-rate", "0.25"])
-    assert decoder_overrides(args) == {"decoder": "toy", "bias_rate": 0.25}
-    with pytest.raises(UsageError, match=r"^--bias-rate does not apply to the qktd decoder$"):
-        decoder_overrides(build_parser().parse_args(["run", "--bias-rate", "0.25"]))
+    assert decoder_dests("run") == {"decoder", "prior"} | declared_flags()
+    args = build_parser().parse_args(["run", "--decoder", "toy", "--prior", "0.25", "--step-size", "3"])
+    assert decoder_overrides(args) == {"decoder": "toy", "prior": 0.25, "step_size": 3.0}
+    with pytest.raises(UsageError, match=r"^--prior does not apply to the qktd decoder$"):
+        decoder_overrides(build_parser().parse_args(["run", "--prior", "0.25"]))
+    # --step-size takes what any decoder takes; the decoder named (here the default, Q-KTD) its own values only.
+    with pytest.raises(UsageError, match=r"^--step-size 3.0: must be in \(0, 2\): larger .* for the qktd decoder$"):
+        decoder_overrides(build_parser().parse_args(["run", "--step-size", "3"]))
     with pytest.raises(SystemExit):
-        build_parser().parse_args(["run", "--decoder", "toy", "--bias-rate", "2"])
-    assert "argument --bias-rate: must be in (0, 1], got 2" in capsys.readouterr().err
-    built = make_decoder("toy", n_actions=3, bias_rate=0.25)
-    assert isinstance(built, toy) and built.bias_rate == 0.25 and DECODERS["toy"] is toy
-    assert main(["run", "--decoder", "toy", "--bias-rate", "0.25", "--trials", "4", "--headless"]) == 0
+        build_parser().parse_args(["run", "--decoder", "toy", "--prior", "nan"])
+    assert "argument --prior: must be finite, got nan" in capsys.readouterr().err
+    built = make_decoder("toy", n_actions=3, prior=0.25)
+    assert isinstance(built, toy) and built.q_of([1.0]).tolist() == [0.25] * 3 and DECODERS["toy"] is toy
+    assert main(["run", "--decoder", "toy", "--prior", "0.25", "--trials", "4", "--headless"]) == 0
 
 
 def test_a_registered_decoder_is_a_grid_key_and_runs_in_a_study_worker(toy) -> None:
     from app.study.worker import StudyWorker
 
     spec = spec_from_args(
-        scenarios=["paper-exp1"], recordings=[], seeds="0", grid=["decoder=toy", "bias_rate=0.2,0.4", "trials=4"]
+        scenarios=["paper-exp1"], recordings=[], seeds="0", grid=["decoder=toy", "step_size=0.2,3", "trials=4"]
     )
     assert [c.label for c in spec.conditions] == [
-        "decoder=toy bias_rate=0.2 trials=4",
-        "decoder=toy bias_rate=0.4 trials=4",
+        "decoder=toy step_size=0.2 trials=4",
+        "decoder=toy step_size=3.0 trials=4",
     ]
     results = [StudyWorker().run(task) for task in spec.tasks()]
     assert [r.run["status"] for r in results] == ["ok", "ok"]
-    with pytest.raises(SpecError, match=r"grid condition 'bias_rate=0\.2': the qktd decoder has no"):
-        spec_from_args(scenarios=["paper-exp1"], recordings=[], seeds="0", grid=["bias_rate=0.2"])
+    with pytest.raises(SpecError, match=r"grid condition 'prior=0\.2': the qktd decoder has no parameter prior"):
+        spec_from_args(scenarios=["paper-exp1"], recordings=[], seeds="0", grid=["prior=0.2"])
+    with pytest.raises(SpecError, match=r"^grid condition 'step_size=3\.0': step_size must be in \(0, 2\)"):
+        spec_from_args(scenarios=["paper-exp1"], recordings=[], seeds="0", grid=["step_size=3"])
 
 
 def test_a_registered_decoder_travels_to_another_process_by_value(toy, tmp_path: Path) -> None:
@@ -263,7 +272,7 @@ def test_a_registered_decoder_travels_to_another_process_by_value(toy, tmp_path:
     code = (
         "import pickle, sys; from decoder.names import install_plugins; "
         "install_plugins(pickle.loads(sys.stdin.buffer.read())); from decoder import make_decoder; "
-        "d = make_decoder('toy', n_actions=2, bias_rate=0.3); d.update([1.0, 2.0], 1, 1.0); print(d.q_of([0.0, 0.0]))"
+        "d = make_decoder('toy', n_actions=2, step_size=0.3); d.update([1.0, 2.0], 1, 1.0); print(d.q_of([0.0, 0.0]))"
     )
     done = subprocess.run([sys.executable, "-c", code], input=payload, capture_output=True, cwd=tmp_path, timeout=120)
     assert done.returncode == 0, done.stderr.decode()

@@ -28,9 +28,9 @@ from typing import Any
 
 from app.experiment.datasets import FORMATS
 from app.experiment.loop import make_decoder
-from app.experiment.scenarios import DECODER_NAME, PAPER_DECODER, SCENARIOS, Scenario, get_scenario
+from app.experiment.scenarios import DECODER_NAME, PAPER_DECODER, SCENARIOS, Scenario, decoder_name, get_scenario
 from checks import MAX_TRIALS
-from decoder.names import declared_flags, decoder_names
+from decoder.names import declared_flags, decoder_names, decoder_spec
 from decoder.params import Param, parse_declared
 
 SCENARIO, RECORDING = "scenario", "recording"
@@ -450,7 +450,8 @@ def _check_grid(
 
 
 def _check_decoders(spec: StudySpec) -> None:
-    """Build each condition's decoder once, as a run builds it (``make_decoder``; cheap, nothing runs), so a bad
+    """Check each condition's values against its decoder's declarations (a grid key took any decoder's, as the
+    flags do) and build its decoder once, as a run builds it (``make_decoder``; cheap, nothing runs), so a bad
     value or combination is refused now."""
     replay = Scenario(name="replay", summary="", purpose="", task="replay", decoder=dict(PAPER_DECODER))
     bases = [get_scenario(name) for name in spec.scenarios] + ([replay] if spec.recordings else [])
@@ -458,6 +459,10 @@ def _check_decoders(spec: StudySpec) -> None:
         for condition in spec.conditions:
             settings = {k: v for k, v in condition.values if k not in RUN_SETTINGS}
             try:
-                make_decoder(base.with_overrides(decoder=settings), 0, base.n_targets)
+                scenario = base.with_overrides(decoder=settings)
+                declared = decoder_spec(decoder_name(scenario.decoder))
+                for key in settings.keys() & set(declared.names):
+                    declared.param(key).check(settings[key])
+                make_decoder(scenario, 0, base.n_targets)
             except (TypeError, ValueError) as error:
                 raise SpecError(f"grid condition {condition.label!r}: {error}") from None
