@@ -14,9 +14,9 @@ from rerun.chunk import RrdReader
 
 from app.cli.main import main
 from app.experiment.compare import parse_decoders, trials_to_success
-from app.runs.compare import run_comparison
 from app.experiment.datasets import load_recording
 from app.experiment.scenarios import get_scenario
+from app.runs.compare import run_comparison
 from app.viz.recorder import rerun_binary
 from tests.conftest import rrd_verify
 
@@ -143,7 +143,7 @@ def test_decoder_flags_on_the_command_line(tmp_path, capsys) -> None:
     assert main(["compare", "--decoders", "qktd,svm", "--headless"]) == 2
     assert "unknown decoder svm" in capsys.readouterr().err
     data = write_npz(tmp_path / "s.npz")
-    assert main(["replay", str(data), "--decoder", "mlp", "--hidden-sizes", "4,3", "--headless"]) == 0
+    assert main(["replay", str(data), "--decoder", "mlp", "--hidden-sizes", "4x3", "--headless"]) == 0
     assert "MLP Q" in capsys.readouterr().out
     assert main(["report", "--scenario", "paper-exp1", "--trials", "6", "--decoders", "linear,qktd", "--out",
                  str(tmp_path / "r"), "--grid-size", "16"]) == 0  # fmt: skip

@@ -31,7 +31,7 @@ import numpy as np
 from app.experiment.loop import make_decoder
 from app.experiment.records import Session
 from app.experiment.replay import decide, learn_trial
-from app.experiment.scenarios import PAPER_DECODER, REPLAY_TASK, Scenario
+from app.experiment.scenarios import PAPER_DECODER, REPLAY_TASK, Scenario, merge_decoder_settings
 from app.live.assembler import Marker, MarkerKind, ReadyTrial, SkippedTrial, TrialAssembler, parse_marker
 from app.live.lsl import ACTIONS_STREAM, InletReader, StreamEvent, local_clock, marker_outlet
 from app.live.nwb import write_live_nwb
@@ -153,8 +153,8 @@ def live_scenario(config: LiveConfig, labels: tuple[str, ...]) -> Scenario:
         task=REPLAY_TASK,
         n_trials=config.trials or 1,
         n_targets=len(labels),
-        decoder=dict(PAPER_DECODER),
-    ).with_overrides(decoder=dict(config.decoder))
+        decoder=merge_decoder_settings(PAPER_DECODER, config.decoder),
+    )
 
 
 def describe_live(config: LiveConfig, scenario: Scenario) -> str:

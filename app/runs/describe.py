@@ -1,7 +1,7 @@
 """What a recording's description says of its session: the source, and the decoder actually used.
 
-One function per source kind; the decoder's part is ``decoder_description`` for every decoder (its kind from the
-registry's label, then its settings), so no description names Q-KTD for another decoder.
+One function per source kind; the decoder's part is ``decoder_description`` for every decoder (its kind from its
+declaration, then its settings), so no description names Q-KTD for another decoder.
 """
 
 from __future__ import annotations
@@ -10,28 +10,19 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 from app.experiment.scenarios import DECODER_NAME, Scenario, decoder_name
+from decoder.names import decoder_spec
 
 if TYPE_CHECKING:
-    from app.recordings import RecordedSession
-
     from app.experiment.epochs import EpochPlan
+    from app.recordings import RecordedSession
 
 __all__ = ["decoder_description", "describe_epochs", "describe_replay", "describe_scenario"]
 
-_KINDS = {
-    "qktd": "Q-learning via KTD(lambda) with a Gaussian kernel",
-    "linear": "Q-learning with a linear value function per action",
-    "mlp": "Q-learning with an MLP value function (DiGiovanna et al. 2009)",
-    "supervised": "supervised LDA refit from the true targets, NOT a reinforcement learner (the data's bound)",
-}
-
 
 def decoder_description(settings: Mapping[str, Any]) -> str:
-    """The decoder's kind and its settings, e.g. "Q-learning via KTD(lambda) ...; step_size = 0.5, ..."."""
-    from decoder import DECODERS
-
-    name = decoder_name(dict(settings))
-    kind = _KINDS.get(name) or (DECODERS[name].label if name in DECODERS else name)
+    """The decoder's kind (its declaration's description, ``decoder.specs``) and its settings, e.g.
+    "Q-learning via KTD(lambda) ...; step_size = 0.5, ..."."""
+    kind = decoder_spec(decoder_name(dict(settings))).description
     values = ", ".join(f"{k} = {v}" for k, v in settings.items() if k != DECODER_NAME)
     return f"{kind}; {values}" if values else kind
 

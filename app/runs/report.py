@@ -30,8 +30,9 @@ from app.viz.report import (
 )
 
 if TYPE_CHECKING:
-    from app.recordings import RecordedSession
     from matplotlib.figure import Figure
+
+    from app.recordings import RecordedSession
 
 __all__ = ["Report", "write_report"]
 

@@ -19,9 +19,8 @@ from app.runs.describe import describe_replay, describe_scenario
 from app.runs.observers import Step
 
 if TYPE_CHECKING:
-    from app.recordings import RecordedSession
-
     from app.experiment.loop import SessionCache
+    from app.recordings import RecordedSession
 
 __all__ = ["ReplaySource", "ScenarioSource", "Source", "action_names_of"]
 
