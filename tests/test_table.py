@@ -5,9 +5,11 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from conftest import write_eight_target_npz
 
@@ -18,7 +20,10 @@ from app.experiment.metrics import metrics_columns, metrics_row, write_metrics, 
 from app.experiment.records import NO_GROUND_TRUTH, LapseKind, Session, TrialRecord
 from app.experiment.replay import replay_session
 from app.experiment.scenarios import get_scenario
-from app.study.worker import session_rows, trial_row
+from app.experiment.table import COLUMNS, column_names
+from app.study.results import trials_table
+from app.study.spec import RunKey
+from app.study.worker import RunResult, session_rows, trial_row
 from app.viz.report import read_metrics
 
 NAMES = ("left hand", 'say "b"')
@@ -102,7 +107,7 @@ def test_the_table_of_records_worked_by_hand(tmp_path) -> None:
 
 
 def test_the_typed_rows_of_records_worked_by_hand() -> None:
-    first, second, third = (trial_row(r, NAMES, HAND_CELLS.cells(r.trial)) for r in _hand_records())
+    first, second, third = (trial_row(r, NAMES, HAND_CELLS.cells(r.trial), recorded=True) for r in _hand_records())
     assert first == {
         "trial": 1,
         "target": "left hand",
@@ -130,6 +135,9 @@ def test_the_typed_rows_of_records_worked_by_hand() -> None:
         "lapse_kind": "wrong_target",
     }
     assert (second["attribution"], second["attribution_causal"], second["steps"]) == (None, None, 2)
+    assert second["recorded_success"] is None and "recorded_success" not in trial_row(
+        _hand_records()[0], NAMES, ("", "")
+    )
     assert (third["lapse"], third["n_centers"], third["recorded_success"]) == (False, 0, False)
     for row in (first, second, third):
         assert [type(row[k]) for k in ("trial", "reward", "success", "steps")] == [int, float, bool, int]
@@ -267,3 +275,36 @@ def test_a_bad_cell_is_one_line_naming_it(tmp_path, column: str, cell: str, mess
     with pytest.raises(ValueError, match=message) as error:
         read_metrics(table)
     assert "\n" not in str(error.value)
+
+
+def test_trials_parquet_types_the_union_of_the_runs_columns(tmp_path) -> None:
+    sessions = _sessions(tmp_path)
+    results = []
+    for seed, name in enumerate(("paper-exp1", "eight targets", "recorded outcomes")):
+        run, trials = session_rows(sessions[name])
+        results.append(RunResult(RunKey(name, "default", seed), run, trials))
+    table = trials_table(results)
+    f64, i64, text, flag = pa.float64(), pa.int64(), pa.string(), pa.bool_()
+    q = ["left", "right", *sessions["eight targets"].action_names]  # the union, in order of first appearance
+    assert len(q) == 10 and "left hand" in q and "a/b" in q
+    expected = [
+        ("source", text), ("condition", text), ("seed", i64), ("trial", i64), ("target", text), ("action", text),
+        ("reward", f64), ("success", flag), ("td_error", f64), *((f"q_{a}", f64) for a in q), ("kernel_size", f64),
+        ("n_centers", i64), ("lapse", flag), ("lapse_kind", text), ("steps", i64), ("attribution", text),
+        ("attribution_causal", text), ("recorded_success", flag),
+    ]  # fmt: skip
+    assert [(f.name, f.type) for f in table.schema] == expected
+    recorded = table.column("recorded_success").to_pylist()
+    assert recorded[:41] == [None] * 41 and recorded[41:] == [t.recorded_success for t in sessions[name].trials]
+    assert table.column("q_left hand").to_pylist()[:25] == [None] * 25
+    assert table.column("q_left").to_pylist()[25:41] == [None] * 16
+    assert trials_table(results[:2]).column_names[-1] == "attribution_causal"  # no recorded outcomes: no column
+
+
+def test_the_readme_lists_the_schema_s_columns() -> None:
+    readme = (Path(__file__).parent.parent / "README.md").read_text(encoding="utf-8")
+    listed = re.search(r"`--metrics` writes one row per trial: `([^`]*)`", readme).group(1)
+    names = [name.strip() for name in listed.split(",")]
+    assert names == [n.replace("<action>", "<action>...") for n in column_names(("<action>",))]
+    optional = re.search(r"outcomes adds `([^`]*)`", readme).group(1)
+    assert [optional] == [c.name for c in COLUMNS if c.optional]

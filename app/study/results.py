@@ -3,6 +3,7 @@
     DIR/study.toml        the resolved spec (running a spec into DIR again resumes when it is the same study)
     DIR/runs.parquet      one row per run: its key, the grid's values, its measures, wall time, status, error
     DIR/trials.parquet    one row per trial per run: the run's key and the metrics table's columns
+                          (``app.experiment.table``, typed)
     DIR/parts/            the batches finished since the tables were last merged (merged at the end of a study)
 
 Every file is written to a temporary name in its folder and renamed over its final name, so a reader (or a
@@ -26,11 +27,18 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from app.experiment.table import actions_of, arrow_fields, column_names, has_optional
 from app.study.spec import RunKey, SpecError, StudySpec, format_value, spec_from_mapping
 from app.study.worker import FAILED, OK, RunResult
 
 SPEC_FILE, RUNS_FILE, TRIALS_FILE, PARTS_DIR = "study.toml", "runs.parquet", "trials.parquet", "parts"
 KEY_COLUMNS = ("source", "condition", "seed")
+KEY_FIELDS: tuple[tuple[str, pa.DataType], ...] = (
+    ("source", pa.string()),
+    ("condition", pa.string()),
+    ("seed", pa.int64()),
+)
+"""The key of a run, first in both tables."""
 
 RUN_COLUMNS: tuple[tuple[str, pa.DataType], ...] = (
     ("status", pa.string()),  # "ok" or "failed"
@@ -48,24 +56,6 @@ RUN_COLUMNS: tuple[tuple[str, pa.DataType], ...] = (
     ("wall_secs", pa.float64()),  # the run's time in its worker
 )
 """The measures of ``runs.parquet``, after the key, the source kind and the grid's columns."""
-
-TRIAL_COLUMNS: tuple[tuple[str, pa.DataType], ...] = (
-    ("trial", pa.int64()),
-    ("target", pa.string()),
-    ("action", pa.string()),
-    ("reward", pa.float64()),
-    ("success", pa.bool_()),
-    ("td_error", pa.float64()),
-    # q_<action>... here, one per action of the run's task (the union over the study's sources)
-    ("kernel_size", pa.float64()),
-    ("n_centers", pa.int64()),
-    ("lapse", pa.bool_()),
-    ("lapse_kind", pa.string()),
-    ("steps", pa.int64()),
-    ("attribution", pa.string()),
-    ("attribution_causal", pa.string()),
-)
-"""The metrics table's columns (``app.experiment.metrics.metrics_columns``) as ``trials.parquet`` types them."""
 
 
 # ------------------------------------------------------------------ files
@@ -98,16 +88,7 @@ def _grid_type(values: Sequence[Any]) -> pa.DataType:
 
 def runs_schema(spec: StudySpec) -> pa.Schema:
     grid = [(key, _grid_type(values)) for key, values in spec.grid]
-    return pa.schema(
-        [
-            ("source", pa.string()),
-            ("condition", pa.string()),
-            ("seed", pa.int64()),
-            ("source_kind", pa.string()),
-            *grid,
-            *RUN_COLUMNS,
-        ]
-    )
+    return pa.schema([*KEY_FIELDS, ("source_kind", pa.string()), *grid, *RUN_COLUMNS])
 
 
 def runs_table(spec: StudySpec, results: Iterable[RunResult]) -> pa.Table:
@@ -127,17 +108,18 @@ def runs_table(spec: StudySpec, results: Iterable[RunResult]) -> pa.Table:
 
 
 def trials_table(results: Iterable[RunResult]) -> pa.Table:
-    rows, q_names, recorded = [], [], False
+    """One row per trial per run: the run's key and its trials' typed rows (``app.experiment.table``), with the
+    union of the runs' per-action columns and the optional columns when a run has them."""
+    rows: list[dict[str, Any]] = []
+    actions: list[str] = []
+    recorded = False
     for result in results:
         key = {"source": result.key.source, "condition": result.key.condition, "seed": result.key.seed}
         for trial in result.trials:
             rows.append({**key, **trial})
-            recorded = recorded or "recorded_success" in trial
-            q_names.extend(n for n in trial if n.startswith("q_") and n not in q_names)
-    fields = [("source", pa.string()), ("condition", pa.string()), ("seed", pa.int64())]
-    fields += list(TRIAL_COLUMNS[:6]) + [(name, pa.float64()) for name in q_names] + list(TRIAL_COLUMNS[6:])
-    if recorded:
-        fields.append(("recorded_success", pa.bool_()))
+            recorded = recorded or has_optional(trial)
+            actions.extend(a for a in actions_of(trial).values() if a not in actions)
+    fields = [*KEY_FIELDS, *arrow_fields(actions, recorded=recorded)]
     return pa.Table.from_pylist(rows, schema=pa.schema(fields))
 
 
@@ -148,14 +130,10 @@ def _sorted(table: pa.Table, keys: Sequence[str]) -> pa.Table:
 def _canonical_trials(table: pa.Table) -> pa.Table:
     """Trials columns in the canonical order: key, metrics with the q columns by first appearance (sorted rows)."""
     table = _sorted(table, (*KEY_COLUMNS, "trial"))
-    q_names = [n for n in table.column_names if n.startswith("q_")]
-    first = {n: _first_valid(table.column(n)) for n in q_names}
-    q_names.sort(key=lambda n: (first[n], n))
-    head = [*KEY_COLUMNS, *(n for n, _ in TRIAL_COLUMNS[:6])]
-    tail = [n for n, _ in TRIAL_COLUMNS[6:]] + (
-        ["recorded_success"] if "recorded_success" in table.column_names else []
-    )
-    return table.select(head + q_names + tail)
+    by_name = actions_of(table.column_names)
+    first = {action: (_first_valid(table.column(name)), action) for name, action in by_name.items()}
+    actions = sorted(first, key=first.__getitem__)
+    return table.select([*KEY_COLUMNS, *column_names(actions, recorded=has_optional(table.column_names))])
 
 
 def _first_valid(column: pa.ChunkedArray) -> int:

@@ -25,6 +25,7 @@ from app.experiment.datasets import RecordedSession, load_recording
 from app.experiment.loop import SessionCache, run_session
 from app.experiment.records import NO_GROUND_TRUTH, Session, TrialRecord
 from app.experiment.replay import replay_session
+from app.experiment.table import typed_row
 from app.study.spec import RECORDING, RunKey, RunTask
 
 OK, FAILED = "ok", "failed"
@@ -54,39 +55,19 @@ def _count(value: int | None) -> int | None:
     return None if value is None else int(value)
 
 
-def trial_row(record: TrialRecord, action_names: Sequence[str], cells: tuple[str, str]) -> dict[str, Any]:
-    """The metrics table's row of a trial (``app.experiment.metrics.metrics_row``), typed: numbers as numbers,
-    0/1 as booleans, empty cells as None."""
-    known = record.lapse_kind != NO_GROUND_TRUTH
-    row: dict[str, Any] = {
-        "trial": int(record.trial),
-        "target": action_names[record.target],
-        "action": action_names[record.action],
-        "reward": float(record.reward),
-        "success": bool(record.success),
-        "td_error": _cell(record.td_error),
-    }
-    for name, q in zip(action_names, record.q, strict=True):
-        row[f"q_{name}"] = _cell(float(q))
-    row.update(
-        kernel_size=_cell(record.kernel_size),
-        n_centers=_count(record.n_centers),
-        lapse=bool(record.lapse) if known else None,
-        lapse_kind=record.lapse_kind or None,
-        steps=int(record.steps),
-        attribution=cells[0] or None,
-        attribution_causal=cells[1] or None,
-    )
-    recorded = getattr(record, "recorded_success", None)
-    if recorded is not None:
-        row["recorded_success"] = bool(recorded)
-    return row
+def trial_row(
+    record: TrialRecord, action_names: Sequence[str], cells: tuple[str, str], *, recorded: bool = False
+) -> dict[str, Any]:
+    """The metrics table's row of a trial (``app.experiment.table.typed_row``): numbers as numbers, 0/1 as
+    booleans, empty cells as None; ``recorded`` adds ``recorded_success``."""
+    return typed_row(record, action_names, recorded=recorded, attribution=cells)
 
 
 def session_rows(session: Session) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """A finished session's measures (its row of ``runs.parquet``) and its per-trial rows."""
     attribution = attribute_session(session)
-    trials = [trial_row(r, session.action_names, attribution.cells(r.trial)) for r in session.trials]
+    recorded = any(r.recorded_success is not None for r in session.trials)
+    trials = [trial_row(r, session.action_names, attribution.cells(r.trial), recorded=recorded) for r in session.trials]
     n = len(trials)
     successes = sum(row["success"] for row in trials)
     known = all(r.lapse_kind != NO_GROUND_TRUTH for r in session.trials)

@@ -56,6 +56,7 @@ from app.experiment.loop import trials
 from app.experiment.records import NO_GROUND_TRUTH
 from app.experiment.replay import replay_loop
 from app.experiment.scenarios import Scenario
+from app.experiment.table import ACTION, COLUMN, CellError, actions_of
 from app.viz import styles
 
 __all__ = [
@@ -139,24 +140,8 @@ def series_from_session(session: Any, attribution: SessionAttribution | None = N
     )
 
 
-def _cell_number(path: Path, row: int, column: str, text: str) -> float:
-    if text == "":
-        return math.nan
-    try:
-        return float(text)
-    except ValueError:
-        raise ValueError(f"{path}: row {row}, column {column!r}: {text!r} is not a number") from None
-
-
-def read_metrics(path: str | Path) -> TrialSeries:
-    """Read a metrics table written by ``rlbmi run --metrics`` (``app.experiment.metrics.metrics_columns``).
-
-    Needs the columns trial, target, success, td_error and one q_<action> per action; lapse, attribution and
-    attribution_causal are read when present. A leading UTF-8 byte order mark is skipped. A missing file, a
-    missing, empty or repeated column, a bad cell, or trial numbers that are not positive, unique and increasing
-    is a ValueError naming it.
-    """
-    path = Path(path)
+def _read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    """The header and rows of a metrics table, its header checked (names, repeats, the columns Figure 2 needs)."""
     if not path.is_file():
         raise ValueError(f"metrics table {path} does not exist (or is not a file)")
     try:
@@ -174,24 +159,51 @@ def read_metrics(path: str | Path) -> TrialSeries:
         raise ValueError(f"metrics table {path} repeats column(s) {repeated}")
     if any(c.strip() == "" for c in columns):
         raise ValueError(f"metrics table {path} has a column without a name (header {columns})")
-    required = ["trial", "target", "success", "td_error"]
-    missing = [c for c in required if c not in columns]
-    q_columns = [c for c in columns if c.startswith("q_")]
-    if not q_columns:
-        missing.append("q_<action>")
+    missing = [c for c in ("trial", "target", "success", "td_error") if c not in columns]
+    if not actions_of(columns):
+        missing.append(COLUMN[f"q_{ACTION}"].name.replace(ACTION, "<action>"))
     if missing:
         raise ValueError(f"metrics table {path} lacks column(s) {missing}; is it from rlbmi run --metrics?")
     if not rows:
         raise ValueError(f"metrics table {path} has no trials")
-    names = tuple(c[2:] for c in q_columns)
+    return columns, rows
+
+
+def _cell(path: Path, number: int, name: str, text: str, *, column: str | None = None, named: bool = False) -> Any:
+    """The value of the cell of column ``name`` (schema ``column``, default ``name``: ``Column.parse``); a bad cell
+    is a ValueError naming it (``named``: as "row N: trial '1.5' ...", else "row N, column 'td_error': ...")."""
+    try:
+        return COLUMN[column or name].parse(text)
+    except CellError as error:
+        where = f"row {number}: {name}" if named else f"row {number}, column {name!r}:"
+        raise ValueError(f"{path}: {where} {error}") from None
+
+
+def _column(path: Path, rows: Sequence[Mapping[str, str]], column: str, message: str) -> list[Any]:
+    """Every row's value of ``column``; a bad cell is a ValueError about the column (``message``)."""
+    try:
+        return [COLUMN[column].parse(row[column]) for row in rows]
+    except CellError:
+        raise ValueError(f"metrics table {path}: column {column!r} {message}") from None
+
+
+def read_metrics(path: str | Path) -> TrialSeries:
+    """Read a metrics table written by ``rlbmi run --metrics`` (its columns: ``app.experiment.table.COLUMNS``).
+
+    Needs the columns trial, target, success, td_error and one q_<action> per action; lapse, attribution and
+    attribution_causal are read when present. A leading UTF-8 byte order mark is skipped. A missing file, a
+    missing, empty or repeated column, a bad cell, or trial numbers that are not positive, unique and increasing
+    is a ValueError naming it.
+    """
+    path = Path(path)
+    columns, rows = _read_csv(path)
+    q_columns = actions_of(columns)
+    names = tuple(q_columns.values())
     trial, target, success, td, q = [], [], [], [], []
     for number, row in enumerate(rows, start=2):
         if None in row or any(value is None for value in row.values()):
             raise ValueError(f"{path}: row {number} has {'more' if None in row else 'fewer'} cells than the header")
-        try:
-            value = int(row["trial"])
-        except ValueError:
-            raise ValueError(f"{path}: row {number}: trial {row['trial']!r} is not a whole number") from None
+        value = _cell(path, number, "trial", row["trial"], named=True)
         if value < 1:
             raise ValueError(f"{path}: row {number}: trial {value} is not a trial number (they start at 1)")
         if trial and value <= trial[-1]:
@@ -201,18 +213,14 @@ def read_metrics(path: str | Path) -> TrialSeries:
         if row["target"] not in names:
             raise ValueError(f"{path}: row {number}: target {row['target']!r} is none of the actions {names}")
         target.append(names.index(row["target"]))
-        if row["success"] not in ("0", "1"):
-            raise ValueError(f"{path}: row {number}: success {row['success']!r} is not 0 or 1")
-        success.append(row["success"] == "1")
-        td.append(_cell_number(path, number, "td_error", row["td_error"]))
-        q.append([_cell_number(path, number, c, row[c]) for c in q_columns])
+        success.append(_cell(path, number, "success", row["success"], named=True))
+        td.append(_cell(path, number, "td_error", row["td_error"]))
+        q.append([_cell(path, number, c, row[c], column=f"q_{ACTION}") for c in q_columns])
     lapse = None
     if "lapse" in columns:
-        cells = [row["lapse"] for row in rows]
-        if any(c not in ("0", "1", "") for c in cells):
-            raise ValueError(f"metrics table {path}: column 'lapse' must hold 0, 1 or nothing (no ground truth)")
+        cells = _column(path, rows, "lapse", "must hold 0, 1 or nothing (no ground truth)")
         # Empty cells: a recording with no ground truth (app.experiment.loop leaves them empty); then none is known.
-        lapse = None if "" in cells else np.array([c == "1" for c in cells], dtype=bool)
+        lapse = None if None in cells else np.array(cells, dtype=bool)
 
     def labels(column: str) -> tuple[str, ...] | None:
         if column not in columns:
