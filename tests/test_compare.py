@@ -16,7 +16,9 @@ from app.cli.main import main
 from app.experiment.compare import parse_decoders, run_comparison, trials_to_success
 from app.experiment.datasets import load_recording
 from app.experiment.scenarios import get_scenario
+from app.viz import styles
 from app.viz.recorder import rerun_binary
+from app.viz.recording import part
 from tests.conftest import rrd_verify
 
 
@@ -184,3 +186,50 @@ def test_the_real_viewer_opens_the_comparison_without_view_errors(tmp_path, monk
         viewer.quit()
     assert len(state.views) >= expected_views
     assert reports == []
+
+
+def _stars(path: Path, entity: str) -> list[np.ndarray]:
+    """Every star logged on ``entity`` (a LineStrips2D), centred on its centre and scaled to radius 1."""
+    stars = []
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path != entity:
+            continue
+        batch = chunk.to_record_batch()
+        column = next((n for n in batch.schema.names if n.endswith(":strips")), None)
+        for strips in batch.column(column).to_pylist() if column else ():
+            for strip in strips or ():
+                points = np.asarray(strip, dtype=np.float64)
+                centre = points[:-1].mean(axis=0)  # the last point closes the outline
+                stars.append((points - centre) / np.linalg.norm(points[0] - centre))
+    return stars
+
+
+def test_the_comparison_escapes_names_and_draws_the_star_as_the_recording_does(tmp_path) -> None:
+    rng = np.random.default_rng(0)
+    targets = np.arange(20) % 2
+    rates = 10.0 + 6.0 * (targets[:, None] == (np.arange(6)[None, :] < 3))
+    data = tmp_path / "names.npz"
+    np.savez(data, states=rng.poisson(rates).astype(np.float64), targets=np.array(["left hand", "a/b"])[targets])
+    compared, replayed = tmp_path / "compare.rrd", tmp_path / "replay.rrd"
+    common = ["--headless", "--grid-size", "12"]
+    assert main(["compare", "--decoders", "qktd,mlp", "--recording", str(data), *common, "--save", str(compared)]) == 0
+    assert main(["replay", str(data), *common, "--save", str(replayed)]) == 0
+    ours, theirs = _entities(compared), _entities(replayed)
+    actions = load_recording(data).action_names
+    assert set(actions) == {"left hand", "a/b"}
+    for action in actions:
+        escaped = part(action)
+        assert f"/projection/q/{escaped}/image" in theirs  # the recording's path part ...
+        for name in ("qktd", "mlp"):  # ... is the comparison's
+            assert f"/decoders/{name}/q/{escaped}/image" in ours and f"/decoders/{name}/q/{escaped}/contours" in ours
+            assert f"/series/q/{escaped}/{name}" in ours
+    assert not any(e.startswith(("/decoders/qktd/q/a/b", "/series/q/a/b")) for e in ours)  # "a/b" stayed one part
+    # One star outline, its top point up on screen (image y points down), in both recordings.
+    outline = styles.STAR_OUTLINE
+    assert np.allclose(outline[0], [0.0, -1.0]) and np.allclose(outline[-1], outline[0])
+    assert outline[:, 1].argmin() == 0 and np.allclose(outline[:-1].mean(axis=0), 0.0)
+    for path, entity in ((compared, "/decoders/qktd/failures/missed_a"), (replayed, "/projection/failures/missed_a")):
+        stars = _stars(path, entity)
+        assert stars, entity
+        for star in stars:
+            np.testing.assert_allclose(star, outline, atol=1e-4, err_msg=entity)

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import errno
 import io
 import os
+import re
 import signal
 import socket
 import struct
@@ -27,7 +29,7 @@ from app.cli.signals import hold_signals, install_startup_handlers
 from app.experiment.datasets import RecordingError, load_recording
 from app.experiment.loop import run_session
 from app.experiment.metrics import metrics_columns, write_metrics
-from app.experiment.outputs import atomic_text, check_outputs
+from app.experiment.outputs import OutputError, atomic_file, atomic_path, atomic_text, check_outputs
 from app.experiment.scenarios import get_scenario
 from app.viz.recorder import RecorderProcess, Stream
 from decoder.qktd import QKTD, DivergenceError
@@ -640,3 +642,123 @@ def test_the_plan_makes_its_temporary_file_beside_the_destination(tmp_path, monk
     assert list(tmp_path.iterdir()) == []
     bare = driver.plan_outputs(scenario, seed=0, options=driver.RunOptions(headless=True), names=("left", "right"))
     assert bare.stream is None and not bare.recording and bare.save_temp is None
+
+
+# ------------------------------------------------------------------ one atomic writer for every file
+def _no_space() -> OSError:
+    return OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+def test_atomic_path_names_its_temporary_file_by_the_one_scheme_and_keeps_the_old_file(tmp_path) -> None:
+    path = tmp_path / "t.bin"
+    path.write_bytes(b"old")
+    with atomic_path(path, what="the file") as temp:
+        assert temp.parent == tmp_path and re.fullmatch(r"\.t\.bin\.[^.]+\.partial", temp.name), temp.name
+        temp.write_bytes(b"new")
+        assert path.read_bytes() == b"old"  # not replaced before the block completes
+    assert path.read_bytes() == b"new" and partials(tmp_path) == []
+    with pytest.raises(RuntimeError, match="crash"), atomic_path(path, what="the file") as temp:
+        temp.write_bytes(b"half")
+        raise RuntimeError("crash mid-write")
+    assert path.read_bytes() == b"new" and partials(tmp_path) == []
+    with (
+        pytest.raises(OutputError, match=r"^could not write the file .*t\.bin: No space left on device$"),
+        atomic_file(path, what="the file") as handle,
+    ):
+        handle.write(b"half")
+        raise _no_space()
+    assert path.read_bytes() == b"new" and partials(tmp_path) == []
+    with atomic_file(path, what="the file", mode="w") as handle:
+        handle.write("é\r\n")  # text: UTF-8, the line's end as written
+    assert path.read_bytes() == "é\r\n".encode()
+
+
+def _comparison(tmp_path: Path):
+    from app.experiment.compare import run_comparison
+
+    rng = np.random.default_rng(0)
+    data = tmp_path / "c.npz"
+    np.savez(data, states=rng.normal(10.0, 2.0, (8, 4)), targets=np.array(["A", "B"] * 4))
+    return run_comparison(["qktd"], recording=load_recording(data), frames=False)
+
+
+def _curve():
+    from app.study.summary import LearningCurve
+
+    trials = np.arange(1, 6)
+    return LearningCurve("paper-exp1", "default", trials, np.full(5, 0.5), np.full(5, 0.2), np.full(5, 0.8), runs=3)
+
+
+def test_every_writer_keeps_the_old_file_when_it_fails_mid_write(tmp_path, monkeypatch) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from matplotlib.figure import Figure
+
+    from app.study import results
+    from app.study.spec import spec_from_args
+    from app.viz import compare, report
+    from app.viz import study as study_figures
+
+    def half_then_fail(where) -> None:
+        Path(where).write_bytes(b"half a file")
+        raise _no_space()
+
+    comparison = _comparison(tmp_path)
+    spec = spec_from_args(scenarios=["paper-exp1"], recordings=[], seeds="0-1", grid=[])
+    figures = tmp_path / study_figures.FIGURES_DIR
+    figures.mkdir()
+    cases = {  # the file, the write, what fails in it
+        tmp_path / "fig.png": (lambda p: report.save_figure(Figure(), p), (Figure, "savefig")),
+        figures / "learning_curves.png": (
+            lambda p: study_figures.write_figures(spec, tmp_path, [], [_curve()]),
+            (Figure, "savefig"),
+        ),
+        tmp_path / "runs.parquet": (lambda p: results.write_table(p, pa.table({"a": [1]})), (pq, "write_table")),
+        tmp_path / "study.rrd": (
+            lambda p: study_figures.write_recording(p, [_curve()], summary_markdown="# s"),
+            (study_figures, "_log_curves"),
+        ),
+        tmp_path / "compare-c_npz-seed0-summary.csv": (
+            lambda p: compare.write_figures(comparison, tmp_path),
+            (type(comparison), "rows"),
+        ),
+    }
+    for path, (write, (owner, name)) in cases.items():
+        path.write_bytes(b"old")
+        with monkeypatch.context() as patch:
+            patch.setattr(owner, name, lambda *args, _path=path, **kwargs: half_then_fail(temp_of(args, kwargs, _path)))
+            with pytest.raises(OutputError, match="No space left on device") as error:
+                write(path)
+        assert str(path) in str(error.value) and "\n" not in str(error.value), path
+        assert path.read_bytes() == b"old" and partials(path.parent) == [], path
+        write(path)  # unpatched: the new file replaces the old one, nothing left beside it
+        assert path.read_bytes() != b"old" and partials(path.parent) == [], path
+
+
+def temp_of(args: tuple, kwargs: dict, path: Path) -> Path:
+    """The temporary file a patched writer was handed (a path argument beside ``path``), else a new one there."""
+    for value in (*args, *kwargs.values()):
+        if isinstance(value, str | Path) and Path(value).name.endswith(".partial"):
+            return Path(value)
+    return sorted(path.parent.glob(f".{path.name}.*.partial"))[-1]
+
+
+def test_a_full_disk_under_the_study_tables_and_figures_is_one_line_old_files_intact(tiny_disk) -> None:
+    import pyarrow as pa
+    from matplotlib.figure import Figure
+
+    from app.study.results import write_table
+    from app.viz.report import save_figure
+
+    table, figure = tiny_disk / "runs.parquet", tiny_disk / "fig.png"
+    table.write_bytes(b"old table")
+    figure.write_bytes(b"old figure")
+    _fill(tiny_disk)
+    big = pa.table({"x": np.random.default_rng(0).random(500_000)})
+    with pytest.raises(OutputError, match=r"the study table .*runs\.parquet: .*No space left on device"):
+        write_table(table, big)
+    fig = Figure(figsize=(20, 20), dpi=100)
+    fig.add_subplot().imshow(np.random.default_rng(0).random((400, 400)))
+    with pytest.raises(OutputError, match=r"the figure .*fig\.png: No space left on device"):
+        save_figure(fig, figure)
+    assert table.read_bytes() == b"old table" and figure.read_bytes() == b"old figure" and partials(tiny_disk) == []

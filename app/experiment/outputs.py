@@ -1,10 +1,12 @@
 """Output files written whole or not at all, and the checks that keep a run from overwriting what it reads.
 
-Every output of a run (the metrics table, a saved recording) is written to a temporary file with a unique name
-in its destination's folder and renamed over the destination only once it is complete (``os.replace``, atomic
-on one file system). Until then the old file, if any, is untouched: a crash, a kill, a full disk or a
-``rename`` that never happens leaves it as it was. Two runs writing the same path each write their own
-temporary file, so each result is whole and the last to finish is the one that stays.
+Every output file (a run's metrics table and recording, a study's tables, figures and recording, the report's
+and the comparison's figures) is written to a temporary file with a unique name in its destination's folder
+(``atomic_text``, ``atomic_file``, or ``atomic_path`` for a library that writes to a path) and renamed over the
+destination only once it is complete (``os.replace``, atomic on one file system). Until then the old file, if
+any, is untouched: a crash, a kill, a full disk or a ``rename`` that never happens leaves it as it was. Two
+runs writing the same path each write their own temporary file, so each result is whole and the last to finish
+is the one that stays.
 
 ``check_outputs`` refuses, before any work, an output that resolves (links followed) to an input or to another
 output, that exists but is not a regular file (a folder, a device, a FIFO), that has more than one hard link (the
@@ -21,7 +23,7 @@ import tempfile
 import urllib.parse
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 TEMP_SUFFIX = ".partial"
 """Temporary files are named ``.<name>.<random>.partial`` (the name cut to keep within the file system's limit)."""
@@ -86,8 +88,10 @@ def discard(temp: Path | None) -> None:
 
 
 @contextlib.contextmanager
-def atomic_text(path: Path, *, what: str) -> Iterator[IO[str]]:
-    """A text file that replaces ``path`` only if the ``with`` block completes; else the old file is kept.
+def atomic_path(path: Path, *, what: str) -> Iterator[Path]:
+    """A temporary file's path beside ``path``, for a library that writes to a path (matplotlib's ``savefig``,
+    ``pyarrow.parquet.write_table``, pynwb's ``NWBHDF5IO``, Rerun's ``save``); the file replaces ``path`` only if
+    the ``with`` block completes, else the old file is kept.
 
     An ``OSError`` while writing becomes ``OutputError`` naming ``what`` and ``path`` (the temporary file is
     removed); any other exception is re-raised after removing it.
@@ -95,14 +99,33 @@ def atomic_text(path: Path, *, what: str) -> Iterator[IO[str]]:
     temp: Path | None = None
     try:
         temp = make_temp(path)
-        with open(temp, "w", newline="", encoding="utf-8") as handle:
-            yield handle
+        yield temp
         commit(temp, path)
         temp = None
     except OSError as error:
         raise OutputError(f"could not write {what} {path}: {error.strerror or error}") from None
     finally:
         discard(temp)
+
+
+@contextlib.contextmanager
+def atomic_file(path: Path, *, what: str, mode: str = "wb") -> Iterator[IO[Any]]:
+    """A file opened in ``mode`` (binary unless told) that replaces ``path`` only if the ``with`` block completes
+    (``atomic_path``); text modes write UTF-8 with the lines' ends as given."""
+    text = "b" not in mode
+    with (
+        atomic_path(path, what=what) as temp,
+        open(temp, mode, newline="" if text else None, encoding="utf-8" if text else None) as handle,
+    ):
+        yield handle
+
+
+@contextlib.contextmanager
+def atomic_text(path: Path, *, what: str) -> Iterator[IO[str]]:
+    """A text file (UTF-8, lines' ends as written) that replaces ``path`` only if the ``with`` block completes
+    (``atomic_path``); else the old file is kept."""
+    with atomic_file(path, what=what, mode="w") as handle:
+        yield handle
 
 
 def _identity(path: Path) -> tuple[int, int] | None:

@@ -6,9 +6,10 @@
                           (``app.experiment.table``, typed)
     DIR/parts/            the batches finished since the tables were last merged (merged at the end of a study)
 
-Every file is written to a temporary name in its folder and renamed over its final name, so a reader (or a
-killed study) only ever sees whole files. A batch writes its trials first and its runs second: a batch is done
-when its runs part exists, and a trials part without one is a batch that was cut off (ignored, then removed).
+Every file is written to a temporary name in its folder and renamed over its final name
+(``app.experiment.outputs``), so a reader (or a killed study) only ever sees whole files. A batch writes its
+trials first and its runs second: a batch is done when its runs part exists, and a trials part without one is a
+batch that was cut off (ignored, then removed).
 Tables are sorted by key (source, condition, seed[, trial]), so the same study gives the same tables whatever
 the number of workers, the batch size or where it ran (only ``wall_secs`` differs).
 """
@@ -27,6 +28,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from app.experiment.outputs import TEMP_SUFFIX, OutputError, atomic_file, atomic_path
 from app.experiment.table import actions_of, arrow_fields, column_names, has_optional
 from app.study.spec import RunKey, SpecError, StudySpec, format_value, spec_from_mapping
 from app.study.worker import FAILED, OK, RunResult
@@ -59,22 +61,16 @@ RUN_COLUMNS: tuple[tuple[str, pa.DataType], ...] = (
 
 
 # ------------------------------------------------------------------ files
-def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write ``data`` to a temporary file beside ``path``, flush it to disk and rename it over ``path``."""
-    partial = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    with open(partial, "wb") as file:
+def write_atomic(path: Path, data: bytes | str, *, what: str) -> None:
+    """Write ``data`` (text as UTF-8) whole or not at all (``app.experiment.outputs.atomic_file``)."""
+    with atomic_file(path, what=what) as file:
         file.write(data.encode("utf-8") if isinstance(data, str) else data)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(partial, path)
 
 
 def write_table(path: Path, table: pa.Table) -> None:
-    partial = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    pq.write_table(table, partial)
-    with open(partial, "rb") as file:
-        os.fsync(file.fileno())
-    os.replace(partial, path)
+    """A Parquet table, whole or not at all (``app.experiment.outputs.atomic_path``)."""
+    with atomic_path(path, what="the study table") as temp:
+        pq.write_table(table, temp)
 
 
 # ------------------------------------------------------------------ tables
@@ -184,9 +180,11 @@ class StudyDir:
             return
         try:
             self.path.mkdir(parents=True, exist_ok=True)
-            write_atomic(self.spec_path, spec.to_toml())
+            write_atomic(self.spec_path, spec.to_toml(), what="the study spec")
         except OSError as error:
             raise SpecError(f"--out {self.path} cannot be written ({error.strerror})") from None
+        except OutputError as error:
+            raise SpecError(f"--out {self.path}: {error}") from None
 
     # -- batches
     def write_batch(self, spec: StudySpec, results: Sequence[RunResult]) -> None:
@@ -256,7 +254,7 @@ class StudyDir:
             write_table(self.trials_path, trials)
         if self.parts.is_dir():
             for path in self.parts.iterdir():
-                if path.name.endswith(".parquet") or path.name.endswith(".partial"):
+                if path.name.endswith(".parquet") or path.name.endswith(TEMP_SUFFIX):
                     path.unlink()
         return runs, trials
 

@@ -13,7 +13,9 @@ Entity paths of the recording:
 - ``summary``: the table (success, failures attributed to the user / the decoder, trials to 80% running
   success) and how the decoders were put on the same trials; ``description``.
 
-The supervised reference is labelled "(not RL)" in every view, series name and table row.
+Decoder and action names are escaped as entity path parts and the missed-A star is drawn from
+``app.viz.styles.STAR_OUTLINE``, as in the run's recording (``app.viz.recording.part``). The supervised reference is
+labelled "(not RL)" in every view, series name and table row.
 """
 
 from __future__ import annotations
@@ -30,22 +32,13 @@ from matplotlib.figure import Figure
 
 from app.analysis.projection import AnalysisFrame, Marker
 from app.experiment.compare import SUCCESS_WINDOW_TRIALS, Comparison, DecoderRun
+from app.experiment.outputs import atomic_text
 from app.viz import styles
 from app.viz.recorder import open_stream
-from app.viz.recording import TRIAL
+from app.viz.recording import TRIAL, part
 from app.viz.report import figure3, save_figure
 
 __all__ = ["build_compare_blueprint", "log_comparison", "record_comparison", "write_figures"]
-
-_STAR_RADII = np.where(np.arange(11) % 2 == 0, 1.0, 0.45)
-_STAR = np.stack(
-    [
-        np.cos(np.pi / 2 + np.arange(11) * np.pi / 5) * _STAR_RADII,
-        np.sin(np.pi / 2 + np.arange(11) * np.pi / 5) * _STAR_RADII,
-    ],
-    axis=1,
-)
-"""A five-pointed star's outline around the origin (the missed-A marker)."""
 
 
 def _color(name: str) -> tuple[int, int, int]:
@@ -56,11 +49,11 @@ def build_compare_blueprint(comparison: Comparison) -> rrb.Blueprint:
     """A column per decoder (its Q views and policy), the overlaid Fig. 2 series and the summary below."""
     columns = []
     for run in comparison.runs:
-        base = f"decoders/{run.name}"
+        base = f"decoders/{part(run.name)}"
         common = [f"+ {base}/states/**", f"+ {base}/failures/**", f"+ {base}/current/**"]
         views = [
             rrb.Spatial2DView(
-                name=f"{run.label}: Q {action}", origin=base, contents=[f"+ {base}/q/{action}/**", *common]
+                name=f"{run.label}: Q {action}", origin=base, contents=[f"+ {base}/q/{part(action)}/**", *common]
             )
             for action in comparison.action_names
         ]
@@ -72,7 +65,10 @@ def build_compare_blueprint(comparison: Comparison) -> rrb.Blueprint:
         rrb.TimeSeriesView(name=f"Running success (last {SUCCESS_WINDOW_TRIALS})", origin="series/running_success"),
         rrb.TimeSeriesView(name="Success (+1 / -1)", origin="series/success"),
         rrb.TimeSeriesView(name="TD error", origin="series/td_error"),
-        *(rrb.TimeSeriesView(name=f"Q {action}", origin=f"series/q/{action}") for action in comparison.action_names),
+        *(
+            rrb.TimeSeriesView(name=f"Q {action}", origin=f"series/q/{part(action)}")
+            for action in comparison.action_names
+        ),
     )
     return rrb.Blueprint(
         rrb.Vertical(
@@ -122,12 +118,16 @@ def log_comparison(rec: rr.RecordingStream, comparison: Comparison) -> None:
     colors = styles.target_colors(comparison.action_names)
     infos = [rr.AnnotationInfo(id=k + 1, label=name, color=colors[k]) for k, name in enumerate(comparison.action_names)]
     for run in comparison.runs:
-        rec.log(f"decoders/{run.name}", rr.AnnotationContext(infos), static=True)
+        rec.log(f"decoders/{part(run.name)}", rr.AnnotationContext(infos), static=True)
         color = _color(run.name)
         for series in ("success", "running_success", *(("td_error",) if run.reinforcement else ())):
-            rec.log(f"series/{series}/{run.name}", rr.SeriesLines(colors=[color], names=[run.label]), static=True)
+            rec.log(f"series/{series}/{part(run.name)}", rr.SeriesLines(colors=[color], names=[run.label]), static=True)
         for action in comparison.action_names:
-            rec.log(f"series/q/{action}/{run.name}", rr.SeriesLines(colors=[color], names=[run.label]), static=True)
+            rec.log(
+                f"series/q/{part(action)}/{part(run.name)}",
+                rr.SeriesLines(colors=[color], names=[run.label]),
+                static=True,
+            )
     n_trials = max(len(run.session.trials) for run in comparison.runs)
     for t in range(1, n_trials + 1):
         rec.set_time(TRIAL, sequence=t)
@@ -145,16 +145,16 @@ def _log_series(rec: rr.RecordingStream, run: DecoderRun, t: int, action_names: 
     records = run.session.trials
     record = records[t - 1]
     window = records[max(0, t - SUCCESS_WINDOW_TRIALS) : t]
-    rec.log(f"series/success/{run.name}", rr.Scalars(1.0 if record.success else -1.0))
-    rec.log(f"series/running_success/{run.name}", rr.Scalars(sum(r.success for r in window) / len(window)))
+    rec.log(f"series/success/{part(run.name)}", rr.Scalars(1.0 if record.success else -1.0))
+    rec.log(f"series/running_success/{part(run.name)}", rr.Scalars(sum(r.success for r in window) / len(window)))
     if np.isfinite(record.td_error):  # the supervised reference has no TD error
-        rec.log(f"series/td_error/{run.name}", rr.Scalars(float(record.td_error)))
+        rec.log(f"series/td_error/{part(run.name)}", rr.Scalars(float(record.td_error)))
     for k, action in enumerate(action_names):
-        rec.log(f"series/q/{action}/{run.name}", rr.Scalars(float(record.q[k])))
+        rec.log(f"series/q/{part(action)}/{part(run.name)}", rr.Scalars(float(record.q[k])))
 
 
 def _log_frame(rec: rr.RecordingStream, run: DecoderRun, frame: AnalysisFrame, action_names: Sequence[str]) -> None:
-    base = f"decoders/{run.name}"
+    base = f"decoders/{part(run.name)}"
     gy, gx = frame.policy.shape
     x0, x1, y0, y1 = frame.extent
     size = max(gx, gy) / 128.0
@@ -171,11 +171,13 @@ def _log_frame(rec: rr.RecordingStream, run: DecoderRun, frame: AnalysisFrame, a
     for k, action in enumerate(action_names):
         image = np.ascontiguousarray(frame.q_images[k][::-1], dtype=np.float32)
         rec.log(
-            f"{base}/q/{action}/image",
+            f"{base}/q/{part(action)}/image",
             rr.DepthImage(image, meter=1.0, colormap="viridis", depth_range=[lo, hi], draw_order=0.0),
         )
         strips = [to_pixels(line.points) for line in frame.contours[k] if len(line.points) > 1]
-        rec.log(f"{base}/q/{action}/contours", rr.LineStrips2D(strips, colors=[styles.HIGHLIGHT], radii=[0.6 * size]))
+        rec.log(
+            f"{base}/q/{part(action)}/contours", rr.LineStrips2D(strips, colors=[styles.HIGHLIGHT], radii=[0.6 * size])
+        )
     rec.log(
         f"{base}/policy",
         rr.SegmentationImage(
@@ -187,7 +189,7 @@ def _log_frame(rec: rr.RecordingStream, run: DecoderRun, frame: AnalysisFrame, a
         f"{base}/states",
         rr.Points2D(pixels, class_ids=frame.targets + 1, radii=[2.5 * size], draw_order=2.0, show_labels=False),
     )
-    stars = [p + _STAR * 7.0 * size for p in pixels[frame.markers == Marker.MISSED_A]]
+    stars = [p + styles.STAR_OUTLINE * 7.0 * size for p in pixels[frame.markers == Marker.MISSED_A]]
     rec.log(f"{base}/failures/missed_a", rr.LineStrips2D(stars, colors=[styles.RED], radii=[1.0 * size]))
     rec.log(
         f"{base}/failures/missed_b",
@@ -275,7 +277,8 @@ def figure2_overlay(comparison: Comparison) -> Figure:
 
 
 def write_figures(comparison: Comparison, out_dir: Path) -> list[Path]:
-    """Fig. 2 overlaid, Fig. 3 of every decoder at its last frame, and the summary as CSV; the paths written."""
+    """Fig. 2 overlaid, Fig. 3 of every decoder at its last frame, and the summary as CSV, each file whole or not at
+    all (``app.experiment.outputs``); the paths written."""
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = f"compare-{comparison.source.replace('.', '_')}-seed{comparison.seed}"
     paths = [save_figure(figure2_overlay(comparison), out_dir / f"{stem}-fig2.png")]
@@ -295,7 +298,7 @@ def write_figures(comparison: Comparison, out_dir: Path) -> list[Path]:
         )
         paths.append(save_figure(fig, out_dir / f"{stem}-fig3-{run.name}.png"))
     table = out_dir / f"{stem}-summary.csv"
-    with open(table, "w", newline="", encoding="utf-8") as handle:
+    with atomic_text(table, what="the comparison's summary") as handle:
         writer = csv.writer(handle, lineterminator="\n")
         writer.writerow(
             [

@@ -57,15 +57,6 @@ ARM_EYE_M = (-0.3, 0.0, 1.6)
 that A (left, +y) is on the left and B (right, -y) on the right."""
 
 _CROSS = np.array([[[-1.0, -1.0], [1.0, 1.0]], [[-1.0, 1.0], [1.0, -1.0]]])  # two strokes of an X
-_STAR = np.array(
-    [
-        (
-            math.cos(math.pi / 2 + k * math.pi / 5) * (1.0 if k % 2 == 0 else 0.45),
-            -math.sin(math.pi / 2 + k * math.pi / 5) * (1.0 if k % 2 == 0 else 0.45),  # image y points down
-        )
-        for k in range(11)
-    ]
-)
 _RING = np.stack([np.cos(np.linspace(0.0, 2.0 * math.pi, 25)), np.sin(np.linspace(0.0, 2.0 * math.pi, 25))], axis=1)
 _COLORBAR_STEPS = 64
 _CHAR_LEGEND = 0.26  # a label character's width in legend units at the default layout
@@ -422,7 +413,7 @@ class SessionRecorder:
         # Column 2: the markers.
         marks: list[tuple[str, list[float]]] = []
         if styles.uses_paper_markers(len(self.action_names)):
-            star = np.array(at(1, 0)) + _STAR * 0.35
+            star = np.array(at(1, 0)) + styles.STAR_OUTLINE * 0.35
             rec.log("legend/markers/star", rr.LineStrips2D([star], colors=[self.colors[0]], radii=[-1.5]), static=True)
             rec.log(
                 "legend/markers/dot",
@@ -885,7 +876,7 @@ class SessionRecorder:
         if styles.uses_paper_markers(frame.n_actions):
             missed_a = pixels[failed & (targets == 0)]
             # One (n, points, 2) array per batch: Rerun converts it in one go (a list of strips costs ~0.1 ms each).
-            stars = missed_a[:, None, :] + _STAR[None] * 3.2 * size
+            stars = missed_a[:, None, :] + styles.STAR_OUTLINE[None] * 3.2 * size
             rec.log(
                 "projection/failures/missed_a",
                 rr.LineStrips2D(

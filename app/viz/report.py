@@ -53,6 +53,7 @@ from app.analysis.attribution import (
 from app.analysis.projection import AXIS_NAMES, PROJECTIONS, TARGET_A, TARGET_B, AnalysisFrame, ProjectionTracker
 from app.experiment.datasets import RecordedSession
 from app.experiment.loop import trials
+from app.experiment.outputs import atomic_path
 from app.experiment.records import NO_GROUND_TRUTH
 from app.experiment.replay import replay_loop
 from app.experiment.scenarios import Scenario
@@ -446,9 +447,10 @@ def figure3(
 
 
 def save_figure(fig: Figure, path: str | Path) -> Path:
-    """Write ``fig`` as a PNG (Agg) and return the path."""
+    """Write ``fig`` as a PNG (Agg), whole or not at all (``app.experiment.outputs.atomic_path``); the path."""
     path = Path(path)
-    fig.savefig(path, format="png")
+    with atomic_path(path, what="the figure") as temp:
+        fig.savefig(temp, format="png")
     return path
 
 

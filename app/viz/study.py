@@ -6,13 +6,13 @@
 - ``study.rrd``: the curves on the ``trial`` timeline, one entity per condition (``curves/<source>/<condition>``,
   three series: mean, low and high of the interval) and the summary table as a document.
 
-Every file is written under a temporary name and renamed, so a reader never sees half a figure.
+Every file is written under a temporary name and renamed (``app.experiment.outputs``), so a reader never sees
+half a figure.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -22,6 +22,7 @@ import rerun.blueprint as rrb
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from app.experiment.outputs import atomic_path
 from app.study.spec import StudySpec, format_value
 from app.study.summary import ConditionSummary, LearningCurve
 
@@ -36,9 +37,8 @@ def _source_name(source: str) -> str:
 
 def _save(fig: Figure, path: Path) -> Path:
     FigureCanvasAgg(fig)
-    partial = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    fig.savefig(partial, format="png")
-    os.replace(partial, path)
+    with atomic_path(path, what="the study figure") as temp:
+        fig.savefig(temp, format="png")
     return path
 
 
@@ -152,8 +152,16 @@ def write_recording(path: Path, curves: Sequence[LearningCurve], *, summary_mark
     rec = rr.RecordingStream("rlbmi-study", recording_id=f"study-{path.parent.name}")
     if not rec.is_enabled():
         return None
-    partial = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    rec.save(str(partial), default_blueprint=blueprint)
+    with atomic_path(path, what="the study recording") as temp:
+        rec.save(str(temp), default_blueprint=blueprint)
+        _log_curves(rec, curves, summary_markdown=summary_markdown)
+        rec.flush()
+        rec.disconnect()  # closes the file sink before the file is renamed
+    return path
+
+
+def _log_curves(rec: rr.RecordingStream, curves: Sequence[LearningCurve], *, summary_markdown: str) -> None:
+    """The summary document and each condition's curve (mean, low and high of the interval) on ``trial``."""
     rec.log("summary", rr.TextDocument(summary_markdown, media_type=rr.MediaType.MARKDOWN), static=True)
     for curve in curves:
         entity = curve_entity(curve.source, curve.condition)
@@ -168,10 +176,6 @@ def write_recording(path: Path, curves: Sequence[LearningCurve], *, summary_mark
             indexes=[rr.TimeColumn(TRIAL_TIMELINE, sequence=curve.trials)],
             columns=rr.Scalars.columns(scalars=values),
         )
-    rec.flush()
-    rec.disconnect()
-    os.replace(partial, path)
-    return path
 
 
 def summary_markdown(spec: StudySpec, summaries: Sequence[ConditionSummary]) -> str:

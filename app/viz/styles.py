@@ -17,9 +17,12 @@ a black-and-white ring.
 from __future__ import annotations
 
 import colorsys
+import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
+
+import numpy as np
 
 RGB = tuple[int, int, int]
 RGBA = tuple[int, int, int, int]
@@ -112,6 +115,20 @@ MISSED_OTHER = MarkerStyle("cross", 5.0, "a missed trial, in its target's colour
 ATTRIBUTION = MarkerStyle("halo", 10.0, "who failed (causal): orange = user, blue = decoder, grey = uncertain", "o")
 LAPSE = MarkerStyle("centre-dot", 1.6, "a ground-truth lapse of the simulated subject", ".")
 CURRENT = MarkerStyle("ring", 11.0, "the selected trial", "o")
+
+
+def _star_outline() -> np.ndarray:
+    angles = math.pi / 2 + np.arange(11) * math.pi / 5  # the first point straight up, then every 36 degrees
+    radii = np.where(np.arange(11) % 2 == 0, 1.0, 0.45)  # outer points and inner corners alternate
+    # Image coordinates: y points down, so "up" is -y.
+    outline = np.stack([np.cos(angles) * radii, -np.sin(angles) * radii], axis=1)
+    outline.setflags(write=False)
+    return outline
+
+
+STAR_OUTLINE = _star_outline()
+"""(11, 2) the closed outline of the ``MISSED_A`` star of radius 1 around the origin, in image coordinates (y
+down), its top point up on screen: a Rerun view draws it as ``LineStrips2D`` scaled and moved to a state."""
 
 
 def target_colors(action_names: Sequence[str]) -> tuple[RGB, ...]:
