@@ -351,6 +351,36 @@ def _draw_states(
                 )  # fmt: skip
 
 
+def _figure3_legend(
+    names: Sequence[str], target_labels: Sequence[str], target_colors: Sequence[str], policy_colors: Sequence[Any]
+) -> list[Any]:
+    """The legend of Figure 3: the policy's colours, the failure markers (``app.viz.styles``), the trials' rings."""
+    handles: list[Any] = [
+        Patch(color=color, label=f"policy: {name}") for name, color in zip(names, policy_colors, strict=True)
+    ]
+    if styles.uses_paper_markers(len(names)):
+        handles += [
+            Line2D([], [], marker=styles.MISSED_A.matplotlib_marker, linestyle="", markersize=11,
+                   color=target_colors[TARGET_A], markeredgecolor="black", label=f"missed {target_labels[TARGET_A]}"),
+            Line2D([], [], marker=styles.MISSED_B.matplotlib_marker, linestyle="", markersize=7,
+                   color=target_colors[-1], markeredgecolor="black",
+                   label=f"missed {target_labels[TARGET_B] if len(target_labels) > 1 else 'B'}"),
+        ]  # fmt: skip
+    else:
+        handles.append(
+            Line2D([], [], marker=styles.MISSED_OTHER.matplotlib_marker, linestyle="", markersize=7, color="0.5",
+                   markeredgecolor="black", label="missed (cross in the target's colour)")
+        )  # fmt: skip
+    handles += [
+        Line2D(
+            [], [], marker="o", linestyle="", markerfacecolor="none", markeredgecolor=target_colors[k],
+            label=f"{text} trials",
+        )
+        for k, text in enumerate(target_labels)
+    ]  # fmt: skip
+    return handles
+
+
 def figure3(
     frame: AnalysisFrame,
     *,
@@ -410,26 +440,7 @@ def figure3(
         ax.set_ylim(frame.extent[2], frame.extent[3])
         ax.set_xlabel(AXIS_NAMES[frame.projection][0])
         ax.set_ylabel(AXIS_NAMES[frame.projection][1])
-    handles = [Patch(color=colors[a], label=f"policy: {names[a]}") for a in range(frame.n_actions)]
-    if styles.uses_paper_markers(frame.n_actions):
-        handles += [
-            Line2D([], [], marker="*", linestyle="", markersize=11, color=target_colors[TARGET_A],
-                   markeredgecolor="black", label=f"missed {target_labels[TARGET_A]}"),
-            Line2D([], [], marker="o", linestyle="", markersize=7, color=target_colors[-1], markeredgecolor="black",
-                   label=f"missed {target_labels[TARGET_B] if len(target_labels) > 1 else 'B'}"),
-        ]  # fmt: skip
-    else:
-        handles.append(
-            Line2D([], [], marker="X", linestyle="", markersize=7, color="0.5", markeredgecolor="black",
-                   label="missed (cross in the target's colour)")
-        )  # fmt: skip
-    handles += [
-        Line2D(
-            [], [], marker="o", linestyle="", markerfacecolor="none", markeredgecolor=target_colors[k],
-            label=f"{text} trials",
-        )
-        for k, text in enumerate(target_labels)
-    ]  # fmt: skip
+    handles = _figure3_legend(names, target_labels, target_colors, colors)
     ax_policy.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False)
     variance = float(np.sum(frame.explained_variance_ratio))
     kind = "kernel " if frame.projection == "kernel_pca" else ""  # kernel PCA: a share of the centred kernel's trace
