@@ -30,10 +30,10 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from app.cli.epochs import run_epochs  # noqa: E402
 from app.cli.options import RunOptions  # noqa: E402
-from app.experiment.datasets import synthetic_recording  # noqa: E402
 from app.experiment.epochs import PROTOCOLS, EpochPlan, _stream  # noqa: E402
 from app.experiment.loop import make_decoder  # noqa: E402
 from app.experiment.replay import replay_scenario  # noqa: E402
+from app.recordings.examples import synthetic_recording  # noqa: E402
 
 
 def decoder_floor(recording, plan: EpochPlan, settings: dict, *, epochs: int) -> float:

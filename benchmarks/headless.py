@@ -36,12 +36,12 @@ import numpy as np  # noqa: E402
 from app.analysis.attribution import FORMS, CausalAttributor, attribute_failures, session_arrays  # noqa: E402
 from app.cli.driver import run_recorded  # noqa: E402
 from app.cli.options import RunOptions  # noqa: E402
-from app.experiment.datasets import load_recording  # noqa: E402
 from app.experiment.loop import SessionCache, make_decoder, run_session  # noqa: E402
 from app.experiment.replay import replay_loop, replay_scenario  # noqa: E402
 from app.experiment.scenarios import SCENARIOS  # noqa: E402
 from app.experiment.threads import apply_thread_policy  # noqa: E402
 from app.experiment.validation import VALIDATION_SCENARIOS, validate  # noqa: E402
+from app.recordings import load_recording  # noqa: E402
 
 
 def write_synthetic_recording(

@@ -10,8 +10,8 @@ import pytest
 
 from app.analysis.attribution import CausalAttributor
 from app.cli.main import main
-from app.experiment.datasets import load_recording
 from app.experiment.scenarios import Scenario
+from app.recordings import NWBOptions
 from checks import check_choice, check_int, check_real, check_share, parse_int, parse_real, require
 from decoder import QKTD
 from sim import LapseConfig, PopulationConfig
@@ -66,7 +66,7 @@ def test_the_same_bad_value_gets_the_same_message_everywhere(tmp_path, capsys) -
     with pytest.raises(ValueError, match=r"^wrong_target_share must be in \[0, 1\], got -0.1$"):
         LapseConfig(wrong_target_share=-0.1)
     with pytest.raises(ValueError, match=r"^window_secs must be > 0, got 0$"):
-        load_recording(tmp_path / "absent.npz", window_secs=0.0)
+        NWBOptions(window_secs=0.0)
     with pytest.raises(ValueError, match=r"^time_constant_trials must be > 0, got -1$"):
         CausalAttributor(time_constant_trials=-1.0)
     with pytest.raises(ValueError, match=r"^n_trials must be > 0, got 0$"):

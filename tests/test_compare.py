@@ -14,8 +14,8 @@ from rerun.chunk import RrdReader
 
 from app.cli.main import main
 from app.experiment.compare import parse_decoders, run_comparison, trials_to_success
-from app.experiment.datasets import load_recording
 from app.experiment.scenarios import get_scenario
+from app.recordings import load_recording
 from app.viz.recorder import rerun_binary
 from tests.conftest import rrd_verify
 

@@ -16,7 +16,6 @@ from conftest import rrd_verify
 from rerun.chunk import RrdReader
 
 from app.cli.main import main
-from app.experiment.datasets import synthetic_recording, write_example_nwb
 from app.experiment.epochs import (
     TEST,
     TRAIN,
@@ -28,6 +27,7 @@ from app.experiment.epochs import (
     summarize,
 )
 from app.experiment.replay import replay_session
+from app.recordings.examples import synthetic_recording, write_example_nwb
 from app.viz.recorder import rerun_binary
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "artifacts"

@@ -32,7 +32,6 @@ import pylsl  # noqa: E402  (after LSLAPICFG: liblsl reads its configuration onc
 from conftest import rrd_verify  # noqa: E402
 
 from app.cli.options import RunOptions  # noqa: E402
-from app.experiment.datasets import load_recording  # noqa: E402
 from app.experiment.loop import run_session  # noqa: E402
 from app.experiment.replay import replay_session  # noqa: E402
 from app.experiment.scenarios import get_scenario  # noqa: E402
@@ -41,6 +40,7 @@ from app.live.lsl import local_clock, marker_outlet, neural_outlet, resolve  # n
 from app.live.nwb import spike_times_of_bins  # noqa: E402
 from app.live.session import LiveConfig, LiveSession, latency_summary, run_live  # noqa: E402
 from app.live.stream import ScenarioSubject, StreamConfig, run_stream  # noqa: E402
+from app.recordings import load_recording  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -127,7 +127,7 @@ def test_faults_are_reasons_and_skipped_trials() -> None:
 
 
 def test_spike_times_of_bins_replay_the_live_counts_at_the_edges() -> None:
-    from app.experiment.datasets import firing_rates
+    from app.recordings import firing_rates
 
     rng = np.random.default_rng(4)
     window = 1.0
@@ -307,8 +307,8 @@ def test_live_decides_as_replay_and_as_run_and_its_nwb_replays_identically(tmp_p
 
 @pytest.mark.slow
 def test_a_recording_streamed_live_decides_as_rlbmi_replay_of_the_file(tmp_path) -> None:
-    from app.experiment.datasets import write_example_nwb
     from app.live.stream import RecordingSubject
+    from app.recordings.examples import write_example_nwb
 
     source = write_example_nwb(tmp_path / "example.nwb", n_trials=16, seed=3)
     recording = load_recording(source)

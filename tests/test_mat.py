@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import scipy.io
 
-from app.experiment.datasets import RecordingError, load_recording
+from app.recordings import MATOptions, ReadOptions, RecordingError, load_recording
 
 # ------------------------------------------------------------------ writers
 _MAT73_HEADER = (
@@ -109,12 +109,11 @@ def test_selectable_variable_names_and_a_one_line_error_listing_the_variables(tm
         message = str(error.value)
         assert "\n" not in message and "no variable 'states'" in message
         assert "variables: classID, hit, rates" in message
-        got = load_recording(
-            tmp_path / name, states_variable="rates", targets_variable="classID", outcomes_variable="hit"
-        )
+        names = MATOptions(states_variable="rates", targets_variable="classID", outcomes_variable="hit")
+        got = load_recording(tmp_path / name, ReadOptions(mat=names))
         assert np.array_equal(got.states, data["states"]) and np.array_equal(got.outcomes, data["outcomes"])
         with pytest.raises(RecordingError, match="no target variable 'targets'"):
-            load_recording(tmp_path / name, states_variable="rates")
+            load_recording(tmp_path / name, ReadOptions(mat=MATOptions(states_variable="rates")))
 
 
 def _struct_trials(n: int, k: int, units: int, bins: int, seed: int) -> np.ndarray:
@@ -145,12 +144,12 @@ def test_the_struct_array_layout_counts_the_window_from_the_trial_start(tmp_path
     np.savez(tmp_path / "same.npz", states=expected, targets=targets + 1)
     npz = load_recording(tmp_path / "same.npz")
     for name in ("v5.mat", "v73.mat"):
-        mat = load_recording(tmp_path / name, window_ms=(50, 250))
+        mat = load_recording(tmp_path / name, ReadOptions(mat=MATOptions(window_ms=(50, 250))))
         _same(mat, npz)
     with pytest.raises(RecordingError, match=r"trial\(1, 1\)\.spikes has 400 ms of bins, the window ends at 500 ms"):
-        load_recording(tmp_path / "v73.mat", window_ms=(0, 500))
+        load_recording(tmp_path / "v73.mat", ReadOptions(mat=MATOptions(window_ms=(0, 500))))
     with pytest.raises(RecordingError, match="variables: trial"):
-        load_recording(tmp_path / "v5.mat", trials_variable="trials")
+        load_recording(tmp_path / "v5.mat", ReadOptions(mat=MATOptions(trials_variable="trials")))
 
 
 @pytest.mark.parametrize("version", ["v5", "v73"])

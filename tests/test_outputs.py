@@ -24,11 +24,11 @@ from rerun.chunk import RrdReader
 from app.cli import driver
 from app.cli.main import main
 from app.cli.signals import hold_signals, install_startup_handlers
-from app.experiment.datasets import RecordingError, load_recording
 from app.experiment.loop import run_session
 from app.experiment.metrics import metrics_columns, write_metrics
 from app.experiment.outputs import atomic_text, check_outputs
 from app.experiment.scenarios import get_scenario
+from app.recordings import RecordingError, load_recording
 from app.viz.recorder import RecorderProcess, Stream
 from decoder.qktd import QKTD, DivergenceError
 
@@ -361,7 +361,7 @@ def test_serve_prints_its_url_first_and_sigint_ends_the_server(tmp_path, monkeyp
 
 @pytest.mark.slow
 def test_an_epoch_replay_prints_its_web_viewer_before_the_epochs(tmp_path) -> None:
-    from app.experiment.datasets import synthetic_recording
+    from app.recordings.examples import synthetic_recording
 
     recording = synthetic_recording(n_trials=48, n_units=12, n_targets=4, seed=0, depth_hz=6.0)
     data = tmp_path / "d.npz"

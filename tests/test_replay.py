@@ -13,7 +13,6 @@ import pytest
 from conftest import read_table, rrd_verify
 from pynwb import NWBHDF5IO, NWBFile
 
-from app.experiment.datasets import RecordingError, firing_rates, load_recording, write_example_nwb
 from app.experiment.loop import run_session
 from app.experiment.metrics import metrics_columns, write_metrics
 from app.experiment.records import NO_GROUND_TRUTH
@@ -26,6 +25,16 @@ from app.experiment.replay import (
     replay_trials,
 )
 from app.experiment.scenarios import PAPER_DECODER, get_scenario
+from app.recordings import (
+    MATOptions,
+    NWBOptions,
+    ReadOptions,
+    RecordingError,
+    TableOptions,
+    firing_rates,
+    load_recording,
+)
+from app.recordings.examples import write_example_nwb
 from decoder import QKTD
 
 START = datetime(2024, 1, 1, tzinfo=UTC)
@@ -103,19 +112,19 @@ def test_nwb_firing_rates_match_hand_counts_over_the_half_open_window(tmp_path: 
     ]
     unit1 = [go[1], 6.0, 6.5, 7.0, 10.9, 3.2]  # unsorted on purpose: the loader sorts
     path = write_nwb(tmp_path / "hand.nwb", trials, [unit0, unit1])
-    rec = load_recording(path, window_secs=WINDOW_SECS)
+    rec = load_recording(path, ReadOptions(nwb=NWBOptions(window_secs=WINDOW_SECS)))
     # Trial 1: unit 0 has 1.0, 1.5, 2.9 -> 3 spikes / 2 s = 1.5 Hz; unit 1 has none in [1, 3).
     # Trial 2: unit 0 none in [5.1, 7.1); unit 1 has 5.1, 6.0, 6.5, 7.0 -> 2 Hz.
     # Trial 3: unit 0 has 9.5 -> 0.5 Hz; unit 1 has 10.9 -> 0.5 Hz.
     np.testing.assert_array_equal(rec.states, [[1.5, 0.0], [0.0, 2.0], [0.5, 0.5]])
     assert rec.states.dtype == np.float64
     assert rec.unit_names == ("unit_0", "unit_1")
-    assert rec.target_labels == ("A", "B") and rec.action_names == ("left", "right")
+    assert rec.target_labels == ("A", "B") and rec.action_names == ("A", "B")
     np.testing.assert_array_equal(rec.targets, [0, 1, 0])
     np.testing.assert_array_equal(rec.go_cue_times, go)
     assert rec.outcomes is None and rec.format == "nwb" and rec.window_secs == WINDOW_SECS
     # A different window: [go, go + 1) counts 1.0 and 1.5 of unit 0 on trial 1.
-    assert load_recording(path, window_secs=1.0).states[0, 0] == 2.0
+    assert load_recording(path, ReadOptions(nwb=NWBOptions(window_secs=1.0))).states[0, 0] == 2.0
     with pytest.raises(ValueError, match="read-only"):
         rec.states[0, 0] = 1.0
 
@@ -193,7 +202,7 @@ def test_a_replay_decides_exactly_as_a_fresh_decoder_fed_the_same_states(example
         assert record.lapse is False and record.lapse_kind == NO_GROUND_TRUTH
         assert record.recorded_success == bool(rec.outcomes[k])
         info = record.infos[0]
-        assert len(record.infos) == 1 and info["action_name"] == ("left", "right")[action]
+        assert len(record.infos) == 1 and info["action_name"] == ("A", "B")[action]
         assert info["target"] == rec.target_labels[rec.targets[k]] and info["go_cue_secs"] == rec.go_cue_times[k]
         assert info["recorded_success"] == record.recorded_success and info["success"] == record.success
         # The typed fields a recording reads: the recorded go cue; no protocol events, arm motion or LEDs.
@@ -213,7 +222,7 @@ def test_replaying_a_simulated_session_reproduces_the_closed_loop(tmp_path: Path
     targets = np.array([session.target_labels[t.target] for t in session.trials])
     outcomes = np.array([t.success for t in session.trials])
     rec = load_recording(write_npz(tmp_path / "sim.npz", states=states, targets=targets, outcomes=outcomes))
-    assert rec.target_labels == session.target_labels and rec.action_names == session.action_names
+    assert rec.target_labels == session.target_labels == rec.action_names  # the file's labels name the actions
     replayed = replay_session(rec, seed=3)
     for a, b in zip(session.trials, replayed.trials, strict=True):
         assert (a.trial, a.target, a.action, a.reward, a.success) == (b.trial, b.target, b.action, b.reward, b.success)
@@ -222,6 +231,22 @@ def test_replaying_a_simulated_session_reproduces_the_closed_loop(tmp_path: Path
         np.testing.assert_array_equal(a.q, b.q)
     np.testing.assert_array_equal(session.decoder.coefficients, replayed.decoder.coefficients)
     assert replayed.decoder.get_params() == session.decoder.get_params()
+
+
+def test_a_recording_names_its_targets_and_actions_by_the_files_labels_everywhere(tmp_path: Path) -> None:
+    """Targets "A" / "B" stay "A" / "B" in the table (targets, actions, Q columns): no renaming to left / right."""
+    states = np.array([[5.0, 1.0], [1.0, 5.0], [4.0, 2.0], [2.0, 6.0], [6.0, 1.0], [1.0, 4.0]])
+    path = write_npz(tmp_path / "ab.npz", states=states, targets=np.array(["A", "B", "A", "B", "A", "B"]))
+    session = replay_session(load_recording(path))
+    assert session.action_names == session.target_labels == ("A", "B")
+    table = tmp_path / "m.csv"
+    write_metrics(session, table)
+    rows = read_table(table)
+    assert "q_A" in rows[0] and "q_B" in rows[0] and not {"q_left", "q_right"} & set(rows[0])
+    assert [row["target"] for row in rows] == ["A", "B", "A", "B", "A", "B"]
+    assert {row["action"] for row in rows} <= {"A", "B"}
+    assert [row["action"] for row in rows] == [("A", "B")[t.action] for t in session.trials]
+    assert [float(row["q_B"]) for row in rows] == [t.q[1] for t in session.trials]
 
 
 def test_the_example_session_replays_to_its_recorded_outcomes_and_the_loop_outputs_apply(
@@ -235,7 +260,7 @@ def test_the_example_session_replays_to_its_recorded_outcomes_and_the_loop_outpu
     assert seen == [(k, k) for k in range(1, 31)]
     # The example's outcomes are the paper's decoder run online on the same states.
     assert [t.success for t in session.trials] == rec.outcomes.tolist()
-    assert session.scenario.task == REPLAY_TASK and session.action_names == ("left", "right")
+    assert session.scenario.task == REPLAY_TASK and session.action_names == ("A", "B")
     assert session.scenario.target_counts == (15, 15) and session.scenario.n_trials == 30
     assert "same outcome on 30/30" in replay_summary_line(session)
     # The loop form stops between trials with the finished ones intact, as app.experiment.loop.trials does.
@@ -248,8 +273,8 @@ def test_the_example_session_replays_to_its_recorded_outcomes_and_the_loop_outpu
     table = tmp_path / "metrics.csv"
     write_metrics(session, table)
     rows = read_table(table)
-    assert list(rows[0]) == metrics_columns(("left", "right"), recorded=True) and len(rows) == 30
-    assert {row["target"] for row in rows} == {"left", "right"} and {row["lapse_kind"] for row in rows} == {""}
+    assert list(rows[0]) == metrics_columns(("A", "B"), recorded=True) and len(rows) == 30
+    assert {row["target"] for row in rows} == {"A", "B"} and {row["lapse_kind"] for row in rows} == {""}
     assert {row["lapse"] for row in rows} == {""}  # no ground truth in real data: left empty, not "0"
     assert [row["recorded_success"] for row in rows] == [str(int(x)) for x in rec.outcomes]
     # The same seed writes the same content.
@@ -266,15 +291,15 @@ def test_labels_sort_numerically_for_integer_targets_and_a_given_label_set_fixes
     session = replay_session(rec)
     assert session.decoder.n_actions == 3 and len(session.trials[0].q) == 3
     path = write_npz(tmp_path / "ab.npz", states=states, targets=np.array(["A", "B", "A", " B "]))
-    rec = load_recording(path, target_labels=("B", "A", "C"))
+    rec = load_recording(path, ReadOptions(target_labels=("B", "A", "C")))
     assert rec.target_labels == ("B", "A", "C") and rec.action_names == ("B", "A", "C")
     np.testing.assert_array_equal(rec.targets, [1, 0, 1, 0])
     rec = load_recording(write_npz(tmp_path / "bytes.npz", states=states, targets=np.array([b"B", b"A", b"A", b"B"])))
     assert rec.target_labels == ("A", "B") and rec.targets.tolist() == [1, 0, 0, 1]
-    rec = load_recording(path, target_labels=("B", "A"))
-    assert rec.action_names == ("right", "left")  # label k is reached by action k
+    rec = load_recording(path, ReadOptions(target_labels=("B", "A")))
+    assert rec.action_names == ("B", "A")  # label k is reached by action k
     with pytest.raises(ValueError, match="the decoder has 2 actions, the recording 3 targets"):
-        replay_trials(load_recording(path, target_labels=("A", "B", "C")), QKTD(n_actions=2))
+        replay_trials(load_recording(path, ReadOptions(target_labels=("A", "B", "C"))), QKTD(n_actions=2))
     with pytest.raises(ValueError, match="the decoder's states have 3 units, the recording's 2"):
         trained = QKTD(n_actions=2)
         trained.update(np.ones(3), 0, 1.0)
@@ -290,7 +315,8 @@ def test_outcome_columns_are_found_by_name_and_words_are_accepted(tmp_path: Path
     rows = [["target", "result", "unit_0"], ["A", 1, 3.0], ["B", 0, 4.0]]
     path = write_csv(tmp_path / "result.csv", rows)
     assert load_recording(path).outcomes is None and load_recording(path).unit_names == ("result", "unit_0")
-    assert load_recording(path, outcome_column="result").outcomes.tolist() == [True, False]
+    outcome = ReadOptions(table=TableOptions(outcome_column="result"))
+    assert load_recording(path, outcome).outcomes.tolist() == [True, False]
     npz = write_npz(tmp_path / "o.npz", states=np.eye(2) + 1, targets=np.array([0, 1]), outcomes=np.array([1, 0]))
     assert load_recording(npz).outcomes.tolist() == [True, False]
     npz = write_npz(
@@ -305,21 +331,22 @@ def test_selectable_go_cue_and_target_columns(tmp_path: Path) -> None:
         for t in base_trials()
     ]
     path = write_nwb(tmp_path / "named.nwb", trials, base_units())
-    rec = load_recording(path, go_cue_column="cue", target_column="side")
+    rec = load_recording(path, ReadOptions(nwb=NWBOptions(go_cue_column="cue", target_column="side")))
     np.testing.assert_array_equal(rec.states, [[1.0, 0.0, 0.5], [0.0, 0.5, 0.5], [1.5, 0.0, 0.5], [0.0, 1.0, 0.5]])
     csv_path = write_csv(tmp_path / "side.csv", [["side", "u"], ["A", 1.0], ["B", 2.0]])
-    assert load_recording(csv_path, target_column="side").target_labels == ("A", "B")
+    assert load_recording(csv_path, ReadOptions(table=TableOptions(target_column="side"))).target_labels == ("A", "B")
 
 
-def test_bad_arguments_are_value_errors(tmp_path: Path) -> None:
-    path = write_csv(tmp_path / "ok.csv", good_csv_rows())
+def test_bad_arguments_are_value_errors() -> None:
     for bad in (0.0, -1.0, float("nan"), float("inf"), "2"):
         with pytest.raises(ValueError, match="window_secs"):
-            load_recording(path, window_secs=bad)
+            NWBOptions(window_secs=bad)
     with pytest.raises(ValueError, match="target_labels"):
-        load_recording(path, target_labels=("A", "A"))
+        ReadOptions(target_labels=("A", "A"))
     with pytest.raises(ValueError, match="target_labels"):
-        load_recording(path, target_labels="AB")
+        ReadOptions(target_labels="AB")
+    with pytest.raises(ValueError, match="window_ms"):
+        MATOptions(window_ms=(300, 0))
 
 
 # -------------------------------------------------------------- bad files
@@ -410,148 +437,163 @@ STATES = np.array([[1.0, 2.0], [2.0, 1.0], [3.0, 1.0]])
 TARGETS = np.array(["A", "B", "A"])
 CSV_HEADER = ["target", "unit_0", "unit_1"]
 
-BAD_FILES: list[tuple[str, Callable[[Path], Path], dict[str, Any], str]] = [
-    ("missing", lambda folder: folder / "absent.nwb", {}, "does not exist"),
-    ("folder", lambda folder: (folder / "dir.nwb").mkdir() or folder / "dir.nwb", {}, "is a folder"),
-    ("extension", raw_file("session.xlsx", b"PK"), {}, "unknown extension '.xlsx'; expected .nwb, .npz, .csv, .mat"),
-    ("empty-nwb", raw_file("bad.nwb", b""), {}, "the file is empty"),
-    ("empty-npz", raw_file("bad.npz", b""), {}, "the file is empty"),
-    ("empty-csv", raw_file("bad.csv", b""), {}, "the file is empty"),
-    ("blank-csv", raw_file("bad.csv", b"\n\n"), {}, "no header row"),
+BAD_FILES: list[tuple[str, Callable[[Path], Path], ReadOptions | None, str]] = [
+    ("missing", lambda folder: folder / "absent.nwb", None, "does not exist"),
+    ("folder", lambda folder: (folder / "dir.nwb").mkdir() or folder / "dir.nwb", None, "is a folder"),
+    ("extension", raw_file("session.xlsx", b"PK"), None, "unknown extension '.xlsx'; expected .nwb, .npz, .csv, .mat"),
+    ("empty-nwb", raw_file("bad.nwb", b""), None, "the file is empty"),
+    ("empty-npz", raw_file("bad.npz", b""), None, "the file is empty"),
+    ("empty-csv", raw_file("bad.csv", b""), None, "the file is empty"),
+    ("blank-csv", raw_file("bad.csv", b"\n\n"), None, "no header row"),
     # NWB
-    ("nwb-truncated", truncated(nwb_case(lambda t, u: None)), {}, "cannot be read as NWB (Unable to"),
-    ("nwb-foreign", raw_file("bad.nwb", b"this is not an HDF5 file"), {}, "cannot be read as NWB"),
-    ("nwb-no-trials-table", no_trials_table, {}, "the file has no trials table"),
-    ("nwb-zero-trials", zero_trials, {}, "the trials table has no trials"),
-    ("nwb-no-units", no_units, {}, "the file has no units table"),
+    ("nwb-truncated", truncated(nwb_case(lambda t, u: None)), None, "cannot be read as NWB (Unable to"),
+    ("nwb-foreign", raw_file("bad.nwb", b"this is not an HDF5 file"), None, "cannot be read as NWB"),
+    ("nwb-no-trials-table", no_trials_table, None, "the file has no trials table"),
+    ("nwb-zero-trials", zero_trials, None, "the trials table has no trials"),
+    ("nwb-no-units", no_units, None, "the file has no units table"),
     (
         "nwb-no-go-cue-column",
         nwb_case(drop("go_cue_time")),
-        {},
+        None,
         "no go-cue column 'go_cue_time' (columns: start_time, stop_time, target)",
     ),
     (
         "nwb-unknown-go-cue-column",
         nwb_case(lambda t, u: None),
-        {"go_cue_column": "cue"},
+        ReadOptions(nwb=NWBOptions(go_cue_column="cue")),
         "no go-cue column 'cue' (columns: start_time, stop_time, go_cue_time, target)",
     ),
-    ("nwb-no-target-column", nwb_case(drop("target")), {}, "no target column 'target' (columns: start_time"),
-    ("nwb-unknown-outcome-column", nwb_case(lambda t, u: None), {"outcome_column": "result"}, "no outcome column"),
-    ("nwb-nan-go-cue", nwb_case(set_trial(1, go_cue_time=float("nan"))), {}, "trial 2 has no go cue (go_cue_time"),
-    ("nwb-go-cue-after", nwb_case(set_trial(2, go_cue_time=20.0)), {}, "trial 3's go cue 20 s is outside the trial"),
-    ("nwb-go-cue-before", nwb_case(set_trial(0, go_cue_time=-0.5)), {}, "trial 1's go cue -0.5 s is outside"),
-    ("nwb-stop-before-start", nwb_case(set_trial(3, stop_time=11.0)), {}, "trial 4 stops (11 s) before it starts"),
+    ("nwb-no-target-column", nwb_case(drop("target")), None, "no target column 'target' (columns: start_time"),
+    (
+        "nwb-unknown-outcome-column",
+        nwb_case(lambda t, u: None),
+        ReadOptions(nwb=NWBOptions(outcome_column="result")),
+        "no outcome column",
+    ),
+    ("nwb-nan-go-cue", nwb_case(set_trial(1, go_cue_time=float("nan"))), None, "trial 2 has no go cue (go_cue_time"),
+    ("nwb-go-cue-after", nwb_case(set_trial(2, go_cue_time=20.0)), None, "trial 3's go cue 20 s is outside the trial"),
+    ("nwb-go-cue-before", nwb_case(set_trial(0, go_cue_time=-0.5)), None, "trial 1's go cue -0.5 s is outside"),
+    ("nwb-stop-before-start", nwb_case(set_trial(3, stop_time=11.0)), None, "trial 4 stops (11 s) before it starts"),
     (
         "nwb-silent-trial",
         nwb_case(silence_trial_2),
-        {},
+        None,
         "trial 2 has no spikes: no unit fired in [go cue, go cue + 2 s)",
     ),
-    ("nwb-one-target", nwb_case(lambda t, u: [x.update(target="A") for x in t]), {}, "only one target 'A' in 4"),
+    ("nwb-one-target", nwb_case(lambda t, u: [x.update(target="A") for x in t]), None, "only one target 'A' in 4"),
     (
         "nwb-unknown-label",
         nwb_case(set_trial(2, target="C")),
-        {"target_labels": ("A", "B")},
+        ReadOptions(target_labels=("A", "B")),
         "trial 3's target 'C' is not one of the labels A, B",
     ),
-    ("nwb-float-targets", nwb_case(lambda t, u: [x.update(target=0.5) for x in t]), {}, "strings or integers"),
+    ("nwb-float-targets", nwb_case(lambda t, u: [x.update(target=0.5) for x in t]), None, "strings or integers"),
     (
         "nwb-bad-outcome",
         nwb_case(lambda t, u: [x.update(outcome="maybe") for x in t]),
-        {},
+        None,
         "trial 1's outcome 'maybe' is not a success or failure",
     ),
-    ("nwb-nan-spike", nwb_case(lambda t, u: u[1].append(float("nan"))), {}, "unit_1 has NaN or infinite spike times"),
+    ("nwb-nan-spike", nwb_case(lambda t, u: u[1].append(float("nan"))), None, "unit_1 has NaN or infinite spike times"),
     # NPZ
-    ("npz-truncated", truncated(npz_case(states=STATES, targets=TARGETS)), {}, "cannot be read as NPZ"),
-    ("npz-single-array", npy_as_npz, {}, "not an NPZ archive"),
-    ("npz-foreign", raw_file("bad.npz", b"not a zip archive"), {}, "not an NPZ archive (no zip or .npy header)"),
+    ("npz-truncated", truncated(npz_case(states=STATES, targets=TARGETS)), None, "cannot be read as NPZ"),
+    ("npz-single-array", npy_as_npz, None, "not an NPZ archive"),
+    ("npz-foreign", raw_file("bad.npz", b"not a zip archive"), None, "not an NPZ archive (no zip or .npy header)"),
     (
         "npz-object",
         npz_case(states=STATES, targets=np.array(["A", "B", None], dtype=object)),
-        {},
+        None,
         "object arrays are not accepted",
     ),
-    ("npz-no-targets", npz_case(states=STATES), {}, "missing array 'targets' (the file has: states)"),
+    ("npz-no-targets", npz_case(states=STATES), None, "missing array 'targets' (the file has: states)"),
     (
         "npz-unknown-array",
         npz_case(states=STATES, targets=TARGETS, outcome=np.ones(3)),
-        {},
+        None,
         "unknown array 'outcome' (accepted: states, targets, outcomes, unit_names; the file has:",
     ),
     (
         "npz-1d-states",
         npz_case(states=np.ones(3), targets=TARGETS),
-        {},
+        None,
         "states must be 2-D (trials x units), got shape (3,)",
     ),
-    ("npz-3d-states", npz_case(states=np.ones((3, 2, 1)), targets=TARGETS), {}, "states must be 2-D"),
-    ("npz-zero-trials", npz_case(states=np.ones((0, 2)), targets=TARGETS[:0]), {}, "no trials"),
-    ("npz-zero-units", npz_case(states=np.ones((3, 0)), targets=TARGETS), {}, "no units"),
-    ("npz-text-states", npz_case(states=np.array([["1", "2"]] * 3), targets=TARGETS), {}, "states must be numbers"),
-    ("npz-length", npz_case(states=STATES, targets=TARGETS[:2]), {}, "targets has 2 entries, states has 3 trials"),
-    ("npz-2d-targets", npz_case(states=STATES, targets=TARGETS[:, None]), {}, "targets must be 1-D"),
-    ("npz-nan", npz_case(states=np.where(STATES == 3.0, np.nan, STATES), targets=TARGETS), {}, "trial 3 has a NaN"),
-    ("npz-inf", npz_case(states=np.where(STATES == 3.0, np.inf, STATES), targets=TARGETS), {}, "NaN or infinite rate"),
+    ("npz-3d-states", npz_case(states=np.ones((3, 2, 1)), targets=TARGETS), None, "states must be 2-D"),
+    ("npz-zero-trials", npz_case(states=np.ones((0, 2)), targets=TARGETS[:0]), None, "no trials"),
+    ("npz-zero-units", npz_case(states=np.ones((3, 0)), targets=TARGETS), None, "no units"),
+    ("npz-text-states", npz_case(states=np.array([["1", "2"]] * 3), targets=TARGETS), None, "states must be numbers"),
+    ("npz-length", npz_case(states=STATES, targets=TARGETS[:2]), None, "targets has 2 entries, states has 3 trials"),
+    ("npz-2d-targets", npz_case(states=STATES, targets=TARGETS[:, None]), None, "targets must be 1-D"),
+    ("npz-nan", npz_case(states=np.where(STATES == 3.0, np.nan, STATES), targets=TARGETS), None, "trial 3 has a NaN"),
+    (
+        "npz-inf",
+        npz_case(states=np.where(STATES == 3.0, np.inf, STATES), targets=TARGETS),
+        None,
+        "NaN or infinite rate",
+    ),
     (
         "npz-negative",
         npz_case(states=np.where(STATES == 3.0, -3.0, STATES), targets=TARGETS),
-        {},
+        None,
         "trial 3 has a negative rate -3 Hz for unit_0",
     ),
-    ("npz-silent", npz_case(states=STATES * [[1], [0], [1]], targets=TARGETS), {}, "trial 2 has no spikes"),
-    ("npz-one-target", npz_case(states=STATES, targets=np.array(["A"] * 3)), {}, "only one target 'A' in 3 trials"),
-    ("npz-float-targets", npz_case(states=STATES, targets=np.array([0.0, 1.0, 0.0])), {}, "strings or integers"),
-    ("npz-empty-target", npz_case(states=STATES, targets=np.array(["A", " ", "B"])), {}, "trial 2 has an empty target"),
+    ("npz-silent", npz_case(states=STATES * [[1], [0], [1]], targets=TARGETS), None, "trial 2 has no spikes"),
+    ("npz-one-target", npz_case(states=STATES, targets=np.array(["A"] * 3)), None, "only one target 'A' in 3 trials"),
+    ("npz-float-targets", npz_case(states=STATES, targets=np.array([0.0, 1.0, 0.0])), None, "strings or integers"),
+    (
+        "npz-empty-target",
+        npz_case(states=STATES, targets=np.array(["A", " ", "B"])),
+        None,
+        "trial 2 has an empty target",
+    ),
     (
         "npz-outcomes-length",
         npz_case(states=STATES, targets=TARGETS, outcomes=np.ones(2, dtype=bool)),
-        {},
+        None,
         "outcomes must have one entry per trial (3)",
     ),
     (
         "npz-unknown-label",
         npz_case(states=STATES, targets=np.array(["A", "B", "left"])),
-        {"target_labels": ("A", "B")},
+        ReadOptions(target_labels=("A", "B")),
         "trial 3's target 'left' is not one of the labels A, B",
     ),
     # CSV
-    ("csv-header-only", csv_case([CSV_HEADER]), {}, "no trials (only a header)"),
+    ("csv-header-only", csv_case([CSV_HEADER]), None, "no trials (only a header)"),
     (
         "csv-no-target",
         csv_case([["unit_0", "unit_1"], [1, 2], [2, 1]]),
-        {},
+        None,
         "no target column 'target' (columns: unit_0",
     ),
-    ("csv-no-units", csv_case([["target", "outcome"], ["A", 1], ["B", 0]]), {}, "no unit columns"),
-    ("csv-duplicate", csv_case([["target", "u", "u"], ["A", 1, 2], ["B", 2, 1]]), {}, "'u' appears more than once"),
-    ("csv-ragged", csv_case([CSV_HEADER, ["A", 1, 2], ["B", 2]]), {}, "line 3 has 2 cells, the header has 3"),
-    ("csv-text", csv_case([CSV_HEADER, ["A", 1, 2], ["B", "lots", 1]]), {}, "trial 2 (line 3) has 'lots' for unit_0"),
-    ("csv-empty-cell", csv_case([CSV_HEADER, ["A", 1, 2], ["B", "", 1]]), {}, "has '' for unit_0"),
-    ("csv-nan", csv_case([CSV_HEADER, ["A", 1, 2], ["B", "nan", 1]]), {}, "trial 2 (line 3) has a NaN or infinite"),
-    ("csv-negative", csv_case([CSV_HEADER, ["A", 1, 2], ["B", 1, -0.5]]), {}, "negative rate -0.5 Hz for unit_1"),
-    ("csv-silent", csv_case([CSV_HEADER, ["A", 1, 2], ["B", 0, 0.0]]), {}, "trial 2 (line 3) has no spikes"),
-    ("csv-one-target", csv_case([CSV_HEADER, ["A", 1, 2], ["A", 2, 1]]), {}, "only one target 'A'"),
-    ("csv-bad-outcome", csv_case([["target", "success", "u"], ["A", "yes", 1], ["B", 0, 2]]), {}, "outcome 'yes'"),
-    ("csv-latin1", raw_file("bad.csv", "target,u\nA,1\nB\xe9,2\n".encode("latin-1")), {}, "not UTF-8 text"),
+    ("csv-no-units", csv_case([["target", "outcome"], ["A", 1], ["B", 0]]), None, "no unit columns"),
+    ("csv-duplicate", csv_case([["target", "u", "u"], ["A", 1, 2], ["B", 2, 1]]), None, "'u' appears more than once"),
+    ("csv-ragged", csv_case([CSV_HEADER, ["A", 1, 2], ["B", 2]]), None, "line 3 has 2 cells, the header has 3"),
+    ("csv-text", csv_case([CSV_HEADER, ["A", 1, 2], ["B", "lots", 1]]), None, "trial 2 (line 3) has 'lots' for unit_0"),
+    ("csv-empty-cell", csv_case([CSV_HEADER, ["A", 1, 2], ["B", "", 1]]), None, "has '' for unit_0"),
+    ("csv-nan", csv_case([CSV_HEADER, ["A", 1, 2], ["B", "nan", 1]]), None, "trial 2 (line 3) has a NaN or infinite"),
+    ("csv-negative", csv_case([CSV_HEADER, ["A", 1, 2], ["B", 1, -0.5]]), None, "negative rate -0.5 Hz for unit_1"),
+    ("csv-silent", csv_case([CSV_HEADER, ["A", 1, 2], ["B", 0, 0.0]]), None, "trial 2 (line 3) has no spikes"),
+    ("csv-one-target", csv_case([CSV_HEADER, ["A", 1, 2], ["A", 2, 1]]), None, "only one target 'A'"),
+    ("csv-bad-outcome", csv_case([["target", "success", "u"], ["A", "yes", 1], ["B", 0, 2]]), None, "outcome 'yes'"),
+    ("csv-latin1", raw_file("bad.csv", "target,u\nA,1\nB\xe9,2\n".encode("latin-1")), None, "not UTF-8 text"),
     (
         "csv-unknown-outcome-column",
         csv_case(good_csv_rows()),
-        {"outcome_column": "result"},
+        ReadOptions(table=TableOptions(outcome_column="result")),
         "the header has no outcome column 'result' (columns: trial, target, unit_0, unit_1)",
     ),
 ]
 
 
-@pytest.mark.parametrize(("build", "kwargs", "expected"), [c[1:] for c in BAD_FILES], ids=[c[0] for c in BAD_FILES])
+@pytest.mark.parametrize(("build", "options", "expected"), [c[1:] for c in BAD_FILES], ids=[c[0] for c in BAD_FILES])
 def test_a_bad_file_is_one_line_naming_the_file_and_the_problem(
-    tmp_path: Path, build: Callable[[Path], Path], kwargs: dict[str, Any], expected: str
+    tmp_path: Path, build: Callable[[Path], Path], options: ReadOptions | None, expected: str
 ) -> None:
     path = build(tmp_path)
     before = sorted(tmp_path.rglob("*"))
     with pytest.raises(RecordingError) as caught:
-        load_recording(path, **kwargs)
+        load_recording(path, options)
     message = str(caught.value)
     assert "\n" not in message
     assert str(path) in message

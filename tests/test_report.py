@@ -13,10 +13,10 @@ from matplotlib.colors import to_hex
 from app.analysis.attribution import attribute_session
 from app.analysis.projection import ProjectionTracker
 from app.cli.main import main
-from app.experiment.datasets import load_recording
 from app.experiment.loop import run_session
 from app.experiment.metrics import write_metrics
 from app.experiment.scenarios import SCENARIOS
+from app.recordings import load_recording
 from app.viz import styles
 from app.viz.report import (
     FIGURE3_NEEDS_SESSION,

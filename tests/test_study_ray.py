@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from app.cli.main import main
-from app.experiment.datasets import write_example_nwb
+from app.recordings.examples import write_example_nwb
 from app.study.results import StudyDir
 from app.study.spec import load_spec
 from app.study.worker import FAILED, OK, StudyWorker

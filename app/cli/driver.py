@@ -41,7 +41,7 @@ from sim import center_out_targets
 
 if TYPE_CHECKING:
     from app.analysis.projection import ProjectionTracker
-    from app.experiment.datasets import RecordedSession
+    from app.recordings import RecordedSession
     from app.viz.recorder import RecorderProcess, Stream
 
 AUTO_FRAMES = 500

@@ -31,7 +31,6 @@ from app.analysis.projection import ProjectionTracker
 from app.cli.driver import open_in_viewer
 from app.cli.options import RunOptions
 from app.cli.signals import StopOnSignal, hold_signals
-from app.experiment.datasets import RecordedSession
 from app.experiment.epochs import (
     TEST,
     TRAIN,
@@ -44,6 +43,7 @@ from app.experiment.epochs import (
 )
 from app.experiment.loop import derived_seed
 from app.experiment.metrics import metrics_columns, metrics_row
+from app.recordings import RecordedSession
 from app.viz.epochs import EpochRecorder, epoch_blueprint
 from app.viz.recorder import open_stream, recording_disabled_by_env
 

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
 from app.cli.options import RunOptions
+from app.cli.recording_args import add_read_args, read_options
 from app.cli.signals import StopNow, install_startup_handlers
 from app.experiment.outputs import OutputError, PlanError, check_outputs, viewer_url
 from checks import MAX_TRIALS, STEP_SIZE_MAX, parse_int, parse_real
@@ -148,16 +149,6 @@ def nonnegative_int(text: str) -> int:
     return _typed(parse_int, text, low=0)
 
 
-def window_ms_arg(text: str) -> tuple[int, int]:
-    parts = text.split(":")
-    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
-        raise argparse.ArgumentTypeError(f"expected START:END in whole ms, got {text!r}")
-    start, end = int(parts[0]), int(parts[1])
-    if end <= start:
-        raise argparse.ArgumentTypeError(f"END must exceed START, got {text!r}")
-    return start, end
-
-
 def scenario_name(text: str) -> str:
     from app.experiment.scenarios import SCENARIOS  # the presets import sim: only when a scenario is named
 
@@ -240,18 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     replay = commands.add_parser("replay", help="replay a recorded session (NWB, NPZ, CSV or MAT) through the decoder")
     replay.add_argument("file", type=Path, metavar="FILE", help="the recording: .nwb, .npz, .csv or .mat")
-    replay.add_argument("--window-secs", type=positive_float, default=2.0, help="firing-rate window after the go cue")
-    replay.add_argument("--go-cue-column", default="go_cue_time", help="NWB trials column of the go cue times")
-    replay.add_argument("--target-column", default="target", help="trials column of the targets")
-    replay.add_argument("--outcome-column", help="column of the recorded outcomes (default: outcome or success)")
-    mat = replay.add_argument_group("MATLAB files (.mat, v5 or v7.3)")
-    mat.add_argument("--states-variable", default="states", help="trials x units matrix (default states)")
-    mat.add_argument("--targets-variable", default="targets", help="target vector (default targets)")
-    mat.add_argument("--outcomes-variable", default="outcomes", help="outcome vector, used if present (outcomes)")
-    mat.add_argument("--trials-variable", default="trial", help="struct array trial(n, k).spikes (default trial)")
-    mat.add_argument(
-        "--window-ms", type=window_ms_arg, default=(0, 300), metavar="START:END", help="struct layout window (0:300)"
-    )
+    add_read_args(replay)
     replay.add_argument(
         "--seed", type=seed_int, default=0, help="seed of the runs' splits, orders and exploration (default 0)"
     )
@@ -286,9 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
     stream.add_argument("--markers", default="rlbmi-markers", metavar="NAME", help="name of the marker outlet")
     stream.add_argument("--actions", default="rlbmi-actions", metavar="NAME", help="the decoder's actions stream")
     stream.add_argument("--bin-secs", type=positive_float, default=0.05, help="bin width (default 0.05 s)")
-    stream.add_argument("--window-secs", type=positive_float, default=2.0, help="window of a recording's rates")
     stream.add_argument("--reward-markers", action="store_true", help="go markers without target; reward markers")
     stream.add_argument("--wait-secs", type=positive_float, default=60.0, help="wait for a decoder (default 60 s)")
+    add_read_args(stream)
 
     report = commands.add_parser("report", help="the paper's Figs. 2 and 3 as PNG files, and who failed (a table)")
     report.add_argument("--scenario", type=scenario_name, help="preset to re-run (default paper-exp2)")
@@ -302,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="replay this recording (.nwb, .npz, .csv, .mat) and draw its Figs. 2, 3",
     )
+    add_read_args(report)
     report.add_argument("--trial", type=positive_int, help="the trial Fig. 3 shows (default: the last)")
     report.add_argument("--out", type=Path, default=Path("reports"), help="folder of the PNG files (default reports)")
     report.add_argument("--projection", choices=("pca", "kernel-pca", "lda"), default="pca", help="the plane of Fig. 3")
@@ -321,7 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument("--recording", type=Path, metavar="FILE", help="a recording (.nwb, .npz, .csv, .mat) to replay")
     compare.add_argument("--seed", type=seed_int, default=0, help="seed of every random draw (default 0)")
     compare.add_argument("--trials", type=trial_count, help="number of trials of a scenario (default: its own)")
-    compare.add_argument("--window-secs", type=positive_float, default=2.0, help="recording: firing-rate window")
+    add_read_args(compare)
     compare.add_argument("--out", type=Path, help="also write the PNG figures and the summary CSV to this folder")
     add_recording_args(compare)
     add_study_parser(commands)
@@ -561,25 +542,14 @@ def _run_options(args: argparse.Namespace, *, inputs: Sequence[Path] = ()) -> Ru
 def cmd_replay(args: argparse.Namespace) -> int:
     with _collector_paused():
         from app.cli.driver import describe_replay, run_recorded
-        from app.experiment.datasets import RecordingError, load_recording
         from app.experiment.replay import replay_loop, replay_scenario, replay_summary_line
+        from app.recordings import RecordingError, load_recording
         from app.viz.styles import check_action_count
         from decoder.qktd import DivergenceError
 
     options = _run_options(args, inputs=[args.file])
     try:
-        recording = load_recording(
-            args.file,
-            window_secs=args.window_secs,
-            go_cue_column=args.go_cue_column,
-            target_column=args.target_column,
-            outcome_column=args.outcome_column,
-            states_variable=args.states_variable,
-            targets_variable=args.targets_variable,
-            outcomes_variable=args.outcomes_variable,
-            trials_variable=args.trials_variable,
-            window_ms=args.window_ms,
-        )
+        recording = load_recording(args.file, read_options(args))
     except RecordingError as error:
         raise UsageError(str(error)) from None
     try:  # refused before any work, not after the run (the policy view's class ids are uint16)
@@ -667,7 +637,7 @@ def _replay_epochs(
     args: argparse.Namespace, recording: object, plan: object, overrides: dict[str, object], options: RunOptions
 ) -> int:
     from app.cli.epochs import print_outcome, run_epochs
-    from app.experiment.datasets import RecordingError
+    from app.recordings import RecordingError
 
     if args.summary is not None:
         _check_output_path(args.summary, "--summary")
@@ -695,8 +665,8 @@ def _replay_epochs(
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from app.experiment.compare import parse_decoders, run_comparison
-    from app.experiment.datasets import RecordingError, load_recording
     from app.experiment.scenarios import get_scenario
+    from app.recordings import RecordingError, load_recording
     from app.viz.compare import record_comparison, write_figures
     from app.viz.display import has_display
 
@@ -711,7 +681,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     scenario = recording = None
     if args.recording is not None:
         try:
-            recording = load_recording(args.recording, window_secs=args.window_secs)
+            recording = load_recording(args.recording, read_options(args))
         except RecordingError as error:
             raise UsageError(str(error)) from None
         source = f"{recording.source.stem}"
@@ -825,9 +795,9 @@ def cmd_live(args: argparse.Namespace) -> int:
 
 
 def cmd_stream(args: argparse.Namespace) -> int:
-    from app.experiment.datasets import RecordingError
     from app.experiment.scenarios import get_scenario
     from app.live.stream import StreamConfig, open_subject, run_stream
+    from app.recordings import RecordingError
 
     try:
         config = StreamConfig(
@@ -844,9 +814,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
         scenario = None
         if args.scenario is not None:  # --trials as for run: the same trials as `rlbmi run --trials N`
             scenario = get_scenario(args.scenario).with_overrides(n_trials=args.trials)
-        subject = open_subject(
-            scenario=scenario, recording=args.recording, seed=args.seed, window_secs=args.window_secs
-        )
+        subject = open_subject(scenario=scenario, recording=args.recording, seed=args.seed, options=read_options(args))
     except (ValueError, RecordingError) as error:
         raise UsageError(str(error)) from None
     stop, signals = _stop_on_signal()
@@ -889,11 +857,11 @@ def cmd_report(args: argparse.Namespace) -> int:
     scenario = None
     recording = None
     if args.replay is not None:
-        from app.experiment.datasets import RecordingError, load_recording
         from app.experiment.replay import replay_scenario
+        from app.recordings import RecordingError, load_recording
 
         try:
-            recording = load_recording(args.replay)
+            recording = load_recording(args.replay, read_options(args))
         except RecordingError as error:
             raise UsageError(str(error)) from None
         scenario = replay_scenario(recording, decoder=given)

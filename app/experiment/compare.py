@@ -24,11 +24,11 @@ import numpy as np
 
 from app.analysis.attribution import SessionAttribution, attribute_session
 from app.analysis.projection import AnalysisFrame, ProjectionTracker
-from app.experiment.datasets import RecordedSession
 from app.experiment.loop import trials
 from app.experiment.records import Session
 from app.experiment.replay import replay_loop
 from app.experiment.scenarios import DECODER_NAME, Scenario
+from app.recordings import RecordedSession
 from decoder import DECODERS
 
 __all__ = [

@@ -48,10 +48,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from app.experiment.datasets import RecordedSession, RecordingError
 from app.experiment.loop import make_decoder
 from app.experiment.records import NO_GROUND_TRUTH
 from app.experiment.replay import ReplayedTrial, replay_scenario, replay_step
+from app.recordings import RecordedSession, RecordingError
 from decoder import QKTD
 
 __all__ = [

@@ -49,10 +49,13 @@ def resolved(path: Path) -> Path:
     return Path(os.path.realpath(path))
 
 
-def make_temp(path: Path) -> Path:
-    """A new, empty, uniquely named temporary file beside ``resolved(path)`` (mode 0644 less the umask)."""
+def make_temp(path: Path, *, extension: str = "") -> Path:
+    """A new, empty, uniquely named temporary file beside ``resolved(path)`` (mode 0644 less the umask).
+
+    ``extension`` goes after ``TEMP_SUFFIX``, for a writer that wants its format's (pynwb warns without ``.nwb``).
+    """
     target = resolved(path)
-    fd, name = tempfile.mkstemp(prefix=temp_prefix(target), suffix=TEMP_SUFFIX, dir=target.parent)
+    fd, name = tempfile.mkstemp(prefix=temp_prefix(target), suffix=TEMP_SUFFIX + extension, dir=target.parent)
     try:  # a signal here must not leave the file behind
         os.close(fd)
         umask = os.umask(0)

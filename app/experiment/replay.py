@@ -1,6 +1,6 @@
 """Replay a recorded session through the decoder, as if in closed loop, so real data gets the same analysis.
 
-The states of a ``RecordedSession`` (``app.experiment.datasets``) are fed in their recorded order to a decoder (the
+The states of a ``RecordedSession`` (``app.recordings``) are fed in their recorded order to a decoder (the
 paper's Q-KTD unless another is named; any ``decoder.base.Decoder``) exactly
 as ``app.experiment.loop`` does in the two-target task: the decoder acts (eq. (3)), the reward is +1 when the decoded
 action is the recorded target and -1 otherwise, and the decoder learns from it. The replayed trials are
@@ -18,11 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from app.experiment.datasets import RecordedSession
 from app.experiment.loop import make_decoder
 from app.experiment.records import NO_GROUND_TRUTH, Session, TrialRecord
 from app.experiment.scenarios import PAPER_DECODER, REPLAY_TASK, Scenario
 from app.experiment.threads import apply_thread_policy
+from app.recordings import RecordedSession
 from decoder import Decoder
 
 __all__ = [

@@ -9,7 +9,10 @@ The file holds (pynwb; see docs/references.md, Neurodata Without Borders):
   ``stop_time`` = go cue + window, ``target`` (the label the reward was judged against), ``action`` (the decoded
   target label), ``reward`` (+1 / -1) and ``success``: a replay reads ``success`` as the recorded outcome and
   compares its own with it;
-- ``intervals/skipped_trials``: the go cues that gave no trial, with their ``reason``.
+- ``intervals/skipped_trials``: the go cues that gave no trial, with their ``reason``;
+- the scratch entries ``window_secs`` (the decode window, s) and ``target_labels`` (the targets in action order):
+  the NWB reader's defaults (``app.recordings.nwb``), so that ``rlbmi replay`` of the file counts over the same
+  window and numbers the actions as the session did without being told.
 
 Times are the session's LSL clock on this machine (``session_start_time`` is the wall time at which that clock
 read 0), so no time is shifted or rounded on the way.
@@ -28,13 +31,14 @@ import os
 from collections.abc import Sequence
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from app.experiment.datasets import firing_rates
 from app.experiment.records import TrialRecord
 from app.live.assembler import SkippedTrial
 from app.live.lsl import local_clock
+from app.recordings.nwb import LABELS_SCRATCH, WINDOW_SCRATCH, firing_rates, write_nwb
 
 __all__ = ["spike_times_of_bins", "write_live_nwb"]
 
@@ -75,26 +79,17 @@ def write_live_nwb(
     skipped: Sequence[SkippedTrial] = (),
     description: str = "rlbmi live session",
 ) -> Path:
-    """Write the session (module docstring); through a temporary file renamed over ``path``. Returns the path."""
-    from pynwb import NWBHDF5IO, NWBFile, TimeSeries  # the NWB stack takes a while to import: only when writing
-    from pynwb.epoch import TimeIntervals
+    """Write the session (module docstring), whole or not at all (``app.recordings.nwb.write_nwb``). Returns the
+    path. ``target_labels`` are in action order; ``TrialRecord.target`` and ``.action`` index them."""
+    from pynwb import NWBFile  # the NWB stack takes a while to import: only when writing
 
-    target = Path(path)
     ts = np.asarray(timestamps, dtype=np.float64)
     counts = np.asarray(counts, dtype=np.float64)
     go = np.asarray(go_secs, dtype=np.float64)
     if go.shape[0] != len(trials):
         raise ValueError(f"{len(trials)} trials but {go.shape[0]} go cues")
-    n_units = counts.shape[1] if counts.ndim == 2 else 0
-    edges = np.concatenate([go, go + window_secs])
-    spikes = spike_times_of_bins(ts, counts, edges)
-    if len(trials) and n_units:
-        expected = np.stack([np.asarray(t.state) for t in trials]) * window_secs
-        _, replayed = firing_rates(spikes, go, window_secs=window_secs)
-        if not np.allclose(replayed, expected, rtol=0.0, atol=1e-6):
-            trial = int(np.flatnonzero(~np.isclose(replayed, expected, rtol=0.0, atol=1e-6).all(axis=1))[0]) + 1
-            raise RuntimeError(f"the NWB spike times would not replay trial {trial}'s live counts (a bug)")
-
+    spikes = spike_times_of_bins(ts, counts, np.concatenate([go, go + window_secs]))
+    _check_replays(spikes, go, trials, window_secs=window_secs)
     clock_zero = datetime.now(UTC) - timedelta(seconds=local_clock())
     nwb = NWBFile(
         session_description=description,
@@ -103,22 +98,52 @@ def write_live_nwb(
         timestamps_reference_time=clock_zero,
     )
     if ts.size:
-        nwb.add_acquisition(
-            TimeSeries(
-                name="binned_spike_counts",
-                data=counts,
-                unit="spikes per bin",
-                timestamps=ts,
-                description="each sample: every unit's spike count in the bin ending at its timestamp (LSL clock, s)",
-            )
-        )
+        nwb.add_acquisition(_bins_series(ts, counts))
+    labels = tuple(target_labels)
+    _add_trials(nwb, go, trials, labels, window_secs=window_secs)
+    for times in spikes:
+        nwb.add_unit(spike_times=times)
+    if skipped:
+        nwb.add_time_intervals(_skipped_table(skipped, window_secs=window_secs))
+    nwb.add_scratch(np.float64(window_secs), name=WINDOW_SCRATCH, description="the decode window after each go cue, s")
+    nwb.add_scratch(np.array(labels, dtype=str), name=LABELS_SCRATCH, description="the target labels, in action order")
+    return write_nwb(nwb, Path(path))
+
+
+def _check_replays(
+    spikes: list[np.ndarray], go: np.ndarray, trials: Sequence[TrialRecord], *, window_secs: float
+) -> None:
+    """Refuse spike times whose replayed counts would not be each trial's live counts (module docstring)."""
+    if not trials or not spikes:
+        return
+    expected = np.stack([np.asarray(t.state) for t in trials]) * window_secs
+    _, replayed = firing_rates(spikes, go, window_secs=window_secs)
+    if not np.allclose(replayed, expected, rtol=0.0, atol=1e-6):
+        trial = int(np.flatnonzero(~np.isclose(replayed, expected, rtol=0.0, atol=1e-6).all(axis=1))[0]) + 1
+        raise RuntimeError(f"the NWB spike times would not replay trial {trial}'s live counts (a bug)")
+
+
+def _bins_series(ts: np.ndarray, counts: np.ndarray) -> Any:
+    from pynwb import TimeSeries
+
+    return TimeSeries(
+        name="binned_spike_counts",
+        data=counts,
+        unit="spikes per bin",
+        timestamps=ts,
+        description="each sample: every unit's spike count in the bin ending at its timestamp (LSL clock, s)",
+    )
+
+
+def _add_trials(
+    nwb: Any, go: np.ndarray, trials: Sequence[TrialRecord], labels: tuple[str, ...], *, window_secs: float
+) -> None:
     if trials:
         nwb.add_trial_column(name="go_cue_time", description="the go marker's time, s (LSL clock)")
         nwb.add_trial_column(name="target", description="the target the reward was judged against")
         nwb.add_trial_column(name="action", description="the decoded action, as the label of the target it reaches")
         nwb.add_trial_column(name="reward", description="+1 / -1")
         nwb.add_trial_column(name="success", description="the decoded action reached the target (live)")
-    labels = tuple(target_labels)
     for g, record in zip(go, trials, strict=True):
         nwb.add_trial(
             start_time=float(g),
@@ -129,21 +154,14 @@ def write_live_nwb(
             reward=float(record.reward),
             success=bool(record.success),
         )
-    for times in spikes:
-        nwb.add_unit(spike_times=times)
-    if skipped:
-        table = TimeIntervals(name="skipped_trials", description="go cues that gave no trial, and why")
-        table.add_column(name="reason", description="why the trial was skipped")
-        for item in skipped:
-            start = float(item.go_secs) if np.isfinite(item.go_secs) else 0.0
-            table.add_interval(start_time=start, stop_time=start + window_secs, reason=item.reason)
-        nwb.add_time_intervals(table)
-    temporary = target.with_name(f".{target.stem}.{os.getpid()}.tmp.nwb")
-    try:
-        with NWBHDF5IO(str(temporary), mode="w") as io:
-            io.write(nwb)
-        os.replace(temporary, target)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
-    return target
+
+
+def _skipped_table(skipped: Sequence[SkippedTrial], *, window_secs: float) -> Any:
+    from pynwb.epoch import TimeIntervals
+
+    table = TimeIntervals(name="skipped_trials", description="go cues that gave no trial, and why")
+    table.add_column(name="reason", description="why the trial was skipped")
+    for item in skipped:
+        start = float(item.go_secs) if np.isfinite(item.go_secs) else 0.0
+        table.add_interval(start_time=start, stop_time=start + window_secs, reason=item.reason)
+    return table

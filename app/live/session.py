@@ -35,13 +35,12 @@ import numpy as np
 from app.analysis.projection import ProjectionTracker
 from app.cli.options import RunOptions
 from app.cli.signals import StopOnSignal
-from app.experiment.datasets import REPLAY_TASK
 from app.experiment.live_attribution import LiveAttribution, summary_markdown
 from app.experiment.loop import derived_seed, make_decoder
 from app.experiment.metrics import metrics_columns, metrics_row, write_metrics
 from app.experiment.records import Session, TrialRecord
 from app.experiment.replay import decide, learn_trial
-from app.experiment.scenarios import PAPER_DECODER, Scenario
+from app.experiment.scenarios import PAPER_DECODER, REPLAY_TASK, Scenario
 from app.live.assembler import Marker, MarkerKind, ReadyTrial, SkippedTrial, TrialAssembler, parse_marker
 from app.live.lsl import ACTIONS_STREAM, InletReader, StreamEvent, local_clock, marker_outlet
 from app.live.nwb import write_live_nwb
@@ -49,27 +48,19 @@ from app.viz.display import has_display, recording_disabled_by_env
 from app.viz.recorder import RecorderProcess, Stream, open_stream
 from app.viz.recording import build_blueprint
 from decoder import QKTD
-from sim import TWO_TARGETS
 
-__all__ = ["LiveConfig", "LiveSession", "action_names_of", "latency_summary", "run_live", "sorted_labels"]
+__all__ = ["LiveConfig", "LiveSession", "latency_summary", "run_live", "sorted_labels"]
 
-_PAPER_ACTIONS = {spec.label: spec.action_name for spec in TWO_TARGETS}
 OBSERVER_NICENESS = 10
 """How much lower the observer process (analysis, Rerun, metrics) runs than the decode loop (``os.nice``)."""
 
 
 def sorted_labels(labels: tuple[str, ...]) -> tuple[str, ...]:
-    """The action order of the targets: as ``rlbmi replay`` orders a file's labels (numbers numerically)."""
+    """The action order of the targets: as ``rlbmi replay`` orders a file's labels (numbers numerically). Each
+    action is named by its label, in the table, the recording and on the actions outlet alike."""
     if all(label.lstrip("+-").isdigit() for label in labels):
         return tuple(sorted(labels, key=int))
     return tuple(sorted(labels))
-
-
-def action_names_of(labels: tuple[str, ...]) -> tuple[str, ...]:
-    """The labels, except the paper's "A"/"B" -> "left"/"right" (as a replay names them)."""
-    if set(labels) == set(_PAPER_ACTIONS):
-        return tuple(_PAPER_ACTIONS[label] for label in labels)
-    return labels
 
 
 @dataclass(frozen=True)
@@ -359,7 +350,7 @@ def plan_stream(config: LiveConfig, options: RunOptions, log: Callable[[str], No
     labels = sorted_labels(config.target_labels)
     return open_stream(
         recording_id=f"live-{config.neural}-seed{config.seed}-{derived_seed(config.seed, 99):08x}",
-        blueprint=build_blueprint(action_names_of(labels), arm=False),
+        blueprint=build_blueprint(labels, arm=False),
         save=None if save is None else str(save),
         serve=options.serve,
         connect=options.connect,
@@ -387,7 +378,6 @@ def run_live(
         (log or _stderr)(text)
 
     labels = sorted_labels(config.target_labels)
-    names = action_names_of(labels)
     scenario = live_scenario(config, labels)
     stream = stream if stream is not None else plan_stream(config, options, say)
     stream.announce()  # before waiting for the rig's streams: the viewer can be opened at once
@@ -399,13 +389,13 @@ def run_live(
             options=options,
             scenario=scenario,
             seed=config.seed,
-            action_names=names,
+            action_names=labels,  # an action is named by the label of the target it reaches
             target_labels=labels,
             description=describe_live(config, scenario),
         )
     decoder = make_decoder(scenario, config.seed, len(labels))
-    session = Session(scenario, config.seed, names, labels, decoder)
-    loop = _LiveLoop(config, labels, names, decoder, session, observer, say)
+    session = Session(scenario, config.seed, labels, labels, decoder)
+    loop = _LiveLoop(config, labels, labels, decoder, session, observer, say)
     nwb = None
     try:
         with StopOnSignal() as signals:

@@ -33,11 +33,11 @@ from pathlib import Path
 import numpy as np
 import pylsl
 
-from app.experiment.datasets import RecordedSession, load_recording
 from app.experiment.loop import derived_seed, make_env, target_order
 from app.experiment.scenarios import Scenario
 from app.live.assembler import MarkerKind, parse_marker
 from app.live.lsl import ACTIONS_STREAM, local_clock, marker_outlet, neural_outlet, resolve
+from app.recordings import DEFAULT_WINDOW_SECS, ReadOptions, RecordedSession, load_recording
 
 __all__ = ["RecordingSubject", "ScenarioSubject", "StreamConfig", "StreamResult", "run_stream"]
 
@@ -173,12 +173,16 @@ class StreamResult:
 
 
 def open_subject(
-    *, scenario: Scenario | None, recording: Path | None, seed: int, window_secs: float
+    *, scenario: Scenario | None, recording: Path | None, seed: int, options: ReadOptions
 ) -> ScenarioSubject | RecordingSubject:
+    """The subject to publish: the scenario's, or the recording read with ``options``, published over its own
+    window (an NWB file's), else ``options.nwb.window_secs``, else ``DEFAULT_WINDOW_SECS``."""
     if scenario is not None:
         return ScenarioSubject(scenario, seed)
     assert recording is not None
-    return RecordingSubject(load_recording(recording, window_secs=window_secs), window_secs=window_secs)
+    session = load_recording(recording, options)
+    window_secs = session.window_secs or options.nwb.window_secs or DEFAULT_WINDOW_SECS
+    return RecordingSubject(session, window_secs=window_secs)
 
 
 def run_stream(

@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from app.experiment.datasets import FORMATS
 from app.experiment.loop import make_decoder
 from app.experiment.scenarios import DECODER_NAME, PAPER_DECODER, SCENARIOS, Scenario, get_scenario
+from app.recordings import FORMATS
 from checks import MAX_TRIALS, STEP_SIZE_MAX
 from decoder.names import ACTIVATIONS, DECODER_NAMES, KERNEL_SIZE_RULES, NORMALIZATIONS, TIE_BREAKING
 

@@ -21,17 +21,14 @@ from typing import Any
 import torch
 
 from app.analysis.attribution import attribute_session, score_attributions
-from app.experiment.datasets import RecordedSession, load_recording
 from app.experiment.loop import SessionCache, run_session
 from app.experiment.records import NO_GROUND_TRUTH, Session, TrialRecord
 from app.experiment.replay import replay_session
+from app.recordings import NWBOptions, ReadOptions, RecordedSession, load_recording
 from app.study.spec import RECORDING, RunKey, RunTask
 
 OK, FAILED = "ok", "failed"
 """A run's ``status``."""
-
-WINDOW_SECS = 2.0
-"""The replay's firing-rate window when the grid does not set ``window_secs`` (``rlbmi replay``'s default)."""
 
 
 @dataclass
@@ -117,24 +114,30 @@ def one_line(error: BaseException) -> str:
     return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
+def read_options(task: RunTask) -> ReadOptions:
+    """How a RECORDING run reads its file: the grid's ``window_secs`` when it sets one, else as ``rlbmi replay``
+    does (the file's own window, else 2 s)."""
+    window = task.run_settings().get("window_secs")
+    return ReadOptions(nwb=NWBOptions(window_secs=None if window is None else float(window)))
+
+
 class StudyWorker:
     """What a worker process keeps between runs; ``run`` does one run, never raising for the run's own errors."""
 
     def __init__(self) -> None:
-        self._recordings: dict[tuple[str, float], RecordedSession] = {}
+        self._recordings: dict[tuple[str, ReadOptions], RecordedSession] = {}
         self._cache = SessionCache()  # arms, environments and decoders built once per worker process
 
-    def recording(self, path: str, *, window_secs: float) -> RecordedSession:
-        """A recorded session, read once per process and window."""
-        key = (path, window_secs)
+    def recording(self, path: str, options: ReadOptions) -> RecordedSession:
+        """A recorded session, read once per process and options."""
+        key = (path, options)
         if key not in self._recordings:
-            self._recordings[key] = load_recording(path, window_secs=window_secs)
+            self._recordings[key] = load_recording(path, options)
         return self._recordings[key]
 
     def session(self, task: RunTask) -> Session:
         if task.source_kind == RECORDING:
-            window = float(task.run_settings().get("window_secs", WINDOW_SECS))
-            recording = self.recording(task.key.source, window_secs=window)
+            recording = self.recording(task.key.source, read_options(task))
             return replay_session(recording, seed=task.key.seed, decoder_settings=task.decoder_settings())
         # The session (and its decoder, the cache's) is read by ``session_rows`` before the next run resets it.
         return run_session(task.scenario(), seed=task.key.seed, cache=self._cache)

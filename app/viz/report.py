@@ -51,11 +51,11 @@ from app.analysis.attribution import (
     session_performance,
 )
 from app.analysis.projection import AXIS_NAMES, PROJECTIONS, TARGET_A, TARGET_B, AnalysisFrame, ProjectionTracker
-from app.experiment.datasets import RecordedSession
 from app.experiment.loop import trials
 from app.experiment.records import NO_GROUND_TRUTH
 from app.experiment.replay import replay_loop
 from app.experiment.scenarios import Scenario
+from app.recordings import RecordedSession
 from app.viz import styles
 
 __all__ = [
