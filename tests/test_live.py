@@ -141,6 +141,73 @@ def test_spike_times_of_bins_replay_the_live_counts_at_the_edges() -> None:
         np.testing.assert_array_equal(replayed[k], counts[inside].sum(axis=0))
 
 
+def _live_style_session(tmp_path: Path, *, window: float) -> tuple[list[ReadyTrial], list, np.ndarray, np.ndarray]:
+    """A rig's bins and go markers through the live assembler, decided by the live loop's code (a replay of the
+    assembled states): (the ready trials, their records, the bins' timestamps, the bins' counts)."""
+    rng = np.random.default_rng(7)
+    bin_secs, n_units = 0.05, 4
+    ts = np.round(np.arange(1, 400) * bin_secs, 10)
+    counts = rng.poisson(3.0, size=(ts.size, n_units)).astype(float)
+    labels = ("A", "B")
+    assembler = TrialAssembler(window_secs=window, target_labels=labels, n_units=n_units)
+    go = [1.0 + 2.5 * k + bin_secs / 4 for k in range(6)]  # a quarter bin after a bin's end, 2.5 s apart
+    for k, g in enumerate(go):
+        assembler.add_marker(g, parse_marker(f"go {labels[k % 2]}"), arrived_at=0.0)
+    assembler.add_bins(ts, counts, arrived_at=0.0)
+    ready = assembler.pop()
+    assert len(ready) == len(go) and all(isinstance(t, ReadyTrial) for t in ready)
+    npz = tmp_path / "assembled.npz"
+    np.savez(npz, states=np.stack([t.state for t in ready]), targets=np.array([labels[t.target] for t in ready]))
+    records = replay_session(load_recording(npz)).trials
+    return ready, records, ts, counts
+
+
+def test_a_live_nwb_replays_over_its_own_window_and_target_order(tmp_path) -> None:
+    """A live session's NWB keeps its window (0.3 s) and its labels: a replay with default options uses both."""
+    from app.live.nwb import write_live_nwb
+    from app.recordings import NWBOptions, ReadOptions
+
+    ready, records, ts, counts = _live_style_session(tmp_path, window=0.3)
+    nwb = write_live_nwb(
+        tmp_path / "live.nwb",
+        timestamps=ts,
+        counts=counts,
+        go_secs=[t.go_secs for t in ready],
+        trials=records,
+        target_labels=("A", "B"),
+        window_secs=0.3,
+    )
+    live_states = np.stack([t.state for t in ready])
+    recording = load_recording(nwb)
+    assert recording.window_secs == 0.3 and recording.target_labels == ("A", "B")
+    np.testing.assert_array_equal(recording.states, live_states)
+    over_2s = load_recording(nwb, ReadOptions(nwb=NWBOptions(window_secs=2.0)))
+    assert over_2s.window_secs == 2.0 and not np.allclose(over_2s.states, live_states)
+    assert [t.action for t in replay_session(recording).trials] == [t.action for t in records]
+    # From the command line as well: the same decisions, named by the same labels.
+    metrics = tmp_path / "m.csv"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    command = [sys.executable, "-m", "app", "replay", str(nwb), "--headless", "--metrics", str(metrics)]
+    out = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr
+    with open(metrics, newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [r["action"] for r in rows] == [("A", "B")[t.action] for t in records]
+    assert [r["target"] for r in rows] == [("A", "B")[t.target] for t in records]
+    # The stored labels fix the action order, also for a target that never came up.
+    three = write_live_nwb(
+        tmp_path / "three.nwb",
+        timestamps=ts,
+        counts=counts,
+        go_secs=[t.go_secs for t in ready],
+        trials=records,
+        target_labels=("A", "B", "C"),
+        window_secs=0.3,
+    )
+    assert load_recording(three).target_labels == ("A", "B", "C")
+    assert load_recording(three, ReadOptions(target_labels=("B", "A"))).target_labels == ("B", "A")
+
+
 def test_pylsl_is_loaded_by_the_live_commands_only() -> None:
     code = "import sys, app.cli.main; print('pylsl' in sys.modules)"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -485,7 +552,7 @@ def test_a_signal_closes_the_recording_the_table_and_the_nwb_whole(tmp_path, sig
     recording = load_recording(nwb)
     assert recording.n_trials == len(rows)
     replayed = replay_session(recording).trials
-    assert [replayed[k].action for k in range(len(rows))] == [("left", "right").index(row["action"]) for row in rows]
+    assert [replayed[k].action for k in range(len(rows))] == [("A", "B").index(row["action"]) for row in rows]
 
 
 def _vulkan_available() -> bool:
@@ -579,8 +646,9 @@ def test_the_two_commands_side_by_side_with_the_rigs_reward_markers(tmp_path) ->
     rows = _rows(metrics)
     # Rewarded by the rig alone, the decoder learns as it does in `rlbmi run` (the same subject co-adapting).
     run = run_session(get_scenario("paper-exp1"), seed=0)
-    assert [row["action"] for row in rows] == [run.action_names[t.action] for t in run.trials]
-    assert [row["target"] for row in rows] == [run.action_names[t.target] for t in run.trials]
+    # The live table names each action by the rig's label (A / B), the simulated run by its direction.
+    assert [row["action"] for row in rows] == [run.target_labels[t.action] for t in run.trials]
+    assert [row["target"] for row in rows] == [run.target_labels[t.target] for t in run.trials]
 
 
 def test_a_live_session_that_finds_no_stream_fails_in_one_line_and_is_not_served(capsys) -> None:
