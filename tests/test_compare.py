@@ -108,9 +108,9 @@ def test_compare_cli_records_every_decoder_side_by_side_and_writes_the_figures(t
     assert rrd_verify(rrd).returncode == 0
     entities = _entities(rrd)
     for name in ("qktd", "mlp", "supervised"):
-        for entity in ("q/left/image", "q/right/image", "q/left/contours", "policy", "states", "current"):
+        for entity in ("q/A/image", "q/B/image", "q/A/contours", "policy", "states", "current"):
             assert f"/decoders/{name}/{entity}" in entities
-        for series in ("success", "running_success", "q/left"):
+        for series in ("success", "running_success", "q/A"):
             assert f"/series/{series}/{name}" in entities
     assert "/series/td_error/qktd" in entities and "/series/td_error/supervised" not in entities  # no TD error
     summary = _text(rrd, "/summary")
