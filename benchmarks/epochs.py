@@ -28,10 +28,10 @@ import torch
 # Run as a script, this folder is sys.path[0]; the repository root must come first for the packages.
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from app.experiment.datasets import synthetic_recording  # noqa: E402
 from app.experiment.epochs import PROTOCOLS, EpochPlan, _stream  # noqa: E402
 from app.experiment.loop import make_decoder  # noqa: E402
 from app.experiment.replay import replay_scenario  # noqa: E402
+from app.recordings.examples import synthetic_recording  # noqa: E402
 from app.runs.epochs import run_epochs  # noqa: E402
 from app.runs.options import RunOptions  # noqa: E402
 

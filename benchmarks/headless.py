@@ -34,12 +34,12 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 import numpy as np  # noqa: E402
 
 from app.analysis.attribution import FORMS, CausalAttributor, attribute_failures, session_arrays  # noqa: E402
-from app.experiment.datasets import load_recording  # noqa: E402
 from app.experiment.loop import SessionCache, make_decoder, run_session  # noqa: E402
 from app.experiment.replay import replay_scenario  # noqa: E402
 from app.experiment.scenarios import SCENARIOS  # noqa: E402
 from app.experiment.threads import apply_thread_policy  # noqa: E402
 from app.experiment.validation import VALIDATION_SCENARIOS, validate  # noqa: E402
+from app.recordings import load_recording  # noqa: E402
 from app.runs.options import RunOptions  # noqa: E402
 from app.runs.pipeline import run_recorded  # noqa: E402
 from app.runs.sources import ReplaySource  # noqa: E402

@@ -14,8 +14,8 @@ from rerun.chunk import RrdReader
 
 from app.cli.main import main
 from app.experiment.compare import parse_decoders, trials_to_success
-from app.experiment.datasets import load_recording
 from app.experiment.scenarios import get_scenario
+from app.recordings import load_recording
 from app.runs.compare import run_comparison
 from app.viz import styles
 from app.viz.recorder import rerun_binary
@@ -111,9 +111,9 @@ def test_compare_cli_records_every_decoder_side_by_side_and_writes_the_figures(t
     assert rrd_verify(rrd).returncode == 0
     entities = _entities(rrd)
     for name in ("qktd", "mlp", "supervised"):
-        for entity in ("q/left/image", "q/right/image", "q/left/contours", "policy", "states", "current"):
+        for entity in ("q/A/image", "q/B/image", "q/A/contours", "policy", "states", "current"):
             assert f"/decoders/{name}/{entity}" in entities
-        for series in ("success", "running_success", "q/left"):
+        for series in ("success", "running_success", "q/A"):
             assert f"/series/{series}/{name}" in entities
     assert "/series/td_error/qktd" in entities and "/series/td_error/supervised" not in entities  # no TD error
     summary = _text(rrd, "/summary")

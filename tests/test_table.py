@@ -14,13 +14,13 @@ import pytest
 from conftest import write_eight_target_npz
 
 from app.analysis.attribution import attribute_session
-from app.experiment.datasets import load_recording
 from app.experiment.loop import run_session
 from app.experiment.metrics import metrics_columns, metrics_row, write_metrics, write_table
 from app.experiment.records import NO_GROUND_TRUTH, LapseKind, Session, TrialRecord
 from app.experiment.replay import replay_session
 from app.experiment.scenarios import get_scenario
 from app.experiment.table import COLUMNS, column_names
+from app.recordings import load_recording
 from app.study.results import trials_table
 from app.study.spec import RunKey
 from app.study.worker import RunResult, session_rows, trial_row

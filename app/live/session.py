@@ -43,25 +43,16 @@ from app.runs.signals import StopOnSignal
 from app.viz.recorder import Stream
 from app.viz.recording import build_blueprint
 from decoder import Decoder
-from sim import TWO_TARGETS
 
-__all__ = ["LiveConfig", "LiveSession", "action_names_of", "latency_summary", "run_live", "sorted_labels"]
-
-_PAPER_ACTIONS = {spec.label: spec.action_name for spec in TWO_TARGETS}
+__all__ = ["LiveConfig", "LiveSession", "latency_summary", "run_live", "sorted_labels"]
 
 
 def sorted_labels(labels: tuple[str, ...]) -> tuple[str, ...]:
-    """The action order of the targets: as ``rlbmi replay`` orders a file's labels (numbers numerically)."""
+    """The action order of the targets: as ``rlbmi replay`` orders a file's labels (numbers numerically). Each
+    action is named by its label, in the table, the recording and on the actions outlet alike."""
     if all(label.lstrip("+-").isdigit() for label in labels):
         return tuple(sorted(labels, key=int))
     return tuple(sorted(labels))
-
-
-def action_names_of(labels: tuple[str, ...]) -> tuple[str, ...]:
-    """The labels, except the paper's "A"/"B" -> "left"/"right" (as a replay names them)."""
-    if set(labels) == set(_PAPER_ACTIONS):
-        return tuple(_PAPER_ACTIONS[label] for label in labels)
-    return labels
 
 
 @dataclass(frozen=True)
@@ -187,14 +178,13 @@ class _Awaiting:
 def plan_recording(config: LiveConfig, options: RunOptions, labels: tuple[str, ...]) -> OutputPlan:
     """The session's output plan, as every command's (``app.runs.plan``); the recording is written in place as the
     session goes, so that whatever ends it, what it recorded stays."""
-    names = action_names_of(labels)
     return plan_outputs(
         name=f"live-{config.neural}",
         seed=config.seed,
         options=dataclasses.replace(options, frame_every=options.frame_every or 1),
         n_trials=config.trials or 1,
-        n_actions=len(names),
-        blueprint=lambda: build_blueprint(names, arm=False),
+        n_actions=len(labels),
+        blueprint=lambda: build_blueprint(labels, arm=False),
         atomic=False,
     )
 
@@ -218,7 +208,6 @@ def run_live(
         (log or _stderr)(text)
 
     labels = sorted_labels(config.target_labels)
-    names = action_names_of(labels)
     scenario = live_scenario(config, labels)
     plan = plan_recording(config, options, labels)
     for notice in plan.notices:
@@ -233,13 +222,13 @@ def run_live(
             options=options,
             scenario=scenario,
             seed=config.seed,
-            action_names=names,
+            action_names=labels,  # an action is named by the label of the target it reaches
             target_labels=labels,
             description=describe_live(config, scenario),
         )
     decoder = make_decoder(scenario, config.seed, len(labels))
-    session = Session(scenario, config.seed, names, labels, decoder)
-    loop = _LiveLoop(config, labels, names, decoder, session, observer, say)
+    session = Session(scenario, config.seed, labels, labels, decoder)
+    loop = _LiveLoop(config, labels, labels, decoder, session, observer, say)
     nwb = None
     try:
         with StopOnSignal() as signals:

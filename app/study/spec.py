@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from app.experiment.datasets import FORMATS
 from app.experiment.loop import make_decoder
 from app.experiment.scenarios import DECODER_NAME, PAPER_DECODER, SCENARIOS, Scenario, decoder_name, get_scenario
+from app.recordings import FORMATS
 from checks import MAX_TRIALS
 from decoder.names import declared_flags, decoder_names, decoder_spec
 from decoder.params import Param, parse_declared
