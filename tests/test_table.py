@@ -285,8 +285,9 @@ def test_trials_parquet_types_the_union_of_the_runs_columns(tmp_path) -> None:
         results.append(RunResult(RunKey(name, "default", seed), run, trials))
     table = trials_table(results)
     f64, i64, text, flag = pa.float64(), pa.int64(), pa.string(), pa.bool_()
-    q = ["left", "right", *sessions["eight targets"].action_names]  # the union, in order of first appearance
-    assert len(q) == 10 and "left hand" in q and "a/b" in q
+    # The union, in order of first appearance (a recording's actions are named by its own labels, here A / B).
+    q = ["left", "right", *sessions["eight targets"].action_names, *sessions["recorded outcomes"].action_names]
+    assert len(q) == 12 and "left hand" in q and "a/b" in q and q[-2:] == ["A", "B"]
     expected = [
         ("source", text), ("condition", text), ("seed", i64), ("trial", i64), ("target", text), ("action", text),
         ("reward", f64), ("success", flag), ("td_error", f64), *((f"q_{a}", f64) for a in q), ("kernel_size", f64),
