@@ -148,20 +148,11 @@ def plan_outputs(
         if live_viewer and has_display():
             spawn = True
         else:
-            save = Path("recordings") / f"{name}-seed{seed}.rrd"
-            save.parent.mkdir(exist_ok=True)
-            outputs = {"--save": save, **dict(extra_outputs or {})}
-            if options.metrics is not None:
-                outputs["--metrics"] = options.metrics
-            try:
-                check_outputs(outputs)
-            except ValueError as error:
-                raise PlanError(str(error)) from None
+            save = _default_save(name, seed, options, extra_outputs)
             open_when_done = not live_viewer
-            where = "opened in the viewer at the end where a display exists" if not live_viewer else None
             notices.append(
-                f"saving the recording to {save} ({where})"
-                if where
+                f"saving the recording to {save} (opened in the viewer at the end where a display exists)"
+                if open_when_done
                 else f"no display for the viewer here: saving the recording to {save} instead"
             )
     asked = bool(save or options.serve or options.connect or spawn)
@@ -200,6 +191,20 @@ def plan_outputs(
             stream.close()
         discard(save_temp)
         raise
+
+
+def _default_save(name: str, seed: int, options: RunOptions, extra_outputs: Mapping[str, Path] | None) -> Path:
+    """``recordings/<name>-seed<seed>.rrd``, checked against the session's other outputs."""
+    save = Path("recordings") / f"{name}-seed{seed}.rrd"
+    save.parent.mkdir(exist_ok=True)
+    outputs = {"--save": save, **dict(extra_outputs or {})}
+    if options.metrics is not None:
+        outputs["--metrics"] = options.metrics
+    try:
+        check_outputs(outputs)
+    except ValueError as error:
+        raise PlanError(str(error)) from None
+    return save
 
 
 def _recording_suffix(seed: int) -> str:
