@@ -18,8 +18,8 @@ from app.experiment.scenarios import get_scenario
 from app.recordings import load_recording
 from app.runs.compare import run_comparison
 from app.viz import styles
+from app.viz.paths import part
 from app.viz.recorder import rerun_binary
-from app.viz.recording import part
 from tests.conftest import rrd_verify
 
 

@@ -35,8 +35,8 @@ from app.runs import plan as plan_module
 from app.runs.observers import AttributionObserver, Ending, MetricsObserver, Step
 from app.runs.options import RunOptions
 from app.runs.signals import StopNow, hold_signals, install_startup_handlers
+from app.viz.blueprint import build_blueprint
 from app.viz.recorder import RecorderProcess, Stream
-from app.viz.recording import build_blueprint
 from decoder.qktd import QKTD, DivergenceError
 
 PY = sys.executable

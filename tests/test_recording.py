@@ -25,14 +25,10 @@ from app.runs.options import RunOptions
 from app.runs.pipeline import run_recorded
 from app.runs.sources import ScenarioSource
 from app.viz import styles
+from app.viz.blueprint import build_blueprint
+from app.viz.paths import COLLISION_MESHES
 from app.viz.recorder import rerun_binary
-from app.viz.recording import (
-    COLLISION_MESHES,
-    SessionRecorder,
-    build_blueprint,
-    policy_classes,
-    scenario_events,
-)
+from app.viz.recording import SessionRecorder, policy_classes, scenario_events
 from app.viz.styles import check_action_count
 from decoder import QKTD
 from sim import LapseConfig

@@ -176,7 +176,7 @@ def _listening_addresses(port: int) -> set[str]:
 @pytest.mark.slow
 @pytest.mark.skipif(not os.path.exists("/proc/net/tcp"), reason="reads the listening sockets from /proc")
 def test_serve_binds_loopback_unless_told_otherwise() -> None:
-    from app.viz.recording import build_blueprint
+    from app.viz.blueprint import build_blueprint
 
     grpc_port, web_port = free_port(), free_port()
     stream = open_stream(

@@ -160,16 +160,7 @@ def gaussian_q_image(
     h = float(kernel_size)
     if n == 0 or n_actions == 0 or xs_np.size == 0 or ys_np.size == 0 or math.isnan(h) or h <= 0.0:
         return out
-    basis_np = np.asarray(basis, dtype=np.float64)
-    if basis_np.ndim != 2 or basis_np.shape[1] != 2:
-        raise ValueError(f"basis must be (d, 2), got shape {basis_np.shape}")
-    if not np.allclose(basis_np.T @ basis_np, np.eye(2), atol=1e-8):
-        raise ValueError("basis columns must be orthonormal for the factorised Q image")
-    if np.shape(centers)[1] != basis_np.shape[0] or np.shape(mean) != (basis_np.shape[0],):
-        raise ValueError(
-            f"centres {tuple(np.shape(centers))}, mean {tuple(np.shape(mean))} and basis {basis_np.shape} "
-            "disagree on the state dimension"
-        )
+    basis_np = _checked_basis(basis, centers, mean)
     if math.isinf(h):  # every kernel value is 1
         out[:] = coefficients.sum(axis=0)[:, None, None]
         return out
@@ -181,19 +172,9 @@ def gaussian_q_image(
     gx_nodes = _as_tensor(xs_np, dtype=dtype, device=dev)
     gy_nodes = _as_tensor(ys_np, dtype=dtype, device=dev)
     inv = 0.5 / (h * h)
-
-    offset = c - m  # (n, d)
-    p = offset @ w_basis  # (n, 2): p_c = W^T (c - mean)
-    residual = ((offset * offset).sum(dim=1) - (p * p).sum(dim=1)).clamp_min_(0.0)  # distance to the plane^2
-    # Exact pruning: the smallest exponent a centre reaches over the grid's rectangle.
-    out_x = (gx_nodes[0] - p[:, 0]).clamp_min(0.0) + (p[:, 0] - gx_nodes[-1]).clamp_min(0.0)
-    out_y = (gy_nodes[0] - p[:, 1]).clamp_min(0.0) + (p[:, 1] - gy_nodes[-1]).clamp_min(0.0)
-    keep = ((out_x * out_x + out_y * out_y + residual) * inv <= _underflow_exponent(dtype)) & (alpha != 0).any(dim=1)
-    if not bool(keep.all()):
-        p, residual, alpha = p[keep], residual[keep], alpha[keep]
-    weight = alpha * torch.exp(residual * -inv)[:, None]  # (n, A): alpha_a * exp(-r_c / 2h^2)
-    nonzero = (weight != 0).sum(dim=0).tolist()
+    p, weight = _plane_weights(c, alpha, m, w_basis, gx_nodes, gy_nodes, inv)
     if split_actions is None:
+        nonzero = (weight != 0).sum(dim=0).tolist()
         split_actions = 2 * sum(nonzero) <= (n_actions + 1) * p.shape[0]
     if split_actions:
         # Sparse coefficients (eq. (3): a centre's only nonzero coefficient is its chosen action's): contract
@@ -205,6 +186,47 @@ def gaussian_q_image(
     else:
         images = _gaussian_gemm(p, weight, gx_nodes, gy_nodes, inv).view(n_actions, ys_np.size, xs_np.size)
     return images.to(torch.float64).cpu().numpy()
+
+
+def _checked_basis(basis: Any, centers: Any, mean: Any) -> np.ndarray:
+    """``basis`` as a (d, 2) float64 array with orthonormal columns, on the centres' and the mean's dimension d."""
+    basis_np = np.asarray(basis, dtype=np.float64)
+    if basis_np.ndim != 2 or basis_np.shape[1] != 2:
+        raise ValueError(f"basis must be (d, 2), got shape {basis_np.shape}")
+    if not np.allclose(basis_np.T @ basis_np, np.eye(2), atol=1e-8):
+        raise ValueError("basis columns must be orthonormal for the factorised Q image")
+    if np.shape(centers)[1] != basis_np.shape[0] or np.shape(mean) != (basis_np.shape[0],):
+        raise ValueError(
+            f"centres {tuple(np.shape(centers))}, mean {tuple(np.shape(mean))} and basis {basis_np.shape} "
+            "disagree on the state dimension"
+        )
+    return basis_np
+
+
+def _plane_weights(
+    c: torch.Tensor,
+    alpha: torch.Tensor,
+    m: torch.Tensor,
+    w_basis: torch.Tensor,
+    gx_nodes: torch.Tensor,
+    gy_nodes: torch.Tensor,
+    inv: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The centres on the plane, p_c = W^T (c - mean) (n', 2), and their weights alpha_a exp(-r_c / 2h^2) (n', A).
+
+    Centres whose whole contribution underflows over the grid's rectangle, or whose coefficients are all 0, are
+    dropped first (exact: they add nothing).
+    """
+    offset = c - m  # (n, d)
+    p = offset @ w_basis  # (n, 2): p_c = W^T (c - mean)
+    residual = ((offset * offset).sum(dim=1) - (p * p).sum(dim=1)).clamp_min_(0.0)  # distance to the plane^2
+    # Exact pruning: the smallest exponent a centre reaches over the grid's rectangle.
+    out_x = (gx_nodes[0] - p[:, 0]).clamp_min(0.0) + (p[:, 0] - gx_nodes[-1]).clamp_min(0.0)
+    out_y = (gy_nodes[0] - p[:, 1]).clamp_min(0.0) + (p[:, 1] - gy_nodes[-1]).clamp_min(0.0)
+    keep = ((out_x * out_x + out_y * out_y + residual) * inv <= _underflow_exponent(c.dtype)) & (alpha != 0).any(dim=1)
+    if not bool(keep.all()):
+        p, residual, alpha = p[keep], residual[keep], alpha[keep]
+    return p, alpha * torch.exp(residual * -inv)[:, None]  # (n, A): alpha_a * exp(-r_c / 2h^2)
 
 
 def _gaussian_factor(nodes: torch.Tensor, centres: torch.Tensor, inv: float) -> torch.Tensor:

@@ -40,8 +40,8 @@ from app.runs.describe import decoder_description
 from app.runs.options import RunOptions
 from app.runs.plan import OutputPlan, plan_outputs
 from app.runs.signals import StopOnSignal
+from app.viz.blueprint import build_blueprint
 from app.viz.recorder import Stream
-from app.viz.recording import build_blueprint
 from decoder import Decoder
 
 __all__ = ["LiveConfig", "LiveSession", "latency_summary", "run_live", "sorted_labels"]

@@ -158,7 +158,7 @@ def run_recorded(source: Source, *, options: RunOptions, extra: Iterable[Observe
 
 
 def _blueprint(source: Source, options: RunOptions) -> object:
-    from app.viz.recording import build_blueprint  # Rerun: only when something is recorded
+    from app.viz.blueprint import build_blueprint  # Rerun: only when something is recorded
 
     return build_blueprint(
         source.action_names, arm=source.arm, projection=options.projection, grid_size=options.grid_size

@@ -34,8 +34,8 @@ from app.analysis.projection import AnalysisFrame, Marker
 from app.experiment.compare import SUCCESS_WINDOW_TRIALS, Comparison, DecoderRun
 from app.experiment.outputs import atomic_text
 from app.viz import styles
+from app.viz.paths import TRIAL, part
 from app.viz.recorder import Stream
-from app.viz.recording import TRIAL, part
 from app.viz.report import figure3, save_figure
 
 __all__ = ["build_compare_blueprint", "log_comparison", "record_comparison", "write_figures"]

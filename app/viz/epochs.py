@@ -22,7 +22,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from app.analysis.projection import AnalysisFrame
-from app.viz.recording import TRIAL, SessionRecorder, build_blueprint
+from app.viz.blueprint import build_blueprint
+from app.viz.paths import TRIAL
+from app.viz.recording import SessionRecorder
 
 EPOCH = "epoch"
 RUN = "run"

@@ -32,7 +32,8 @@ from app.analysis.projection import AnalysisFrame
 from app.experiment.outputs import OutputError, viewer_url
 from app.experiment.records import AttributionSnapshot, TrialRecord
 from app.viz.display import recording_disabled_by_env
-from app.viz.recording import APP_ID, SessionRecorder
+from app.viz.paths import APP_ID
+from app.viz.recording import SessionRecorder
 
 # ------------------------------------------------------------------ sinks
 CONNECT_WAIT_SECS = 10.0

@@ -17,9 +17,12 @@ holding ``/``, spaces or any unicode stays one part):
 - ``metrics/...``: the paper's Fig. 2 series (success +1/-1, TD error, Q per action) plus running success rate,
   kernel size and dictionary size, ground-truth lapses and session events (``metrics/events``);
 - ``events``: a text log of each trial (go cue, LED, decoded action, reward; lapses, scenario events);
-- ``legend``: a drawn legend of every marker, colour and series; ``description`` and ``summary``: markdown.
+- ``legend``: a drawn legend of every marker, colour and series (``app.viz.legend``, which also writes the About
+  text's reading guide); ``description`` and ``summary``: markdown.
 
-Colours and marker styles come from ``app.viz.styles``. Constants and styles are logged once, statically. Every
+Each entity family of a frame has its own small ``_log_*`` method. Timelines and path parts come from
+``app.viz.paths``, the default layout from ``app.viz.blueprint``, colours and marker styles from
+``app.viz.styles``. Constants and styles are logged once, statically. Every
 per-trial method returns at once when the stream is disabled, before any conversion (a disabled ``rr.log``
 still converts its arguments).
 """
@@ -28,11 +31,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 import rerun.urdf as rru
 
 from app.analysis.attribution import DECODER, USER, separability
@@ -40,39 +43,11 @@ from app.analysis.projection import AXIS_NAMES, AnalysisFrame
 from app.experiment.records import ArmScene, AttributionSnapshot, TrialLabel, TrialRecord
 from app.experiment.scenarios import Scenario
 from app.viz import styles
+from app.viz.legend import left_aligned, log_legend, reading_guide
+from app.viz.paths import TIME, TRIAL, part
 from app.viz.styles import check_action_count
 
-APP_ID = "rlbmi"
-TRIAL = "trial"
-TIME = "time"
-
-ROBOT = "lbr_iiwa"
-"""The URDF's robot name: the loader logs its meshes under ``arm/<robot>/visual_geometries`` and
-``arm/<robot>/collision_geometries``; only the visual ones are shown (both drawn z-fight)."""
-COLLISION_MESHES = f"arm/{ROBOT}/collision_geometries"
-
-
-ARM_EYE_M = (-0.3, 0.0, 1.6)
-"""Where the arm view's camera sits: behind and above the robot's base, looking over it at the task plane, so
-that A (left, +y) is on the left and B (right, -y) on the right."""
-
-_CROSS = np.array([[[-1.0, -1.0], [1.0, 1.0]], [[-1.0, 1.0], [1.0, -1.0]]])  # two strokes of an X
-_RING = np.stack([np.cos(np.linspace(0.0, 2.0 * math.pi, 25)), np.sin(np.linspace(0.0, 2.0 * math.pi, 25))], axis=1)
 _COLORBAR_STEPS = 64
-_CHAR_LEGEND = 0.26  # a label character's width in legend units at the default layout
-
-
-def _left_aligned(x: float, y: float, text: str, *, char: float = _CHAR_LEGEND) -> list[float]:
-    """Where a label's point goes so that the label, drawn centred on it, starts near ``x``."""
-    return [x + 0.5 * char * len(text), y]
-
-
-_DX = np.array([1.0, 0.0])
-
-
-def part(name: str) -> str:
-    """``name`` (a target label, an action name) as one escaped entity path part (Rerun's own escaping)."""
-    return rr.escape_entity_path_part(str(name))
 
 
 def policy_classes(policy: np.ndarray, n_actions: int) -> np.ndarray:
@@ -99,177 +74,40 @@ def scenario_events(scenario: Scenario) -> tuple[tuple[int, str], ...]:
     return ((int(reorganization.at_trial) + 1, f"reorganization: {what}"),)
 
 
-def _projection_views(action_names: Sequence[str], projection: str, grid_size: int) -> Any:
-    axes = AXIS_NAMES.get(projection, AXIS_NAMES["pca"])
-    shared = [
-        "+ projection/states/**",
-        "+ projection/failures/**",
-        "+ projection/attribution/**",
-        "+ projection/lapses/**",
-        "+ projection/current/**",
-        "+ projection/axes/**",
-        "+ projection/status/**",
-    ]
-    # Room for the axis names (left, below) and the colour scale (right) around the grid's image.
-    u = grid_size / 128.0  # the geometry around the image scales with it (see SessionRecorder._log_axes)
-    bounds = rrb.VisualBounds2D(x_range=[-17.0 * u, grid_size + 32.0 * u], y_range=[-13.0 * u, grid_size + 18.0 * u])
-    q_views = [
-        rrb.Spatial2DView(
-            name=f"Q({name})",
-            origin="projection",
-            contents=[f"+ projection/q/{part(name)}/**", "+ projection/colorbar/**", *shared],
-            visual_bounds=bounds,
-        )
-        for name in action_names
-    ]
-    policy = rrb.Spatial2DView(
-        name=f"Policy (argmax Q) on {axes[0]} x {axes[1]}",
-        origin="projection",
-        contents=["+ projection/policy/**", *shared],
-        visual_bounds=bounds,
-    )
-    if len(action_names) <= 3:
-        return rrb.Horizontal(*q_views, policy)
-    # Many targets: the policy large, each Q view as large in its own tab.
-    return rrb.Horizontal(policy, rrb.Tabs(*q_views), column_shares=[1, 1])
+@dataclass(frozen=True)
+class _Plane:
+    """A frame's grid as an image: its size in pixels and the plane's extent it covers."""
+
+    gx: int
+    gy: int
+    extent: tuple[float, float, float, float]
+    """(x0, x1, y0, y1) of the grid's nodes on the plane."""
+
+    @classmethod
+    def of(cls, frame: AnalysisFrame) -> _Plane:
+        gy, gx = frame.policy.shape
+        return cls(gx, gy, tuple(frame.extent))
+
+    @property
+    def u(self) -> float:
+        """The unit of the geometry around the image, in pixels: in proportion to the grid."""
+        return max(self.gx, self.gy) / 128.0
+
+    def to_pixels(self, points: np.ndarray) -> np.ndarray:
+        """Plane coordinates (n, 2) as image pixel coordinates (n, 2)."""
+        x0, x1, y0, y1 = self.extent
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        px = (points[:, 0] - x0) / (x1 - x0) * (self.gx - 1) + 0.5
+        py = (y1 - points[:, 1]) / (y1 - y0) * (self.gy - 1) + 0.5  # image row 0 is the top: the largest y
+        return np.stack([px, py], axis=1)
 
 
-def build_blueprint(
-    action_names: Sequence[str], *, arm: bool = True, projection: str = "pca", grid_size: int = 128
-) -> rrb.Blueprint:
-    """The default layout (1920x1080): arm, legend and texts left; Fig. 3 (Q per action, policy) and the Fig. 2
-    series right. With more than three targets the policy is large and the Q views are tabs beside it.
-
-    Without an arm (a replayed recording) the legend and texts take the left column alone.
-    """
-    check_action_count(len(action_names))
-    hide_legend = rrb.PlotLegend(visible=False)  # the legend view explains every series
-    series = rrb.Vertical(
-        rrb.TimeSeriesView(
-            name="Success index (+1 / -1) and running success rate",
-            origin="metrics",
-            contents=[
-                "+ metrics/success",
-                "+ metrics/recorded_success",
-                "+ metrics/success_rate",
-                "+ metrics/lapse",
-                "+ metrics/events/**",
-            ],
-            axis_y=rrb.ScalarAxis(range=(-1.25, 1.25), zoom_lock=True),
-            plot_legend=hide_legend,
-        ),
-        rrb.TimeSeriesView(name="TD error", origin="metrics/td_error", plot_legend=hide_legend),
-        rrb.TimeSeriesView(name="Q values of the decoded state", origin="metrics/q", plot_legend=hide_legend),
-    )
-    learning = rrb.Vertical(
-        rrb.TimeSeriesView(
-            name="Subject: separability (orange) vs decoder: success when separable (blue)",
-            origin="attribution/performance",
-            axis_y=rrb.ScalarAxis(range=(0.0, 1.05), zoom_lock=True),
-            plot_legend=hide_legend,
-        ),
-        rrb.TimeSeriesView(
-            name="Who failed (causal, cumulative): user (orange), decoder (blue)",
-            origin="attribution/failures",
-            plot_legend=hide_legend,
-        ),
-        rrb.Tabs(
-            rrb.TimeSeriesView(name="Kernel size", origin="metrics/kernel_size", plot_legend=hide_legend),
-            rrb.TimeSeriesView(name="Dictionary size", origin="metrics/n_centers", plot_legend=hide_legend),
-        ),
-    )
-    texts = rrb.Tabs(
-        rrb.TextLogView(name="Events", origin="events"),
-        rrb.TextDocumentView(name="Summary", origin="summary"),
-        rrb.TextDocumentView(name="About", origin="description"),
-    )
-    legend = rrb.Spatial2DView(name="Legend", origin="legend", visual_bounds=_legend_bounds(len(action_names)))
-    left: list[Any] = [legend, texts]
-    shares = [3, 2]
-    if arm:
-        left.insert(
-            0,
-            rrb.Spatial3DView(
-                name="Arm",
-                origin="/",
-                contents=["+ world/**", "+ arm/**", f"- {COLLISION_MESHES}/**"],
-                eye_controls=rrb.EyeControls3D(position=ARM_EYE_M, look_target=(0.55, 0.0, 0.5), eye_up=(0, 0, 1)),
-            ),
-        )
-        shares = [4, 3, 2]
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(*left, row_shares=shares),
-            rrb.Vertical(
-                _projection_views(action_names, projection, grid_size),
-                rrb.Horizontal(series, learning),
-                row_shares=[3, 2],
-            ),
-            column_shares=[2, 5],
-        ),
-        rrb.TimePanel(timeline=TRIAL, expanded=False),
-        rrb.BlueprintPanel(expanded=False),
-        rrb.SelectionPanel(expanded=False),
-        collapse_panels=False,
-    )
-
-
-# --------------------------------------------------------------------------- the legend view
-_LEGEND_COLUMN = 12.0  # legend units between columns
-
-
-_SERIES_ROWS = 7
-
-
-def _legend_rows(n_targets: int) -> int:
-    """Rows of the legend: the targets then the series in the first column, the markers (7) in the second."""
-    return max(n_targets + 1 + _SERIES_ROWS, 7)
-
-
-def _legend_bounds(n_targets: int) -> rrb.VisualBounds2D:
-    return rrb.VisualBounds2D(x_range=[-0.8, 2 * _LEGEND_COLUMN], y_range=[-0.8, _legend_rows(n_targets) - 0.2])
-
-
-def reading_guide(target_labels: Sequence[str], action_names: Sequence[str], projection: str) -> str:
-    """The About text's section on reading the views (what every marker and colour means)."""
-    colors = styles.target_colors(action_names)
-    axes = AXIS_NAMES.get(projection, AXIS_NAMES["pca"])
-    plane = {
-        "pca": "the plane of the first two principal components of the states seen so far",
-        "kernel_pca": "the plane of the first two kernel principal components (RBF) of the states seen so far",
-        "lda": "the discriminant plane of the states seen so far against their targets (LDA)",
-    }.get(projection, projection)
-    targets = "; ".join(
-        f"{label} ({name}): {styles.color_name(c)}"
-        for label, name, c in zip(target_labels, action_names, colors, strict=False)
-    )
-    paper = styles.uses_paper_markers(len(action_names))
-    missed = (
-        f"**stars** are missed {target_labels[0]} trials and **filled dots** missed {target_labels[1]} trials "
-        "(the paper's red stars and green dots)"
-        if paper and len(target_labels) >= 2
-        else "**crosses** in a target's colour are its missed trials"
-    )
-    return f"""## Reading the views
-- **Targets** and their colours, the same in every view: {targets}.
-- **Q per action** (Fig. 3): the decoder after its update at the selected trial, evaluated on a grid of {plane}
-  ({axes[0]} across, {axes[1]} up), through pre-images x = mean + W y. Colour = Q (the scale on the right,
-  shared by every action at this trial); white lines are contours, labelled with their Q value.
-- **Policy** (Fig. 3): argmax over actions, each region in its action's colour.
-- **Markers** on every plane: outlined discs are the states of successful trials, by target; {missed}.
-  A **halo** behind a failure says whom the causal attribution (data up to that trial) blames: orange = the
-  user (the subject was not separable), blue = the decoder; grey = uncertain (confidence below
-  {styles.CONFIDENT:.1f}, or too few states to judge). A **black centre dot** marks a ground-truth lapse of the
-  simulated subject. The **black-and-white ring** is the selected trial.
-- Until three states exist the planes show why they are empty.
-- **Series** (Fig. 2): success index (+1 reached / -1 missed, dots), running success rate (line), TD error, Q
-  values of the decoded state by action; lapses (ground truth) as asterisks; session events (a reorganization)
-  as diamonds at their trial, also in the events log.
-- **Arm**: the KUKA arm reaching the decoded target; on the `trial` timeline each trial shows its end pose and
-  path (grey when missed), on `time` every frame. The sphere above each target is its LED: bright on the trial
-  it lights, dim otherwise.
-- Scrub the `trial` timeline (or `time`, simulated seconds) to watch the decoder and the subject learn.
-"""
+def _q_range(q_images: np.ndarray) -> tuple[float, float]:
+    """The Q scale shared by every action's image at a trial (widened when the images are flat)."""
+    lo, hi = float(q_images.min()), float(q_images.max())
+    if hi <= lo:
+        lo, hi = lo - 1.0, hi + 1.0
+    return lo, hi
 
 
 class SessionRecorder:
@@ -367,145 +205,9 @@ class SessionRecorder:
         ):
             rec.log(name, rr.SeriesLines(colors=[color], names=[label]), static=True)
         rec.log("metrics/n_centers", rr.SeriesLines(colors=[styles.DICTIONARY_SIZE], names=["centres"]), static=True)
-        self._log_legend()
+        log_legend(rec, target_labels=self.target_labels, action_names=self.action_names, colors=self.colors)
         if self.arm is not None:
             self._log_arm_static()
-
-    def _log_legend(self) -> None:
-        """A drawn legend: targets and their colours, the markers of the planes, the series' colours."""
-        rec = self.rec
-
-        def at(column: int, row: int) -> list[float]:
-            return [column * _LEGEND_COLUMN, float(row)]
-
-        # Column 1: the targets (states as outlined discs in their colour).
-        positions = [at(0, k) for k in range(len(self.action_names))]
-        labels = [
-            label if label == name else f"{label} ({name})"
-            for label, name in zip(self.target_labels, self.action_names, strict=False)
-        ]
-        rec.log(
-            "legend/targets/outline",
-            rr.Points2D(positions, radii=[-(styles.STATE.size_points + 2.0)], colors=[styles.OUTLINE], draw_order=1.0),
-            static=True,
-        )
-        rec.log(
-            "legend/targets/fill",
-            rr.Points2D(
-                positions,
-                radii=[-(styles.STATE.size_points + 1.0)],
-                colors=self.colors,
-                draw_order=2.0,
-            ),
-            static=True,
-        )
-        rec.log(
-            "legend/targets/labels",
-            rr.Points2D(
-                [_left_aligned(x + 0.6, y, text) for (x, y), text in zip(positions, labels, strict=True)],
-                radii=[0.0],
-                colors=self.colors,
-                labels=labels,
-                show_labels=True,
-            ),
-            static=True,
-        )
-        # Column 2: the markers.
-        marks: list[tuple[str, list[float]]] = []
-        if styles.uses_paper_markers(len(self.action_names)):
-            star = np.array(at(1, 0)) + styles.STAR_OUTLINE * 0.35
-            rec.log("legend/markers/star", rr.LineStrips2D([star], colors=[self.colors[0]], radii=[-1.5]), static=True)
-            rec.log(
-                "legend/markers/dot",
-                rr.Points2D(
-                    [at(1, 1)],
-                    radii=[-styles.MISSED_B.size_points],
-                    colors=[self.colors[-1 if len(self.colors) < 2 else 1]],
-                ),
-                static=True,
-            )
-            b = self.target_labels[1] if len(self.target_labels) > 1 else "B"
-            marks += [(f"missed {self.target_labels[0]} (star)", at(1, 0)), (f"missed {b} (dot)", at(1, 1))]
-        else:
-            cross = [np.array(at(1, 0)) + s * 0.25 for s in _CROSS]
-            rec.log("legend/markers/cross", rr.LineStrips2D(cross, colors=[self.colors[0]], radii=[-1.5]), static=True)
-            marks += [("missed (target's colour)", at(1, 0)), ("", at(1, 1))]
-        halos = [at(1, 2), at(1, 3), at(1, 4)]
-        rec.log(
-            "legend/markers/halos",
-            rr.Points2D(
-                halos,
-                radii=[-styles.ATTRIBUTION.size_points],
-                colors=[
-                    styles.with_alpha(c, styles.HALO_ALPHA) for c in (styles.USER, styles.DECODER, styles.UNCERTAIN)
-                ],
-            ),
-            static=True,
-        )
-        marks += [
-            ("failed: the user (causal)", halos[0]),
-            ("failed: the decoder", halos[1]),
-            ("failed: uncertain who", halos[2]),
-        ]
-        rec.log(
-            "legend/markers/lapse",
-            rr.Points2D([at(1, 5)], radii=[-styles.LAPSE.size_points * 1.5], colors=[styles.OUTLINE]),
-            static=True,
-        )
-        rec.log(
-            "legend/markers/lapse_ring",
-            rr.LineStrips2D([np.array(at(1, 5)) + _RING * 0.3], colors=[styles.UNCERTAIN], radii=[-0.8]),
-            static=True,
-        )
-        marks.append(("lapse (ground truth)", at(1, 5)))
-        ring = np.array(at(1, 6)) + _RING * 0.3
-        rec.log(
-            "legend/markers/current",
-            rr.LineStrips2D([ring, ring], colors=[styles.OUTLINE, styles.HIGHLIGHT], radii=[-2.5, -1.2]),
-            static=True,
-        )
-        marks.append(("selected trial (ring)", at(1, 6)))
-        rec.log(
-            "legend/markers/labels",
-            rr.Points2D(
-                [_left_aligned(p[0] + 0.6, p[1], t) for t, p in marks],
-                radii=[0.0],
-                labels=[t for t, _ in marks],
-                show_labels=True,
-                colors=[styles.LABEL],
-            ),
-            static=True,
-        )
-        # Column 3: the series.
-        series = [
-            ("success index +1 / -1", styles.SUCCESS_INDEX),
-            ("running success rate", styles.SUCCESS_RATE),
-            ("TD error", styles.TD_ERROR),
-            ("lapse (ground truth)", styles.UNCERTAIN),
-            ("session event", styles.EVENT),
-            ("kernel size h", styles.KERNEL_SIZE),
-            ("dictionary size", styles.DICTIONARY_SIZE),
-        ]
-        first = len(self.action_names) + 1
-        starts = [np.array(at(0, first + k)) for k in range(len(series))]
-        rec.log(
-            "legend/series/lines",
-            rr.LineStrips2D(
-                [[s - _DX * 0.4, s + _DX * 0.4] for s in starts], colors=[c for _, c in series], radii=[-2.0]
-            ),
-            static=True,
-        )
-        rec.log(
-            "legend/series/labels",
-            rr.Points2D(
-                [_left_aligned(s[0] + 0.6, s[1], t) for (t, _), s in zip(series, starts, strict=True)],
-                radii=[0.0],
-                labels=[t for t, _ in series],
-                show_labels=True,
-                colors=[styles.LABEL],
-            ),
-            static=True,
-        )
 
     def _log_arm_static(self) -> None:
         rec, arm = self.rec, self.arm
@@ -764,74 +466,84 @@ class SessionRecorder:
         )
 
     def _log_frame(self, frame: AnalysisFrame, record: TrialRecord, *, attribution: AttributionSnapshot | None) -> None:
-        rec = self.rec
+        """The trial's Fig. 3 planes: Q images, policy and every state's marks, in image pixel coordinates."""
         self._last_frame = frame
-        gy, gx = frame.policy.shape
-        x0, x1, y0, y1 = frame.extent
-        size = u = max(gx, gy) / 128.0  # geometry in image pixels: in proportion to the grid
-
-        def to_pixels(points: np.ndarray) -> np.ndarray:
-            points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-            px = (points[:, 0] - x0) / (x1 - x0) * (gx - 1) + 0.5
-            py = (y1 - points[:, 1]) / (y1 - y0) * (gy - 1) + 0.5  # image row 0 is the top: the largest y
-            return np.stack([px, py], axis=1)
-
+        plane = _Plane.of(frame)
         if self._status_shown:
-            rec.log("projection/status", rr.Clear(recursive=False))
+            self.rec.log("projection/status", rr.Clear(recursive=False))
             self._status_shown = False
         if not self._axes_logged:
-            self._log_axes(gx, gy)
-        lo, hi = float(frame.q_images.min()), float(frame.q_images.max())
-        if hi <= lo:
-            lo, hi = lo - 1.0, hi + 1.0
+            self._log_axes(plane.gx, plane.gy)
+        lo, hi = _q_range(frame.q_images)
         for k, name in enumerate(self.action_names):
-            image = np.ascontiguousarray(frame.q_images[k][::-1], dtype=np.float32)
-            rec.log(
-                f"projection/q/{part(name)}/image",
-                rr.DepthImage(image, meter=1.0, colormap="viridis", depth_range=[lo, hi], draw_order=0.0),
-            )
-            lines = [line for line in frame.contours[k] if len(line.points) > 1]
-            rec.log(
-                f"projection/q/{part(name)}/contours",
-                rr.LineStrips2D(
-                    [to_pixels(line.points) for line in lines],
-                    colors=[(255, 255, 255, 200)],
-                    radii=[-0.75],
-                    draw_order=1.0,
-                ),
-            )
-            # The contour levels as ticks on the colour scale, with their values.
-            levels = sorted({line.level for line in frame.contours[k]})
-            heights = [(hi - level) / (hi - lo) * gy for level in levels]
-            rec.log(
-                f"projection/q/{part(name)}/levels",
-                rr.LineStrips2D(
-                    [[[gx + 3.0 * u, y], [gx + 8.0 * u, y]] for y in heights],
-                    colors=[styles.HIGHLIGHT],
-                    radii=[-0.9],
-                    draw_order=1.0,
-                ),
-            )
-            rec.log(
-                f"projection/q/{part(name)}/levels/values",
-                rr.Points2D(
-                    [
-                        _left_aligned(gx + 10.0 * u, y, f"{level:.2f}", char=2.0 * u)
-                        for y, level in zip(heights, levels, strict=True)
-                    ],
-                    radii=[0.0],
-                    labels=[f"{level:.2f}" for level in levels],
-                    show_labels=True,
-                    colors=[styles.LABEL],
-                ),
-            )
-        ends = [f"Q {hi:.2f}", f"Q {lo:.2f}"]
+            self._log_q_image(f"projection/q/{part(name)}", frame, k, plane, lo=lo, hi=hi)
+        self._log_colorbar_values(plane, lo=lo, hi=hi)
+        self._log_policy(frame)
+        pixels = plane.to_pixels(frame.projected_states)
+        self._log_states(frame, pixels)
+        if attribution is not None and len(attribution.labels) == len(pixels):
+            self._log_attribution_halos(attribution, pixels)
+        if styles.uses_paper_markers(frame.n_actions):
+            self._log_failures_paper(frame, pixels, size=plane.u)
+        else:
+            self._log_failures_crosses(frame, pixels, size=plane.u)
+        if self._ground_truth and len(self._lapses) >= len(pixels):
+            self._log_lapses(pixels)
+        self._log_current(pixels[-1], trial=record.trial, size=plane.u)
+
+    def _log_q_image(self, path: str, frame: AnalysisFrame, k: int, plane: _Plane, *, lo: float, hi: float) -> None:
+        """Action ``k``'s Q image on the shared scale [lo, hi], its labelled contours and their ticks on the scale."""
+        rec, gx, gy, u = self.rec, plane.gx, plane.gy, plane.u
+        image = np.ascontiguousarray(frame.q_images[k][::-1], dtype=np.float32)
         rec.log(
+            f"{path}/image", rr.DepthImage(image, meter=1.0, colormap="viridis", depth_range=[lo, hi], draw_order=0.0)
+        )
+        lines = [line for line in frame.contours[k] if len(line.points) > 1]
+        rec.log(
+            f"{path}/contours",
+            rr.LineStrips2D(
+                [plane.to_pixels(line.points) for line in lines],
+                colors=[(255, 255, 255, 200)],
+                radii=[-0.75],
+                draw_order=1.0,
+            ),
+        )
+        # The contour levels as ticks on the colour scale, with their values.
+        levels = sorted({line.level for line in frame.contours[k]})
+        heights = [(hi - level) / (hi - lo) * gy for level in levels]
+        rec.log(
+            f"{path}/levels",
+            rr.LineStrips2D(
+                [[[gx + 3.0 * u, y], [gx + 8.0 * u, y]] for y in heights],
+                colors=[styles.HIGHLIGHT],
+                radii=[-0.9],
+                draw_order=1.0,
+            ),
+        )
+        rec.log(
+            f"{path}/levels/values",
+            rr.Points2D(
+                [
+                    left_aligned(gx + 10.0 * u, y, f"{level:.2f}", char=2.0 * u)
+                    for y, level in zip(heights, levels, strict=True)
+                ],
+                radii=[0.0],
+                labels=[f"{level:.2f}" for level in levels],
+                show_labels=True,
+                colors=[styles.LABEL],
+            ),
+        )
+
+    def _log_colorbar_values(self, plane: _Plane, *, lo: float, hi: float) -> None:
+        """The shared Q scale's two ends, as values beside the colour bar (its gradient is logged once)."""
+        gx, gy, u = plane.gx, plane.gy, plane.u
+        ends = [f"Q {hi:.2f}", f"Q {lo:.2f}"]
+        self.rec.log(
             "projection/colorbar/values",
             rr.Points2D(
                 [
-                    _left_aligned(gx + 3.0 * u, -8.0 * u, ends[0], char=2.0 * u),
-                    _left_aligned(gx + 3.0 * u, gy + 8.0 * u, ends[1], char=2.0 * u),
+                    left_aligned(gx + 3.0 * u, -8.0 * u, ends[0], char=2.0 * u),
+                    left_aligned(gx + 3.0 * u, gy + 8.0 * u, ends[1], char=2.0 * u),
                 ],
                 radii=[0.0],
                 labels=ends,
@@ -839,99 +551,115 @@ class SessionRecorder:
                 colors=[styles.LABEL],
             ),
         )
-        rec.log(
+
+    def _log_policy(self, frame: AnalysisFrame) -> None:
+        """The partition (argmax Q), each region in its action's colour (the ``projection`` annotation context)."""
+        self.rec.log(
             "projection/policy",
             rr.SegmentationImage(policy_classes(frame.policy, frame.n_actions), opacity=0.45, draw_order=0.0),
         )
-        pixels = to_pixels(frame.projected_states)
-        targets = frame.targets
-        n = len(pixels)
+
+    def _log_states(self, frame: AnalysisFrame, pixels: np.ndarray) -> None:
+        """The states of successful trials: outlined discs in their target's colour."""
         # Many states: smaller discs, so that they do not bury each other.
-        radius = styles.STATE.size_points * (1.0 if n <= 200 else 0.75)
+        radius = styles.STATE.size_points * (1.0 if len(pixels) <= 200 else 0.75)
         ok = frame.success
-        rec.log(
+        self.rec.log(
             "projection/states/outline",
             rr.Points2D(pixels[ok], radii=[-(radius + 1.2)], colors=[styles.STATE_OUTLINE], draw_order=2.0),
         )
-        rec.log(
+        self.rec.log(
             "projection/states/fill",
-            rr.Points2D(pixels[ok], class_ids=targets[ok] + 1, radii=[-radius], draw_order=2.1, show_labels=False),
+            rr.Points2D(
+                pixels[ok], class_ids=frame.targets[ok] + 1, radii=[-radius], draw_order=2.1, show_labels=False
+            ),
         )
-        failed = ~ok
-        if attribution is not None and len(attribution.labels) == n:
-            labels = np.asarray(attribution.labels)
-            confidence = np.asarray(attribution.confidence, dtype=np.float64)
-            chosen = np.flatnonzero(labels != TrialLabel.SUCCESS)
-            colors = [
-                styles.with_alpha(
-                    styles.attribution_color(USER if labels[i] == TrialLabel.USER else DECODER, float(confidence[i])),
-                    styles.HALO_ALPHA,
-                )
-                for i in chosen
-            ]
-            rec.log(
-                "projection/attribution",
-                rr.Points2D(pixels[chosen], radii=[-styles.ATTRIBUTION.size_points], colors=colors, draw_order=1.8),
+
+    def _log_attribution_halos(self, attribution: AttributionSnapshot, pixels: np.ndarray) -> None:
+        """A halo behind each failure in the colour of whom its causal attribution blames, by its confidence."""
+        labels = np.asarray(attribution.labels)
+        confidence = np.asarray(attribution.confidence, dtype=np.float64)
+        chosen = np.flatnonzero(labels != TrialLabel.SUCCESS)
+        colors = [
+            styles.with_alpha(
+                styles.attribution_color(USER if labels[i] == TrialLabel.USER else DECODER, float(confidence[i])),
+                styles.HALO_ALPHA,
             )
-        if styles.uses_paper_markers(frame.n_actions):
-            missed_a = pixels[failed & (targets == 0)]
-            # One (n, points, 2) array per batch: Rerun converts it in one go (a list of strips costs ~0.1 ms each).
-            stars = missed_a[:, None, :] + styles.STAR_OUTLINE[None] * 3.2 * size
-            rec.log(
-                "projection/failures/missed_a",
-                rr.LineStrips2D(
-                    np.concatenate([stars, stars]),
-                    colors=[styles.OUTLINE] * len(stars) + [self.colors[0]] * len(stars),
-                    radii=[-2.6] * len(stars) + [-1.3] * len(stars),
-                    draw_order=3.0,
-                ),
-            )
-            missed_b = pixels[failed & (targets == 1)]
-            rec.log(
-                "projection/failures/missed_b/outline",
-                rr.Points2D(
-                    missed_b, radii=[-(styles.MISSED_B.size_points + 1.2)], colors=[styles.OUTLINE], draw_order=3.0
-                ),
-            )
-            rec.log(
-                "projection/failures/missed_b/fill",
-                rr.Points2D(
-                    missed_b,
-                    radii=[-styles.MISSED_B.size_points],
-                    colors=[self.colors[-1 if len(self.colors) < 2 else 1]],
-                    draw_order=3.1,
-                ),
-            )
-        else:
-            chosen = np.flatnonzero(failed)
-            arm = 2.2 * size
-            crosses = (pixels[chosen][:, None, None, :] + _CROSS[None] * arm).reshape(-1, 2, 2)
-            palette = np.asarray(self.colors, dtype=np.uint8)
-            outline = np.broadcast_to(np.asarray(styles.OUTLINE, dtype=np.uint8), (len(crosses), 3))
-            rec.log(
-                "projection/failures/missed",
-                rr.LineStrips2D(
-                    np.concatenate([crosses, crosses]),
-                    colors=np.concatenate([outline, palette[targets[chosen]].repeat(len(_CROSS), axis=0)]),
-                    radii=np.repeat(np.array([-2.2, -1.1], dtype=np.float32), len(crosses)),
-                    draw_order=3.0,
-                ),
-            )
-        if self._ground_truth and len(self._lapses) >= n:
-            lapsed = np.asarray(self._lapses[:n], dtype=bool)
-            rec.log(
-                "projection/lapses",
-                rr.Points2D(pixels[lapsed], radii=[-styles.LAPSE.size_points], colors=[styles.OUTLINE], draw_order=3.5),
-            )
-        current = pixels[-1]
-        ring = current + _RING * 6.0 * size
+            for i in chosen
+        ]
+        self.rec.log(
+            "projection/attribution",
+            rr.Points2D(pixels[chosen], radii=[-styles.ATTRIBUTION.size_points], colors=colors, draw_order=1.8),
+        )
+
+    def _log_failures_paper(self, frame: AnalysisFrame, pixels: np.ndarray, *, size: float) -> None:
+        """Two targets: missed A trials as the paper's stars, missed B trials as its filled dots."""
+        rec = self.rec
+        failed, targets = ~frame.success, frame.targets
+        missed_a = pixels[failed & (targets == 0)]
+        # One (n, points, 2) array per batch: Rerun converts it in one go (a list of strips costs ~0.1 ms each).
+        stars = missed_a[:, None, :] + styles.STAR_OUTLINE[None] * 3.2 * size
         rec.log(
+            "projection/failures/missed_a",
+            rr.LineStrips2D(
+                np.concatenate([stars, stars]),
+                colors=[styles.OUTLINE] * len(stars) + [self.colors[0]] * len(stars),
+                radii=[-2.6] * len(stars) + [-1.3] * len(stars),
+                draw_order=3.0,
+            ),
+        )
+        missed_b = pixels[failed & (targets == 1)]
+        rec.log(
+            "projection/failures/missed_b/outline",
+            rr.Points2D(
+                missed_b, radii=[-(styles.MISSED_B.size_points + 1.2)], colors=[styles.OUTLINE], draw_order=3.0
+            ),
+        )
+        rec.log(
+            "projection/failures/missed_b/fill",
+            rr.Points2D(
+                missed_b,
+                radii=[-styles.MISSED_B.size_points],
+                colors=[self.colors[-1 if len(self.colors) < 2 else 1]],
+                draw_order=3.1,
+            ),
+        )
+
+    def _log_failures_crosses(self, frame: AnalysisFrame, pixels: np.ndarray, *, size: float) -> None:
+        """More than two targets: every missed trial as a cross in its target's colour, outlined."""
+        chosen = np.flatnonzero(~frame.success)
+        arm = 2.2 * size
+        crosses = (pixels[chosen][:, None, None, :] + styles.CROSS[None] * arm).reshape(-1, 2, 2)
+        palette = np.asarray(self.colors, dtype=np.uint8)
+        outline = np.broadcast_to(np.asarray(styles.OUTLINE, dtype=np.uint8), (len(crosses), 3))
+        self.rec.log(
+            "projection/failures/missed",
+            rr.LineStrips2D(
+                np.concatenate([crosses, crosses]),
+                colors=np.concatenate([outline, palette[frame.targets[chosen]].repeat(len(styles.CROSS), axis=0)]),
+                radii=np.repeat(np.array([-2.2, -1.1], dtype=np.float32), len(crosses)),
+                draw_order=3.0,
+            ),
+        )
+
+    def _log_lapses(self, pixels: np.ndarray) -> None:
+        """The ground-truth lapses of the simulated subject, as centre dots."""
+        lapsed = np.asarray(self._lapses[: len(pixels)], dtype=bool)
+        self.rec.log(
+            "projection/lapses",
+            rr.Points2D(pixels[lapsed], radii=[-styles.LAPSE.size_points], colors=[styles.OUTLINE], draw_order=3.5),
+        )
+
+    def _log_current(self, current: np.ndarray, *, trial: int, size: float) -> None:
+        """The selected trial's state, ringed black and white and labelled."""
+        ring = current + styles.RING * 6.0 * size
+        self.rec.log(
             "projection/current",
             rr.LineStrips2D(
                 [ring, ring],
                 colors=[styles.OUTLINE, styles.HIGHLIGHT],
                 radii=[-2.4, -1.1],
-                labels=["", f"trial {record.trial}"],
+                labels=["", f"trial {trial}"],
                 show_labels=True,
                 draw_order=4.0,
             ),

@@ -130,6 +130,14 @@ STAR_OUTLINE = _star_outline()
 """(11, 2) the closed outline of the ``MISSED_A`` star of radius 1 around the origin, in image coordinates (y
 down), its top point up on screen: a Rerun view draws it as ``LineStrips2D`` scaled and moved to a state."""
 
+CROSS = np.array([[[-1.0, -1.0], [1.0, 1.0]], [[-1.0, 1.0], [1.0, -1.0]]])
+"""(2, 2, 2) the two strokes of the ``MISSED_OTHER`` cross of half-width 1 around the origin."""
+CROSS.setflags(write=False)
+
+RING = np.stack([np.cos(np.linspace(0.0, 2.0 * math.pi, 25)), np.sin(np.linspace(0.0, 2.0 * math.pi, 25))], axis=1)
+"""(25, 2) the closed outline of the ``CURRENT`` ring (and the legend's lapse ring) of radius 1."""
+RING.setflags(write=False)
+
 
 def target_colors(action_names: Sequence[str]) -> tuple[RGB, ...]:
     """One colour per target (target k is reached by action k), the same for the same direction in every task."""
