@@ -216,7 +216,14 @@ def test_show_and_query(small_study, capsys) -> None:
     assert main(["study", "query", str(base / "two"), "select nope from runs"]) == 2
     error = capsys.readouterr().err
     assert error.startswith("rlbmi study: error: query:") and len(error.strip().splitlines()) == 1
-    assert "ray" not in sys.modules  # show and query never start (nor import) Ray
+    # Show and query never start (nor import) Ray: asked of a process of their own (this one may have imported it).
+    code = (
+        "import sys; from app.cli.main import main; "
+        f"main(['study', 'show', {str(base / 'two')!r}]); main(['study', 'query', {str(base / 'two')!r}, {sql!r}]); "
+        "print('RAY', 'ray' in sys.modules)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "RAY False" in done.stdout, done.stderr
 
 
 # ---------------------------------------------------------------- faults
