@@ -776,6 +776,8 @@ def _report_comparison(args: argparse.Namespace) -> int:
         raise UsageError(
             "--decoders re-runs the decoders with their own settings: no --metrics, --trial or decoder flags"
         )
+    if args.replay is not None:  # it was ignored: the comparison ran on the scenario instead of the recording
+        raise UsageError("--decoders compares on a scenario, not --replay: rlbmi compare --recording FILE --out DIR")
     try:
         names = parse_decoders(args.decoders)
         scenario = get_scenario(args.scenario or "paper-exp2").with_overrides(n_trials=args.trials)
