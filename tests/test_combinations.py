@@ -460,6 +460,7 @@ def test_live_writes_every_output_it_promises(
     decoder: str,
     flag: str,
     live_pairs: dict[tuple[str, str], Future[LivePair]],
+    tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
     capfd: pytest.CaptureFixture[str],
 ) -> None:
@@ -477,13 +478,30 @@ def test_live_writes_every_output_it_promises(
         assert_metrics(output, n_trials=n_trials)
     else:  # --nwb: the session, replayable; `rlbmi replay` of it decides exactly as the live run did
         assert flag == "--nwb" and output.stat().st_size > 0
-        monkeypatch.chdir(output.parent)
-        replayed = output.parent / "replayed.csv"
-        code, _, err = invoke(["replay", str(output), "--headless", "--metrics", str(replayed)], capfd)
+        monkeypatch.chdir(tmp_path)
+        replayed = tmp_path / "replayed.csv"
+        chosen = [] if decoder == DEFAULT_DECODER else ["--decoder", decoder]  # the default: no known TypeError
+        code, _, err = invoke(["replay", str(output), *chosen, "--headless", "--metrics", str(replayed)], capfd)
         assert code == 0, err
-        live_rows = read_table(output.parent / OUTPUT_NAMES["--metrics"])
+        live_rows = read_table(pair.folder / OUTPUT_NAMES["--metrics"])
         assert [r["action"] for r in read_table(replayed)] == [r["action"] for r in live_rows]
-        replayed.unlink()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=IndexError,
+    reason="live --nwb after a session whose every go cue was skipped (e.g. stream --recording of a MAT file coded 1, "
+    "2 with live's default --targets A,B): IndexError: index 0 is out of bounds for axis 0 with size 0, in "
+    "app/live/nwb.py spike_times_of_bins (no window edges)",
+)
+def test_the_live_nwb_spike_times_of_a_session_without_a_decided_trial() -> None:
+    """The NWB of a live session none of whose trials was decided still holds its bins' spikes (no traceback)."""
+    from app.live.nwb import spike_times_of_bins
+
+    ts, counts = np.array([1.0, 1.5, 2.0]), np.array([[1.0, 0.0], [2.0, 1.0], [0.0, 3.0]])
+    spikes = spike_times_of_bins(ts, counts, np.array([]))
+    for unit, times in enumerate(spikes):
+        assert np.histogram(times, bins=[0.5, 1.0, 1.5, 2.0])[0].tolist() == counts[:, unit].tolist()
 
 
 # ------------------------------------------------------------------ a study on a local Ray
