@@ -512,7 +512,7 @@ def test_a_study_over_every_decoder_a_scenario_and_every_format(recordings: dict
     out = tmp_path / "study"
     sources = ["--scenario", SCENARIO, *(arg for name in FORMATS for arg in ("--recording", str(recordings[name])))]
     argv = ["study", "run", *sources, "--grid", f"decoder={','.join(DECODER_NAMES)}", "--out", str(out)]
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "RERUN": "off"}
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}  # RERUN not off: the study writes study.rrd
     done = subprocess.run(
         [sys.executable, "-m", "app", *argv, "--workers", "2", "--quiet"],
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
