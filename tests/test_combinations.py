@@ -4,7 +4,7 @@ A combination either exits 0 with no traceback and writes every output it promis
 output flag the command does not take, is refused before any work: exit 2, one line on stderr naming the flag,
 nothing written. Each invocation runs in its own folder (the working directory too), so a stray file is seen.
 
-The decoders are read from the registry's list (``decoder.names.DECODER_NAMES``): a new decoder joins the matrix.
+The decoders are read from the registry (``decoder.names.decoder_names()``): a new decoder joins the matrix.
 The recordings (NWB, NPZ, CSV, MAT; 24 trials, 2 targets, the same content) are written once per module. Test ids
 read ``COMMAND-SOURCE-DECODER-FLAG``, so ``pytest -k "replay and mat and linear"`` picks a row of the matrix.
 ``rlbmi live`` (against ``rlbmi stream`` over LSL on loopback) and ``rlbmi study run`` (on a local Ray) are slow:
@@ -29,10 +29,13 @@ import scipy.io
 from conftest import read_table, rrd_verify
 
 from app.cli.main import main
-from app.experiment.datasets import load_recording, write_example_nwb
-from decoder.names import DECODER_NAMES, DEFAULT_DECODER
+from app.recordings import load_recording
+from app.recordings.examples import write_example_nwb
+from decoder.names import DEFAULT_DECODER, decoder_names
 
 ROOT = Path(__file__).resolve().parents[1]
+DECODERS = decoder_names()
+"""Every registered decoder, as the registry lists it when the tests are collected."""
 SCENARIO = "paper-exp1"  # 20 trials, 2 targets
 SCENARIO_TRIALS = 20
 RECORDING_TRIALS = 24
@@ -51,13 +54,6 @@ METRICS_COLUMNS = ["trial", "target", "action", "reward", "success", "td_error"]
 METRICS_TAIL = ["kernel_size", "n_centers", "lapse", "lapse_kind", "steps", "attribution", "attribution_causal"]
 EPOCH_COLUMNS = ["run", "epoch", "split", "file_trial"]
 SUMMARY_COLUMNS = ["run", "epoch", "split", "success", "n"]
-
-QKTD_REPLAY_TYPEERROR = pytest.mark.xfail(
-    strict=True,
-    raises=TypeError,
-    reason="replay FILE --decoder qktd: TypeError: QKTD.__init__() got an unexpected keyword argument 'decoder' "
-    "(app/cli/main.py _epoch_plan passes the 'decoder' name into the Q-KTD settings; decoder settings merge)",
-)
 
 
 # ------------------------------------------------------------------ the sources
@@ -148,24 +144,16 @@ LIVE_TAKES = frozenset({"--save", "--metrics", "--nwb"})
 STUDY_TAKES = frozenset({"--out"})
 
 
-def _known_failure(command: str, source: str, decoder: str) -> pytest.MarkDecorator | None:
-    """The combinations that fail today, each with its error (strict: a fix turns the test XPASS, a failure)."""
-    if command in ("replay", "replay-epochs") and decoder == DEFAULT_DECODER:
-        return QKTD_REPLAY_TYPEERROR
-    return None
-
-
 def _cases(accepted: bool) -> list:
     cases = []
     for command in COMMANDS:
         for source in command.sources:
-            for decoder in DECODER_NAMES:
+            for decoder in DECODERS:
                 for flag in OUTPUT_FLAGS:
                     if (flag in command.takes) != accepted:
                         continue
-                    known = _known_failure(command.name, source, decoder) if accepted else None
                     case_id = f"{command.name}-{source}-{decoder}-{flag.removeprefix('--')}"
-                    cases.append(pytest.param(command, source, decoder, flag, id=case_id, marks=known or ()))
+                    cases.append(pytest.param(command, source, decoder, flag, id=case_id))
     return cases
 
 
@@ -311,7 +299,7 @@ def test_an_output_flag_the_command_does_not_take_is_refused_in_one_line(
 
 
 @pytest.mark.parametrize("flag", sorted(set(OUTPUT_FLAGS) - LIVE_TAKES))
-@pytest.mark.parametrize("decoder", DECODER_NAMES)
+@pytest.mark.parametrize("decoder", DECODERS)
 def test_live_refuses_an_output_flag_it_does_not_take(
     decoder: str, flag: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture[str]
 ) -> None:
@@ -327,7 +315,7 @@ def test_study_refuses_an_output_flag_it_does_not_take(
     flag: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture[str]
 ) -> None:
     monkeypatch.chdir(tmp_path)
-    grid = f"decoder={','.join(DECODER_NAMES)}"
+    grid = f"decoder={','.join(DECODERS)}"
     argv = ["study", "run", "--scenario", SCENARIO, "--grid", grid, "--out", str(tmp_path / "study"), "--quiet"]
     code, _, err = invoke([*argv, flag, str(tmp_path / OUTPUT_NAMES[flag])], capfd)
     assert_refused(code, err, flag, tmp_path)
@@ -448,7 +436,7 @@ def _live_cases() -> list:
     return [
         pytest.param(source, decoder, flag, id=f"live-{source}-{decoder}-{flag.removeprefix('--')}")
         for source in LIVE_SOURCES
-        for decoder in DECODER_NAMES
+        for decoder in DECODERS
         for flag in sorted(LIVE_TAKES)
     ]
 
@@ -480,20 +468,13 @@ def test_live_writes_every_output_it_promises(
         assert flag == "--nwb" and output.stat().st_size > 0
         monkeypatch.chdir(tmp_path)
         replayed = tmp_path / "replayed.csv"
-        chosen = [] if decoder == DEFAULT_DECODER else ["--decoder", decoder]  # the default: no known TypeError
-        code, _, err = invoke(["replay", str(output), *chosen, "--headless", "--metrics", str(replayed)], capfd)
+        argv = ["replay", str(output), "--decoder", decoder, "--headless", "--metrics", str(replayed)]
+        code, _, err = invoke(argv, capfd)
         assert code == 0, err
         live_rows = read_table(pair.folder / OUTPUT_NAMES["--metrics"])
         assert [r["action"] for r in read_table(replayed)] == [r["action"] for r in live_rows]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=IndexError,
-    reason="live --nwb after a session whose every go cue was skipped (e.g. stream --recording of a MAT file coded 1, "
-    "2 with live's default --targets A,B): IndexError: index 0 is out of bounds for axis 0 with size 0, in "
-    "app/live/nwb.py spike_times_of_bins (no window edges)",
-)
 def test_the_live_nwb_spike_times_of_a_session_without_a_decided_trial() -> None:
     """The NWB of a live session none of whose trials was decided still holds its bins' spikes (no traceback)."""
     from app.live.nwb import spike_times_of_bins
@@ -511,7 +492,7 @@ def test_a_study_over_every_decoder_a_scenario_and_every_format(recordings: dict
 
     out = tmp_path / "study"
     sources = ["--scenario", SCENARIO, *(arg for name in FORMATS for arg in ("--recording", str(recordings[name])))]
-    argv = ["study", "run", *sources, "--grid", f"decoder={','.join(DECODER_NAMES)}", "--out", str(out)]
+    argv = ["study", "run", *sources, "--grid", f"decoder={','.join(DECODERS)}", "--out", str(out)]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}  # RERUN not off: the study writes study.rrd
     done = subprocess.run(
         [sys.executable, "-m", "app", *argv, "--workers", "2", "--quiet"],
@@ -521,10 +502,10 @@ def test_a_study_over_every_decoder_a_scenario_and_every_format(recordings: dict
     assert "Traceback" not in done.stderr, done.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["study"]
     runs = pq.read_table(out / "runs.parquet").to_pandas()
-    assert len(runs) == (1 + len(FORMATS)) * len(DECODER_NAMES)
+    assert len(runs) == (1 + len(FORMATS)) * len(DECODERS)
     assert (runs.status == "ok").all(), runs[runs.status != "ok"].error.tolist()
-    assert sorted(set(runs.decoder)) == sorted(DECODER_NAMES)
-    assert runs.groupby("source").decoder.nunique().eq(len(DECODER_NAMES)).all()
+    assert sorted(set(runs.decoder)) == sorted(DECODERS)
+    assert runs.groupby("source").decoder.nunique().eq(len(DECODERS)).all()
     expected = runs.source.map(lambda s: SCENARIO_TRIALS if s == SCENARIO else RECORDING_TRIALS)
     assert (runs.n_trials == expected).all()
     trials = pq.read_table(out / "trials.parquet").to_pandas()

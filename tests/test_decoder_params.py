@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import inspect
+import os
 import pickle
 import subprocess
 import sys
@@ -290,3 +291,55 @@ def test_a_registered_decoder_runs_on_ray_workers(toy, tmp_path: Path) -> None:
     assert (outcome.finished, outcome.failed) == (2, 0)
     runs = pd.read_parquet(StudyDir(tmp_path / "study").runs_path)
     assert runs["status"].tolist() == ["ok", "ok"]
+
+
+# ------------------------------------------------------------------ the toy through every command
+def test_a_registered_decoder_runs_through_every_command(toy, tmp_path: Path, monkeypatch, capsys) -> None:
+    """The toy decoder, registered in this file and nowhere else, through run, replay (one pass and epochs with a
+    held-out split), compare, report: each exits 0 and writes what it promises, naming the toy."""
+    monkeypatch.chdir(tmp_path)
+    data = write_npz(tmp_path / "s.npz", n=16)
+    toy_flags = ["--decoder", "toy", "--prior", "0.1", "--headless"]
+    assert main(["run", "--scenario", "paper-exp1", "--trials", "6", *toy_flags, "--metrics", "run.csv"]) == 0
+    assert main(["replay", str(data), *toy_flags, "--metrics", "replay.csv", "--save", "replay.rrd"]) == 0
+    epochs = ["--epochs", "2", "--test-fraction", "0.25", "--summary", "summary.csv", "--metrics", "epochs.csv"]
+    assert main(["replay", str(data), *toy_flags, *epochs]) == 0
+    assert main(["compare", "--decoders", "toy,qktd", "--recording", str(data), "--headless", "--out", "cmp"]) == 0
+    assert main(["report", "--replay", str(data), "--decoder", "toy", "--grid-size", "16", "--out", "fig"]) == 0
+    out = capsys.readouterr().out
+    assert "toy bias" in out  # the comparison's table names it by its declared label
+    run = pd.read_csv("run.csv")
+    assert len(run) == 6 and run.n_centers.isna().all()  # a decoder without centres: the column left empty
+    assert len(pd.read_csv("replay.csv")) == 16 and Path("replay.rrd").stat().st_size > 0
+    assert set(pd.read_csv("epochs.csv").split) == {"train", "test"} and len(pd.read_csv("summary.csv")) == 4
+    assert sorted(p.name for p in Path("cmp").iterdir() if p.suffix == ".csv") and any(Path("fig").glob("*fig3*"))
+
+
+@pytest.mark.slow
+def test_a_registered_decoder_decodes_a_live_stream(toy, tmp_path: Path, monkeypatch, capsys) -> None:
+    """The toy decides a live session (``rlbmi stream`` of a scenario in another process, LSL on loopback)."""
+    from app.live.config import write_machine_config
+
+    # liblsl reads its configuration once per process: the stream's process is given the one this process uses.
+    if "LSLAPICFG" not in os.environ and "pylsl" not in sys.modules:
+        config = write_machine_config(tmp_path / "lsl_api.cfg", session_id=f"rlbmi-toy-{tmp_path.name}")
+        monkeypatch.setenv("LSLAPICFG", str(config))
+    monkeypatch.chdir(tmp_path)
+    names = ["--neural", f"toy-n-{tmp_path.name}", "--markers", f"toy-m-{tmp_path.name}"]
+    actions = f"toy-a-{tmp_path.name}"
+    argv = ["live", *names, "--actions-out", actions, "--decoder", "toy", "--headless", "--connect-secs", "60"]
+    with open("stream.log", "w") as log:
+        stream = subprocess.Popen(
+            [sys.executable, "-m", "app", "stream", "--scenario", "paper-exp1", "--trials", "6", "--speed", "100",
+             *names, "--actions", actions, "--wait-secs", "60"],
+            stdout=subprocess.DEVNULL, stderr=log,
+        )  # fmt: skip
+        try:
+            assert main([*argv, "--metrics", "live.csv", "--nwb", "live.nwb", "--targets", "A,B"]) == 0
+            assert stream.wait(timeout=120) == 0, Path("stream.log").read_text()
+        finally:
+            if stream.poll() is None:
+                stream.kill()
+                stream.wait()
+    assert "6 trials decided, 0 skipped" in capsys.readouterr().out
+    assert len(pd.read_csv("live.csv")) == 6 and Path("live.nwb").stat().st_size > 0

@@ -27,7 +27,13 @@ earlier still when the free memory cannot hold a frame's images, see ``app.runs.
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse, but a usage error is one line (``rlbmi run: error: ...``), not the usage block."""
+    """argparse, but a usage error is one line (``rlbmi run: error: ...``), not the usage block; and a flag is
+    spelled whole (no abbreviations: ``--out`` on a command without it is refused as such, not read as a prefix of
+    ``--outcome-column``)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")

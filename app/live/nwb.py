@@ -53,7 +53,9 @@ def spike_times_of_bins(timestamps: np.ndarray, counts: np.ndarray, edges: np.nd
     n_bins = ts.shape[0]
     edges = np.sort(np.asarray(edges, dtype=np.float64))
     below = np.searchsorted(edges, ts, side="left") - 1  # the nearest edge strictly below each bin end
-    gap_edge = np.where(below >= 0, ts - edges[np.maximum(below, 0)], np.inf)
+    gap_edge = np.full(n_bins, np.inf)  # no edge below (or none at all: a session without a decided trial)
+    has_edge = below >= 0
+    gap_edge[has_edge] = ts[has_edge] - edges[below[has_edge]]
     gap_bin = np.empty(n_bins)
     gap_bin[:1] = np.inf
     gap_bin[1:] = np.diff(ts)
