@@ -1,4 +1,5 @@
-"""Start-up time of the command line: ``rlbmi --help``, ``rlbmi run --help`` and ``rlbmi scenarios``.
+"""Start-up time of the command line (``rlbmi --help``, ``rlbmi run --help``, ``rlbmi scenarios``) and of reading
+a recording (``app.recordings.load_recording`` of a 40-trial NPZ file, imports included).
 
     python benchmarks/cli_startup.py [--runs 9]
 
@@ -14,6 +15,7 @@ import os
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -23,7 +25,9 @@ COMMANDS = {
     "rlbmi --help": ["-m", "app", "--help"],
     "rlbmi run --help": ["-m", "app", "run", "--help"],
     "rlbmi scenarios": ["-m", "app", "scenarios"],
+    "read an NPZ file": ["-c", "import sys; from app.recordings import load_recording; load_recording(sys.argv[1])"],
 }
+"""Each command's arguments after the interpreter (the NPZ file's path is appended to the last one's)."""
 TARGET_SECS = 0.5
 
 
@@ -38,6 +42,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=9, help="runs per command (default 9)")
     args = parser.parse_args()
+    folder = tempfile.TemporaryDirectory()
+    npz = Path(folder.name) / "session.npz"
+    import numpy as np  # (the benchmark's own process: the commands' start-ups are measured in their own)
+
+    rng = np.random.default_rng(0)
+    np.savez(npz, states=rng.poisson(10.0, (40, 14)).astype(np.float64), targets=np.array(["A", "B"] * 20))
+    COMMANDS["read an NPZ file"] = [*COMMANDS["read an NPZ file"], str(npz)]
     times: dict[str, list[float]] = {name: [] for name in COMMANDS}
     _wall_secs(COMMANDS["rlbmi scenarios"])  # warm the file cache and the bytecode once
     for _ in range(args.runs):
