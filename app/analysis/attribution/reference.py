@@ -135,15 +135,15 @@ through its ``trials`` records).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
-from enum import StrEnum
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from functools import cache
 from statistics import NormalDist
 from typing import Any, Protocol
 
 import numpy as np
 
+from app.analysis.attribution.verdict import DECODER, FORMS, MIN_STATES_PER_TARGET, USER, TrialAttribution
 from checks import check_choice, check_int, check_real
 
 
@@ -166,19 +166,11 @@ class Session(Protocol):
 
 
 __all__ = [
-    "ATTRIBUTIONS",
-    "DECODER",
-    "EVIDENCE",
-    "FORMS",
     "REFERENCE_WINDOW_TRIALS",
-    "USER",
-    "Attribution",
-    "AttributionScore",
     "CausalAttributor",
     "PerformanceSeries",
     "SessionAttribution",
     "TargetModel",
-    "TrialAttribution",
     "attribute_failures",
     "attribute_session",
     "attribute_state",
@@ -186,7 +178,6 @@ __all__ = [
     "ledoit_wolf_covariance",
     "performance_series",
     "reference_attribute_failures",
-    "score_attributions",
     "separability",
     "separability_series",
     "session_arrays",
@@ -194,26 +185,6 @@ __all__ = [
 ]
 
 
-class Attribution(StrEnum):
-    """Who failed a trial. A ``StrEnum``: members compare equal to, and write as, "user" and "decoder"."""
-
-    USER = "user"
-    """The subject's state points elsewhere (another target, or none)."""
-    DECODER = "decoder"
-    """The state is typical of its target: the decoder had not learned it (also the call while undetermined)."""
-
-
-USER = Attribution.USER
-"""The subject's state points elsewhere (another target, or none)."""
-DECODER = Attribution.DECODER
-"""The state is typical of its target: the decoder had not learned it."""
-ATTRIBUTIONS = (USER, DECODER)
-FORMS = ("hindsight", "causal")
-"""hindsight: every other trial of the session is a reference; causal: only the trials before."""
-EVIDENCE = ("other_target", "no_target", "own_target", "too_few_states")
-"""What the state looks like: the likeliest of the three pointing hypotheses, or too few references to tell."""
-
-MIN_STATES_PER_TARGET = 3
 TIME_CONSTANT_TRIALS = 30.0
 TRIM_ITERATIONS = 3
 MIN_SPREAD = 0.05
@@ -494,56 +465,6 @@ def fit_target_model(
     return TargetModel(modelled, means, covariance, precision, z, numbers, kept, tau)
 
 
-# --------------------------------------------------------------------------- one trial
-@dataclass(frozen=True)
-class TrialAttribution:
-    """The attribution of one failed trial."""
-
-    trial: int
-    """Trial number (from 1, the paper's Fig. 2 axis)."""
-    target: int
-    """Assigned target index."""
-    form: str
-    """"hindsight" or "causal" (see ``FORMS``)."""
-    attribution: Attribution
-    """``USER`` or ``DECODER``."""
-    p_user: float
-    """Posterior probability that the failure is the user's, in [0, 1] (0.5 when undetermined)."""
-    confidence: float
-    """Posterior probability of ``attribution``: max(p_user, 1 - p_user), in [0.5, 1]."""
-    determined: bool
-    """False while too few reference states exist: then ``DECODER`` with p_user = confidence = 0.5."""
-    evidence: str
-    """The likeliest hypothesis for the state: "own_target", "no_target", "other_target" (or "too_few_states")."""
-    pointing: float
-    """u = z / m(t): 1 = typical of its target, 0 = no preference, -1 = typical of the competitor (NaN if
-    undetermined)."""
-    competitor: int
-    """The target the state points to most among the others (-1 if undetermined)."""
-    n_references: int
-    """Reference states the model was fitted on."""
-
-    @property
-    def is_user(self) -> bool:
-        return self.attribution == USER
-
-
-def _undetermined(trial: int, target: int, form: str, n_references: int) -> TrialAttribution:
-    return TrialAttribution(
-        trial=trial,
-        target=target,
-        form=form,
-        attribution=DECODER,
-        p_user=0.5,
-        confidence=0.5,
-        determined=False,
-        evidence="too_few_states",
-        pointing=math.nan,
-        competitor=-1,
-        n_references=n_references,
-    )
-
-
 def attribute_state(
     state: Any,
     target: int,
@@ -656,6 +577,22 @@ def _verdict(
         pointing=u,
         competitor=competitor,
         n_references=n_refs,
+    )
+
+
+def _undetermined(trial: int, target: int, form: str, n_references: int) -> TrialAttribution:
+    return TrialAttribution(
+        trial=trial,
+        target=target,
+        form=form,
+        attribution=DECODER,
+        p_user=0.5,
+        confidence=0.5,
+        determined=False,
+        evidence="too_few_states",
+        pointing=math.nan,
+        competitor=-1,
+        n_references=n_references,
     )
 
 
@@ -1606,100 +1543,4 @@ def session_performance(
     chosen = None if attribution is None else attribution.of(form)
     return performance_series(
         states, targets, success, attributions=chosen, form=form, trials=numbers, window_trials=window_trials
-    )
-
-
-# --------------------------------------------------------------------------- validation
-@dataclass(frozen=True, eq=False)
-class AttributionScore:
-    """Predicted ``user`` against the ground-truth lapse, over failed trials (positive class: user)."""
-
-    form: str
-    true_user: int
-    """Lapse failures called user."""
-    false_decoder: int
-    """Lapse failures called decoder."""
-    true_decoder: int
-    """Engaged failures called decoder."""
-    false_user: int
-    """Engaged failures called user."""
-    undetermined: int
-    """Failures with too few references (called decoder, confidence 0.5)."""
-    p_user: np.ndarray = field(repr=False)
-    """(n_failures,) p_user of each failure scored."""
-    lapse: np.ndarray = field(repr=False)
-    """(n_failures,) bool, its ground truth."""
-
-    @property
-    def n_failures(self) -> int:
-        return self.true_user + self.false_decoder + self.true_decoder + self.false_user
-
-    @property
-    def n_lapse_failures(self) -> int:
-        return self.true_user + self.false_decoder
-
-    @property
-    def n_engaged_failures(self) -> int:
-        return self.true_decoder + self.false_user
-
-    @property
-    def sensitivity(self) -> float:
-        """Share of lapse failures called user (NaN when none)."""
-        n = self.n_lapse_failures
-        return self.true_user / n if n else math.nan
-
-    @property
-    def specificity(self) -> float:
-        """Share of engaged failures called decoder (NaN when none)."""
-        n = self.n_engaged_failures
-        return self.true_decoder / n if n else math.nan
-
-    @property
-    def balanced_accuracy(self) -> float:
-        """Mean of sensitivity and specificity (either alone when the other is undefined)."""
-        values = [v for v in (self.sensitivity, self.specificity) if not math.isnan(v)]
-        return float(np.mean(values)) if values else math.nan
-
-    @property
-    def brier(self) -> float:
-        """Mean squared error of p_user against the lapse (0 = perfect, 0.25 = always 0.5)."""
-        return float(np.mean((self.p_user - self.lapse) ** 2)) if self.p_user.size else math.nan
-
-    def __add__(self, other: AttributionScore) -> AttributionScore:
-        if other.form != self.form:
-            raise ValueError(f"cannot pool a {self.form} score with a {other.form} one")
-        return AttributionScore(
-            form=self.form,
-            true_user=self.true_user + other.true_user,
-            false_decoder=self.false_decoder + other.false_decoder,
-            true_decoder=self.true_decoder + other.true_decoder,
-            false_user=self.false_user + other.false_user,
-            undetermined=self.undetermined + other.undetermined,
-            p_user=np.concatenate([self.p_user, other.p_user]),
-            lapse=np.concatenate([self.lapse, other.lapse]),
-        )
-
-
-def score_attributions(
-    attributions: Iterable[TrialAttribution], lapse: Mapping[int, bool], *, form: str
-) -> AttributionScore:
-    """Score ``attributions`` (one form) against ``lapse`` (ground truth by trial number)."""
-    form = _check_form(form)
-    chosen = list(attributions)
-    if any(a.form != form for a in chosen):
-        raise ValueError(f"every attribution scored must be of form {form!r}")
-    missing = [a.trial for a in chosen if a.trial not in lapse]
-    if missing:
-        raise ValueError(f"no ground-truth lapse for trial(s) {missing[:5]}")
-    truth = np.array([bool(lapse[a.trial]) for a in chosen], dtype=bool)
-    called = np.array([a.is_user for a in chosen], dtype=bool)
-    return AttributionScore(
-        form=form,
-        true_user=int(np.count_nonzero(called & truth)),
-        false_decoder=int(np.count_nonzero(~called & truth)),
-        true_decoder=int(np.count_nonzero(~called & ~truth)),
-        false_user=int(np.count_nonzero(called & ~truth)),
-        undetermined=sum(not a.determined for a in chosen),
-        p_user=np.array([a.p_user for a in chosen], dtype=np.float64),
-        lapse=truth,
     )

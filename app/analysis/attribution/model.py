@@ -1,0 +1,175 @@
+"""The generative model of a session's states: a time-varying mixture with label noise.
+
+Trial t has an assigned target y_t, an outcome s_t (success or failure) and a state x_t (d units). A latent
+class c_t says what the subject did: its assigned target (engaged), another target j (a wrong-target lapse) or
+no target (disengaged):
+
+    P(c_t = y_t | s_t)      = 1 - eps(s_t)
+    P(c_t = j   | s_t)      = eps(s_t) * omega / (K - 1)        j != y_t
+    P(c_t = none | s_t)     = eps(s_t) * (1 - omega)
+    x_t | c_t = j           ~ N(mu_j(t), Sigma * (1 + 1 / n_j(t)))
+    x_t | c_t = none        ~ N(mu_none, lam * Sigma)            lam >= 1
+
+This is classification with label noise (the assigned target is a noisy label of the class: Lawrence & Schoelkopf
+2001, ICML; Frenay & Verleysen 2014, IEEE TNNLS) with an extra class for states of no target, as the robust
+mixture discriminant analysis of Bouveyron & Girard (2009, Pattern Recognition) models label noise by a mixture
+fitted by EM. The lapse rate depends on the outcome (a lapse mostly fails: eps(failure) >> eps(success)), fitted.
+``p_user`` of a failed trial is the posterior P(c_t != y_t | x_t, y_t, s_t).
+
+Moving targets (co-adaptation, drift, reorganization): mu_j(t) is the responsibility-weighted mean of the states
+of class j with time weights exp(-|t' - t| / tau) (a local-likelihood M-step), never counting x_t itself
+(leave-one-out, exact); n_j(t) is the effective number of those states, and the factor (1 + 1 / n_j(t)) makes the
+density of x_t the predictive one of a state not in the mean. The within-class covariance Sigma is fitted to those
+leave-one-out residuals, each divided by sqrt(1 + 1 / n_j): the covariance of a new state about an estimated mean.
+
+Covariance structure (``Covariance``): Sigma = S^1/2 C S^1/2, S the per-unit variances and C their correlation
+modelled as a rank-q factor part plus an isotropic rest (probabilistic PCA of the correlation: the q largest
+eigenvalues kept, the others replaced by their mean). q = 0 is the diagonal model; q = d - 1 is (nearly) the full
+sample covariance. q is chosen by the model, not by a constant: the held-out log-likelihood of the residuals of
+odd trials under the fit of even ones and vice versa (``select_rank``), from the two folds' scatter matrices
+alone (sufficient statistics: no residual is kept).
+
+Assumptions: Gaussian states given the class (Poisson counts over 2 s are near it at rates of a few Hz and up);
+one covariance shared by all classes and by the session (shared gain fluctuations are its low-rank part); a
+disengaged state is a wide Gaussian around one mean (it may point anywhere, lam times the within-class spread);
+targets move slowly against tau (30 trials). Validation: ``benchmarks/attribution.py`` (docs/attribution.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Covariance", "Scatter", "component_logpdf", "select_rank"]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+_VARIANCE_FLOOR = 1e-6
+"""Per-unit variance floor, relative to the mean variance (a silent unit has none)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Covariance:
+    """Sigma = S^1/2 (U diag(l) U' + noise (I - U U')) S^1/2, l the q largest eigenvalues of the correlation."""
+
+    scale: np.ndarray
+    """(d,) per-unit standard deviations, S^1/2."""
+    basis: np.ndarray
+    """(d, q) the leading eigenvectors U of the correlation."""
+    shrink: np.ndarray
+    """(q,) 1 - noise / l_i: the inverse is (I - U diag(shrink) U') / noise in the standardized units."""
+    noise: float
+    """The isotropic rest: the mean of the other d - q eigenvalues."""
+    logdet: float
+    """log det Sigma."""
+
+    @property
+    def rank(self) -> int:
+        return self.basis.shape[1]
+
+    def mahalanobis(self, residuals: np.ndarray) -> np.ndarray:
+        """r' Sigma^-1 r of each row of ``residuals`` (..., d): O(d q) per row (Woodbury)."""
+        z = residuals / self.scale
+        p = z @ self.basis
+        return (np.einsum("...i,...i->...", z, z) - (p * p) @ self.shrink) / self.noise
+
+    def trace_with(self, scatter: np.ndarray) -> float:
+        """tr(Sigma^-1 M) of a scatter matrix M (d, d): the quadratic form summed over the rows behind M."""
+        z = scatter / np.outer(self.scale, self.scale)
+        projected = np.einsum("ij,ik,kj->j", self.basis, z, self.basis)
+        return float((np.trace(z) - projected @ self.shrink) / self.noise)
+
+
+def fit_covariance(scatter: np.ndarray, weight: float, rank: int) -> Covariance:
+    """The rank-``rank`` structured covariance of a weighted scatter matrix (sum of w r r', total weight ``weight``)."""
+    d = scatter.shape[0]
+    variance = np.diagonal(scatter) / weight
+    variance = np.maximum(variance, _VARIANCE_FLOOR * max(float(variance.mean()), 1e-12))
+    scale = np.sqrt(variance)
+    correlation = scatter / weight / np.outer(scale, scale)
+    rank = min(rank, d - 1)
+    if rank > 0:
+        values, vectors = np.linalg.eigh(correlation)
+        values, vectors = values[::-1], vectors[:, ::-1]
+        noise = max(float(values[rank:].mean()), 1e-6)
+        top = np.maximum(values[:rank], noise)
+        basis, shrink = vectors[:, :rank], 1.0 - noise / top
+        logdet_c = float(np.log(top).sum()) + (d - rank) * math.log(noise)
+    else:
+        noise = max(float(np.trace(correlation)) / d, 1e-6)
+        basis, shrink, logdet_c = np.zeros((d, 0)), np.zeros(0), d * math.log(noise)
+    return Covariance(scale, basis, shrink, noise, float(np.log(variance).sum()) + logdet_c)
+
+
+def candidate_ranks(d: int) -> list[int]:
+    """0 (diagonal), then 1, 2, 4, ... below d: the structures ``select_rank`` compares."""
+    ranks, q = [0], 1
+    while q < d:
+        ranks.append(q)
+        q *= 2
+    if d > 1 and ranks[-1] != d - 1:
+        ranks.append(d - 1)
+    return ranks
+
+
+@dataclass
+class Scatter:
+    """The weighted scatter of residuals in two folds (trials of even and odd index): enough for the fit of any
+    rank and for the held-out likelihood of each fold under the other's fit."""
+
+    scatter: np.ndarray
+    """(2, d, d) sum of w r r' per fold."""
+    weight: np.ndarray
+    """(2,) sum of w per fold."""
+
+    @classmethod
+    def empty(cls, d: int) -> Scatter:
+        return cls(np.zeros((2, d, d)), np.zeros(2))
+
+    @classmethod
+    def of(cls, residuals: np.ndarray, weights: np.ndarray, folds: np.ndarray) -> Scatter:
+        d = residuals.shape[1]
+        out = cls.empty(d)
+        for f in (0, 1):
+            rows = folds == f
+            r, w = residuals[rows], weights[rows]
+            out.scatter[f] = (r * w[:, None]).T @ r
+            out.weight[f] = w.sum()
+        return out
+
+    def decay(self, factor: float) -> None:
+        self.scatter *= factor
+        self.weight *= factor
+
+    def add(self, residual: np.ndarray, weight: float, fold: int) -> None:
+        self.scatter[fold] += weight * np.outer(residual, residual)
+        self.weight[fold] += weight
+
+    def fit(self, rank: int) -> Covariance:
+        return fit_covariance(self.scatter.sum(axis=0), float(self.weight.sum()), rank)
+
+
+def select_rank(scatter: Scatter) -> int:
+    """The rank of the correlation's factor part with the largest held-out log-likelihood (two folds, each fitted
+    on the other); 0 (diagonal) while a fold has too little weight to fit anything."""
+    d = scatter.scatter.shape[1]
+    if scatter.weight.min() < 4.0:
+        return 0
+    best, best_score = 0, -math.inf
+    for rank in candidate_ranks(d):
+        score = 0.0
+        for f in (0, 1):
+            fit = fit_covariance(scatter.scatter[1 - f], float(scatter.weight[1 - f]), rank)
+            score -= 0.5 * (scatter.weight[f] * fit.logdet + fit.trace_with(scatter.scatter[f]))
+        if score > best_score:
+            best, best_score = rank, score
+    return best
+
+
+def component_logpdf(covariance: Covariance, residuals: np.ndarray, inflation: np.ndarray) -> np.ndarray:
+    """log N(r; 0, inflation * Sigma) of residuals (..., d) with per-row (broadcast) inflation factors."""
+    d = residuals.shape[-1]
+    return -0.5 * (
+        covariance.mahalanobis(residuals) / inflation + covariance.logdet + d * (np.log(inflation) + _LOG_2PI)
+    )
