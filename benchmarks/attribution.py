@@ -1,13 +1,15 @@
 """How often the attribution of failures (app.analysis.attribution) is right, against the simulator's ground truth.
 
-    python benchmarks/attribution.py [--scenario lapses near-targets] [--seeds 10] [--first-seed 0] [--compare]
+    python benchmarks/attribution.py [--scenario ...] [--seeds 20] [--first-seed 10] [--method reference mixture]
+                                     [--figures DIR] [--compare]
 
-Prints, per seed and pooled, the failed trials, how many were lapses (the subject's: ``user``) and engaged
-(the decoder's), each form's confusion counts and balanced accuracy of ``user`` against the lapse, and the
-calibration of the confidence (reliability by bin and the Brier score). Targets on ``lapses`` and
-``near-targets``, 10 seeds: balanced accuracy >= 0.95 in hindsight, >= 0.85 causal. ``--compare`` also scores
-the batch form the incremental attribution replaced (``reference_attribute_failures``) on the same sessions and
-prints both balanced accuracies side by side (within 0.01, or above).
+Prints, per scenario, method and form, the failed trials, how many were lapses (the subject's: ``user``) and
+engaged (the decoder's), the confusion counts and balanced accuracy of ``user`` against the lapse, the expected
+calibration error of ``p_user`` (10 bins) and the Brier score, and writes a reliability diagram per scenario and
+method (``--figures``, PNG: matplotlib Figure on an Agg canvas). Targets (issue 22, seeds 10-29, not tuned on):
+ECE <= 0.05 everywhere; the cortex family >= 0.95 hindsight / >= 0.90 causal balanced accuracy; no loss against
+the reference on ``lapses``, ``near-targets`` and ``reorganization``. ``--compare`` also scores the batch form the
+incremental reference replaced (``reference_attribute_failures``).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 import numpy as np  # noqa: E402
 
-from app.analysis.attribution import FORMS, AttributionScore  # noqa: E402
+from app.analysis.attribution import FORMS, METHODS, AttributionScore, reliability_figure  # noqa: E402
 from app.experiment.scenarios import SCENARIOS  # noqa: E402
 from app.experiment.threads import apply_thread_policy  # noqa: E402
 from app.experiment.validation import VALIDATION_SCENARIOS, validate  # noqa: E402
@@ -49,37 +51,47 @@ def reliability(score: AttributionScore) -> list[str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", nargs="+", default=list(VALIDATION_SCENARIOS), choices=list(SCENARIOS))
-    parser.add_argument("--seeds", type=int, default=10)
-    parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--first-seed", type=int, default=10)
+    parser.add_argument("--method", nargs="+", default=list(METHODS), choices=list(METHODS))
+    parser.add_argument("--figures", type=Path, default=None, help="folder for the reliability diagrams (PNG)")
     parser.add_argument("--compare", action="store_true", help="also score the batch form (the reference)")
     args = parser.parse_args()
     apply_thread_policy(n_units=1, n_centers=1)
     summary = []
     for name in args.scenario:
-        summary.append(report(name, args))
-    print("\nbalanced accuracy (hindsight / causal; targets >= 0.95 / >= 0.85):")
+        for method in args.method:
+            summary.append(report(name, method, args))
+    print(f"\nseeds {args.first_seed}-{args.first_seed + args.seeds - 1}: balanced accuracy (ECE), hindsight / causal:")
     for line in summary:
         print("  " + line)
 
 
-def report(name: str, args: argparse.Namespace) -> str:
-    """Print one scenario's validation; return its one-line summary."""
+def report(name: str, method: str, args: argparse.Namespace) -> str:
+    """Print one scenario's validation by ``method``, write its reliability diagram; return its one-line summary."""
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     start = time.perf_counter()
-    result = validate(SCENARIOS[name], seeds)
+    result = validate(SCENARIOS[name], seeds, method=method)
     elapsed = time.perf_counter() - start
-    print(result.table())
+    print(f"method {method}: " + result.table())
     for form in FORMS:
         score = result.pooled[form]
         print(
             f"\n{form}: balanced accuracy {score.balanced_accuracy:.3f} (sensitivity {score.sensitivity:.3f}, "
-            f"specificity {score.specificity:.3f}), Brier {score.brier:.4f}; "
+            f"specificity {score.specificity:.3f}), ECE {score.ece:.3f}, Brier {score.brier:.4f}; "
             f"{score.n_lapse_failures} lapse failures, {score.n_engaged_failures} engaged failures, "
             f"{score.undetermined} undetermined"
         )
         print("\n".join(reliability(score)))
     print(f"\n{elapsed:.1f} s for {args.seeds} seeds (sessions and attribution)\n")
-    line = f"{name}: " + " / ".join(f"{result.pooled[form].balanced_accuracy:.3f}" for form in FORMS)
+    if args.figures is not None:
+        args.figures.mkdir(parents=True, exist_ok=True)
+        curves = {form: (result.pooled[form].p_user, result.pooled[form].lapse) for form in FORMS}
+        figure = reliability_figure(curves, title=f"{name}, {method}, seeds {seeds.start}-{seeds.stop - 1}")
+        figure.savefig(args.figures / f"reliability-{name}-{method}.png", dpi=100)
+    line = f"{name:<18} {method:<9}: " + " / ".join(
+        f"{result.pooled[form].balanced_accuracy:.3f} ({result.pooled[form].ece:.3f})" for form in FORMS
+    )
     if args.compare:
         batch = validate(SCENARIOS[name], seeds, reference=True)
         line += " (batch form: " + " / ".join(f"{batch.pooled[form].balanced_accuracy:.3f}" for form in FORMS) + ")"

@@ -93,6 +93,10 @@ class PopulationConfig:
     max_rate_hz: float = 500.0
     """Ceiling of the state (the observation space's high), Hz, > 0; rates above it are clipped. Default 500 Hz,
     about the limit a 2 ms refractory period allows; no realistic setting reaches it."""
+    shared_gain_sd: float = 0.0
+    """Standard deviation of the log of a gain shared by every channel, drawn anew for each decode window (mean 1:
+    exp(sd N(0, 1) - sd^2 / 2)), >= 0: the population-wide excitability fluctuations of cortex (the modulated
+    Poisson model of Goris, Movshon & Simoncelli 2014, whose gain is shared across neurons). Default 0 (none)."""
     target_angles_rad: tuple[float, ...] | None = None
     """The direction (rad) the tuning associates with each target, in target order, where a state is tuned to a
     target (the two-target task's window; center-out tunes to the direction from the hand to the target and
@@ -107,6 +111,7 @@ class PopulationConfig:
             _require(getattr(self, name) >= 0.0, name, getattr(self, name), ">= 0")
         _share("untuned_share", self.untuned_share)
         _share("silent_share", self.silent_share)
+        _require(self.shared_gain_sd >= 0.0, "shared_gain_sd", self.shared_gain_sd, ">= 0")
         _require(self.fano_factor >= 1.0, "fano_factor", self.fano_factor, ">= 1 (1 = Poisson)")
         if self.target_angles_rad is not None:
             angles = self.target_angles_rad
@@ -493,6 +498,7 @@ class Subject:
         self._tuning_rng, self._lapse_rng, self._drift_rng, self._spike_rng = generator.spawn(4)
         # A fifth stream, spawned after the others so that they are unchanged: the disengaged directions.
         (self._direction_rng,) = generator.spawn(1)
+        (self._gain_rng,) = generator.spawn(1)  # a sixth, likewise: the shared gain fluctuations
 
         pop = self.config.population
         n = pop.n_neurons
@@ -664,6 +670,9 @@ class Subject:
             raise ValueError(f"window_secs must be > 0, got {window_secs}")
         pop = self.config.population
         mean_counts = self.expected_rates_hz(direction_rad) * window_secs
+        if pop.shared_gain_sd > 0.0:
+            sd = pop.shared_gain_sd
+            mean_counts *= math.exp(sd * float(self._gain_rng.standard_normal()) - 0.5 * sd * sd)
         if pop.fano_factor > 1.0:
             extra = pop.fano_factor - 1.0
             # Gamma(shape=mu/extra, scale=extra) has mean mu and variance extra*mu: counts get variance F*mu.

@@ -111,6 +111,31 @@ _PAPER_POPULATION = PopulationConfig(
     n_neurons=14, baseline_rate_hz=10.0, modulation_depth_hz=14.0, untuned_share=0.25, fano_factor=1.3
 )
 
+# Cortex-like recordings (issue 22): 98 sorted units of heterogeneous Poisson cosine tuning (random preferred
+# directions and depths, low baselines, a third untuned), a gain shared by the population that fluctuates from trial
+# to trial, targets 45 degrees apart and lapses in runs (of 3 trials on average), half toward another target, half
+# disengaged toward a direction at least 45 degrees from every target.
+_CORTEX_POPULATION = PopulationConfig(
+    n_neurons=98,
+    baseline_rate_hz=4.0,
+    baseline_spread_hz=3.0,
+    modulation_depth_hz=5.0,
+    depth_spread_hz=3.0,
+    untuned_share=0.3,
+    fano_factor=1.0,
+    shared_gain_sd=0.2,
+)
+_CORTEX_LAPSES = LapseConfig(
+    rate=0.15,
+    mean_run_trials=3.0,
+    wrong_target_share=0.5,
+    engaged_from_start=3,
+    disengaged_tuned=True,
+    disengaged_margin_rad=math.radians(45.0),
+)
+CORTEX_SCENARIOS = ("cortex-two-target", "cortex-center-out")
+"""The cortex-like family: the attribution's hard case (``app.experiment.validation``)."""
+
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in (
@@ -193,6 +218,40 @@ SCENARIOS: dict[str, Scenario] = {
                     disengaged_margin_rad=math.radians(45.0),
                 ),
             ),
+        ),
+        Scenario(
+            name="cortex-two-target",
+            summary="200 trials, 98 cortex-like Poisson units, two targets 45 degrees apart, lapses in runs of ~3",
+            purpose=(
+                "The attribution's hard case on the paper's task: heterogeneous Poisson cosine tuning (low baselines, "
+                "a third untuned, a shared gain that fluctuates per trial), targets 45 degrees apart and ~15% lapses "
+                "clustered in runs of ~3 (half toward the other target, half disengaged elsewhere)."
+            ),
+            n_trials=200,
+            subject=SubjectConfig(
+                population=dataclasses.replace(
+                    _CORTEX_POPULATION, target_angles_rad=(math.radians(112.5), math.radians(67.5))
+                ),
+                lapses=_CORTEX_LAPSES,
+            ),
+        ),
+        Scenario(
+            name="cortex-center-out",
+            summary="300 trials of 8-target center-out (45 degrees apart), 98 cortex-like Poisson units, lapses in runs",
+            purpose=(
+                "The attribution's hard case on center-out reaching: 8 targets 45 degrees apart, the cortex-like "
+                "population of cortex-two-target, ~15% lapses in runs of ~3 (half toward another target, half the untuned "
+                "baseline); the state judged is a trial's first."
+            ),
+            task="center-out",
+            n_trials=300,
+            n_targets=8,
+            max_steps=12,
+            # 8 targets leave no direction 45 degrees from all: a disengaged state is the untuned baseline here.
+            subject=SubjectConfig(
+                population=_CORTEX_POPULATION, lapses=dataclasses.replace(_CORTEX_LAPSES, disengaged_tuned=False)
+            ),
+            decoder={**PAPER_DECODER, "discount": 0.9, "trace_decay": 0.5, "epsilon": 0.05},
         ),
         Scenario(
             name="center-out-4",

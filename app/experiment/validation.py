@@ -7,7 +7,9 @@ from dataclasses import dataclass
 
 from app.analysis.attribution import (
     FORMS,
+    METHODS,
     AttributionScore,
+    attribute_failures,
     attribute_session,
     reference_attribute_failures,
     score_attributions,
@@ -16,9 +18,10 @@ from app.analysis.attribution import (
 from app.experiment.loop import SessionCache, run_session
 from app.experiment.scenarios import Scenario
 
-VALIDATION_SCENARIOS = ("lapses", "near-targets")
+VALIDATION_SCENARIOS = ("lapses", "near-targets", "reorganization", "cortex-two-target", "cortex-center-out")
 """The scenarios the attribution is validated on (``benchmarks/attribution.py``): lapses of both kinds on the
-paper's two targets, and the same on two targets 40 degrees apart."""
+paper's two targets, the same on two targets 40 degrees apart, half the inputs lost at trial 60, and the
+cortex-like family (98 Poisson units, targets 45 degrees apart, shared gain fluctuations, lapses in runs)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,16 +58,21 @@ class Validation:
         lines.append(row("pooled", self.pooled))
         lines.append(
             "TU/FD: lapse failures called user/decoder; TD/FU: engaged failures called decoder/user; "
-            "und: undetermined (too few states, called decoder); BA: balanced accuracy of user vs lapse"
+            "und: undetermined (too few states, or p_user near 0.5); BA: balanced accuracy of user vs lapse"
         )
         return "\n".join(lines)
 
 
-def validate(scenario: Scenario, seeds: Iterable[int], *, reference: bool = False) -> Validation:
+def validate(
+    scenario: Scenario, seeds: Iterable[int], *, reference: bool = False, method: str | None = None
+) -> Validation:
     """Run ``scenario`` for each seed and score both forms of the attribution against the lapses.
 
     ``reference``: score the batch form (``reference_attribute_failures``) instead of the incremental one.
+    ``method``: one of ``METHODS`` (None: the app's default).
     """
+    if method is not None and method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
 
     seeds = tuple(int(s) for s in seeds)
     if not seeds:
@@ -78,6 +86,12 @@ def validate(scenario: Scenario, seeds: Iterable[int], *, reference: bool = Fals
                 states, targets, success, numbers = session_arrays(session)
                 chosen = {
                     form: reference_attribute_failures(states, targets, success, form=form, trials=numbers)
+                    for form in FORMS
+                }
+            elif method is not None:
+                states, targets, success, numbers = session_arrays(session)
+                chosen = {
+                    form: attribute_failures(states, targets, success, form=form, trials=numbers, method=method)
                     for form in FORMS
                 }
             else:

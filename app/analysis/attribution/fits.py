@@ -113,18 +113,34 @@ def _normalize(log_joint: np.ndarray) -> np.ndarray:
 def hindsight_posteriors(
     states: np.ndarray, targets: np.ndarray, success: np.ndarray, *, tau: float, min_states: int
 ) -> Posterior:
-    """EM of the whole session (module docstring); the posteriors of every trial, each left out of its means."""
-    x = states
-    n, d = x.shape
+    """EM of the whole session (module docstring); the posteriors of every trial, each left out of its means.
+
+    Two starts, the labels taken as true and one online pass (``CausalMixture``); the fit of the larger marginal
+    likelihood is kept (EM finds a local maximum: lapses masked by a covariance they widened, or an online pass's
+    early mistakes kept)."""
     k = int(targets.max()) + 1
+    label_start = np.zeros((len(states), k + 1))
+    label_start[np.arange(len(states)), targets] = 1.0
+    online = _online_start(states, targets, success, k, tau=tau, min_states=min_states)
+    fits = [_em(states, targets, success, start, tau=tau) for start in (label_start, online)]
+    post, log_likelihood, _ = max(fits, key=lambda fit: fit[2])
+    labels = np.bincount(targets, minlength=k)
+    own = labels[targets] - 1
+    enough = (own >= min_states) & ((labels >= min_states).sum() - (labels[targets] >= min_states) >= 1)
+    return Posterior(post, log_likelihood, targets, enough)
+
+
+def _em(
+    x: np.ndarray, targets: np.ndarray, success: np.ndarray, post: np.ndarray, *, tau: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """(posteriors, log-likelihoods, marginal log-likelihood) of ``EM_ITERATIONS`` from the posteriors ``post``."""
+    n, d = x.shape
+    k = post.shape[1] - 1
     decay = math.exp(-1.0 / tau)
-    post = np.zeros((n, k + 1))
-    post[np.arange(n), targets] = 1.0
     folds = np.arange(n) % 2
     grand = x.mean(axis=0)
     eps, omega = _rates(post, targets, success)
     rank = None
-    labels = np.bincount(targets, minlength=k)
     for iteration in range(EM_ITERATIONS):
         weights = post[:, :k]
         counts = _two_sided(weights, decay) + MEAN_PRIOR_STATES
@@ -139,19 +155,34 @@ def hindsight_posteriors(
             rank = select_rank(scatter)
         covariance = scatter.fit(rank)
         r0 = post[:, k]
-        none_mean = ((r0 @ x) - r0[:, None] * x + MEAN_PRIOR_STATES * grand) / (r0.sum() - r0 + MEAN_PRIOR_STATES)[
-            :, None
-        ]
-        none_maha = covariance.mahalanobis(x - none_mean)
-        lam = _lambda(float(r0 @ none_maha), float(r0.sum()), d)
+        left_out = (r0.sum() - r0 + MEAN_PRIOR_STATES)[:, None]
+        none_mean = ((r0 @ x) - r0[:, None] * x + MEAN_PRIOR_STATES * grand) / left_out
+        lam = _lambda(float(r0 @ covariance.mahalanobis(x - none_mean)), float(r0.sum()), d)
         log_likelihood = np.empty((n, k + 1))
         log_likelihood[:, :k] = component_logpdf(covariance, residuals, inflation)
         log_likelihood[:, k] = component_logpdf(covariance, x - none_mean, np.array(lam))
-        post = _normalize(log_likelihood + _log_prior(targets, success, k, eps, omega))
+        log_joint = log_likelihood + _log_prior(targets, success, k, eps, omega)
+        top = log_joint.max(axis=1, keepdims=True)
+        marginal = float((np.log(np.exp(log_joint - top).sum(axis=1)) + top[:, 0]).sum())
+        post = _normalize(log_joint)
         eps, omega = _rates(post, targets, success)
-    own = labels[targets] - 1
-    enough = (own >= min_states) & ((labels >= min_states).sum() - (labels[targets] >= min_states) >= 1)
-    return Posterior(post, log_likelihood, targets, enough)
+    return post, log_likelihood, marginal
+
+
+def _online_start(
+    states: np.ndarray, targets: np.ndarray, success: np.ndarray, k: int, *, tau: float, min_states: int
+) -> np.ndarray:
+    """EM's start: each trial's posterior from one online pass (``CausalMixture``), its label where none."""
+    post = np.zeros((len(states), k + 1))
+    post[np.arange(len(states)), targets] = 1.0
+    live = CausalMixture(tau=tau, min_states=min_states)
+    live._start(states.shape[1])
+    live._grow(k)  # every target from the start: the posteriors have K + 1 columns
+    for i in range(len(states)):
+        result = live.observe(states[i], int(targets[i]), bool(success[i]))
+        if result is not None:
+            post[i] = result.post[0]
+    return post
 
 
 def _lambda(weighted_maha: float, weight: float, d: int) -> float:
