@@ -237,11 +237,11 @@ SCENARIOS: dict[str, Scenario] = {
         ),
         Scenario(
             name="cortex-center-out",
-            summary="300 trials of 8-target center-out (45 degrees apart), 98 cortex-like Poisson units, lapses in runs",
+            summary="300 trials, 8-target center-out (45 degrees apart), 98 cortex-like units, clustered lapses",
             purpose=(
                 "The attribution's hard case on center-out reaching: 8 targets 45 degrees apart, the cortex-like "
-                "population of cortex-two-target, ~15% lapses in runs of ~3 (half toward another target, half the untuned "
-                "baseline); the state judged is a trial's first."
+                "population of cortex-two-target, ~15% lapses in runs of ~3 (half toward another target, half the "
+                "untuned baseline); the state judged is a trial's first."
             ),
             task="center-out",
             n_trials=300,

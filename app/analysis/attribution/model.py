@@ -77,29 +77,35 @@ class Covariance:
     def trace_with(self, scatter: np.ndarray) -> float:
         """tr(Sigma^-1 M) of a scatter matrix M (d, d): the quadratic form summed over the rows behind M."""
         z = scatter / np.outer(self.scale, self.scale)
-        projected = np.einsum("ij,ik,kj->j", self.basis, z, self.basis)
+        projected = ((z @ self.basis) * self.basis).sum(axis=0)  # u_i' Z u_i
         return float((np.trace(z) - projected @ self.shrink) / self.noise)
 
 
 def fit_covariance(scatter: np.ndarray, weight: float, rank: int) -> Covariance:
     """The rank-``rank`` structured covariance of a weighted scatter matrix (sum of w r r', total weight ``weight``)."""
-    d = scatter.shape[0]
+    return _structured(_spectrum(scatter, weight), rank)
+
+
+def _spectrum(scatter: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(per-unit variances, eigenvalues descending, eigenvectors) of the scatter's correlation: one
+    eigendecomposition serves every rank."""
     variance = np.diagonal(scatter) / weight
     variance = np.maximum(variance, _VARIANCE_FLOOR * max(float(variance.mean()), 1e-12))
     scale = np.sqrt(variance)
-    correlation = scatter / weight / np.outer(scale, scale)
+    values, vectors = np.linalg.eigh(scatter / weight / np.outer(scale, scale))
+    return variance, values[::-1], vectors[:, ::-1]
+
+
+def _structured(spectrum: tuple[np.ndarray, np.ndarray, np.ndarray], rank: int) -> Covariance:
+    variance, values, vectors = spectrum
+    d = len(variance)
     rank = min(rank, d - 1)
-    if rank > 0:
-        values, vectors = np.linalg.eigh(correlation)
-        values, vectors = values[::-1], vectors[:, ::-1]
-        noise = max(float(values[rank:].mean()), 1e-6)
-        top = np.maximum(values[:rank], noise)
-        basis, shrink = vectors[:, :rank], 1.0 - noise / top
-        logdet_c = float(np.log(top).sum()) + (d - rank) * math.log(noise)
-    else:
-        noise = max(float(np.trace(correlation)) / d, 1e-6)
-        basis, shrink, logdet_c = np.zeros((d, 0)), np.zeros(0), d * math.log(noise)
-    return Covariance(scale, basis, shrink, noise, float(np.log(variance).sum()) + logdet_c)
+    noise = max(float(values[rank:].mean()), 1e-6)
+    top = np.maximum(values[:rank], noise)
+    logdet_c = float(np.log(top).sum()) + (d - rank) * math.log(noise)
+    return Covariance(
+        np.sqrt(variance), vectors[:, :rank], 1.0 - noise / top, noise, float(np.log(variance).sum()) + logdet_c
+    )
 
 
 def candidate_ranks(d: int) -> list[int]:
@@ -156,20 +162,29 @@ def select_rank(scatter: Scatter) -> int:
     d = scatter.scatter.shape[1]
     if scatter.weight.min() < 4.0:
         return 0
+    spectra = [_spectrum(scatter.scatter[f], float(scatter.weight[f])) for f in (0, 1)]
     best, best_score = 0, -math.inf
     for rank in candidate_ranks(d):
         score = 0.0
         for f in (0, 1):
-            fit = fit_covariance(scatter.scatter[1 - f], float(scatter.weight[1 - f]), rank)
+            fit = _structured(spectra[1 - f], rank)
             score -= 0.5 * (scatter.weight[f] * fit.logdet + fit.trace_with(scatter.scatter[f]))
         if score > best_score:
             best, best_score = rank, score
     return best
 
 
-def component_logpdf(covariance: Covariance, residuals: np.ndarray, inflation: np.ndarray) -> np.ndarray:
-    """log N(r; 0, inflation * Sigma) of residuals (..., d) with per-row (broadcast) inflation factors."""
+def component_logpdf(
+    covariance: Covariance, residuals: np.ndarray, inflation: np.ndarray, dof: float = math.inf
+) -> tuple[np.ndarray, np.ndarray]:
+    """(log density, EM weight) of residuals (..., d) under the multivariate Student t with ``dof`` degrees of
+    freedom and scale ``inflation * Sigma`` (per row, broadcast); dof = inf is the Gaussian. The weight
+    (dof + d) / (dof + m), m the Mahalanobis distance, is the t's latent precision: a state far from the mean
+    counts less in the M-step (Peel & McLachlan 2000, robust mixtures)."""
     d = residuals.shape[-1]
-    return -0.5 * (
-        covariance.mahalanobis(residuals) / inflation + covariance.logdet + d * (np.log(inflation) + _LOG_2PI)
-    )
+    m = covariance.mahalanobis(residuals) / inflation
+    log_scale = covariance.logdet + d * np.log(inflation)
+    if math.isinf(dof):
+        return -0.5 * (m + log_scale + d * _LOG_2PI), np.ones_like(m)
+    constant = math.lgamma(0.5 * (dof + d)) - math.lgamma(0.5 * dof) - 0.5 * d * math.log(dof * math.pi)
+    return constant - 0.5 * log_scale - 0.5 * (dof + d) * np.log1p(m / dof), (dof + d) / (dof + m)
