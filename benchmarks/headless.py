@@ -11,7 +11,10 @@ update only, nothing else):
   user time beside (the thread policy: user <= 1.2x wall);
 - ``paper-exp2`` headless, second and later sessions in one process (``SessionCache``): under 30 ms each;
 - ``long-session`` headless from the command line: under 5 s and under 300 MB peak RSS;
-- the attribution alone, per failure, at 1k, 5k and 10k trials (flat: the window bounds it);
+- the attribution (both forms, each method) on the replay's 800 states beside the decoder-only floor, with ~15%
+  and ~50% of the trials failed: floor + attribution at most 2x the floor (issue 22);
+- the attribution alone, per failure, at 1k, 5k and 10k trials of ``long-session`` and at 10^3, 10^4 and 10^5
+  synthetic trials (each method; flat: the window, or the online statistics, bound it);
 - a 10^5-trial replay headless (``--huge-trials``; quantization bounds the decoder's dictionary, without which
   the decoder's own cost grows with the square of the trials): under 60 s;
 - the attribution's balanced accuracy on ``lapses`` and ``near-targets`` (targets 0.95 hindsight, 0.85 causal).
@@ -33,7 +36,13 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 import numpy as np  # noqa: E402
 
-from app.analysis.attribution import FORMS, CausalAttributor, attribute_failures, session_arrays  # noqa: E402
+from app.analysis.attribution import (  # noqa: E402
+    FORMS,
+    METHODS,
+    CausalAttributor,
+    attribute_failures,
+    session_arrays,
+)
 from app.cli.driver import run_recorded  # noqa: E402
 from app.cli.options import RunOptions  # noqa: E402
 from app.experiment.datasets import load_recording  # noqa: E402
@@ -119,6 +128,52 @@ def replay_in_process(path: Path, table: Path) -> tuple[float, float]:
     return time.perf_counter() - start, floor
 
 
+def attribution_beside_floor(path: Path) -> None:
+    """The attribution of the recording's states, both forms, by each method, with ~15% and ~50% of the trials
+    failed (drawn, seeded), against the decoder-only floor on the same states."""
+    recording = load_recording(path)
+    scenario = replay_scenario(recording)
+    floor = min(
+        decoder_floor(recording.states, recording.targets, scenario.decoder, len(recording.target_labels))
+        for _ in range(2)
+    )
+    print(f"attribution of the replay's states (both forms), decoder-only floor {floor * 1e3:.0f} ms ({load()}):")
+    rng = np.random.default_rng(0)
+    for share in (0.15, 0.5):
+        success = rng.random(len(recording.states)) >= share
+        for method in METHODS:
+            seconds = {}
+            for form in FORMS:
+                start = time.perf_counter()
+                attribute_failures(recording.states, recording.targets, success, form=form, method=method)
+                seconds[form] = time.perf_counter() - start
+            ratio = (floor + sum(seconds.values())) / floor
+            print(
+                f"  {share:.0%} failed, {method}: hindsight {seconds['hindsight'] * 1e3:.0f} ms, causal "
+                f"{seconds['causal'] * 1e3:.0f} ms; floor + both {ratio:.2f}x the floor" + against(ratio, 2.0, "x")
+            )
+
+
+def per_failure_to_huge() -> None:
+    """Per failure, both forms, each method, at 10^3, 10^4 and 10^5 synthetic trials (14 units, 2 targets, 10%
+    failed): flat in the session's length."""
+    rng = np.random.default_rng(1)
+    n_max = 100_000
+    targets = rng.integers(0, 2, n_max)
+    tuning = rng.normal(0.0, 4.0, (2, 14))
+    states = rng.poisson((10.0 + tuning[targets]).clip(0.0) * 2.0) / 2.0
+    success = rng.random(n_max) >= 0.1
+    print(f"attribution per failure, synthetic sessions of 14 units ({load()}):")
+    for method in METHODS:
+        cells = []
+        for n in (1_000, 10_000, 100_000):
+            start = time.perf_counter()
+            for form in FORMS:
+                attribute_failures(states[:n], targets[:n], success[:n], form=form, method=method)
+            cells.append(f"{n:>7} trials {(time.perf_counter() - start) / np.count_nonzero(~success[:n]) * 1e3:.2f} ms")
+        print(f"  {method}: " + ", ".join(cells))
+
+
 def make_seed(scenario) -> int:
     return make_decoder(scenario, 0, 2).seed
 
@@ -143,6 +198,7 @@ def main() -> None:
             f"  in-process {seconds * 1e3:.0f} ms, floor (decoder only) {floor * 1e3:.0f} ms: {seconds / floor:.2f}x"
             + against(seconds / floor, 3.0, "x")
         )
+        attribution_beside_floor(npz)
         if not args.skip_cli:
             wall, cpu, _, _ = cli(["replay", str(npz), "--headless", "--metrics", str(folder / "cli.csv")])
             print(f"  command line {wall:.2f} s wall{against(wall, 3.0, ' s')}, {cpu:.2f} s user+sys")
@@ -200,6 +256,8 @@ def main() -> None:
             attribute_failures(states[:n], targets[:n], success[:n], form="hindsight", trials=numbers[:n])
             hindsight = (time.perf_counter() - start) / max(int(np.count_nonzero(~success[:n])), 1)
             print(f"  at {n:>6} trials: causal {causal * 1e3:.2f} ms, hindsight {hindsight * 1e3:.2f} ms per failure")
+
+        per_failure_to_huge()
 
         # ---------------------------------------------------------------- 10^5 trials
         if args.huge_trials and not args.skip_cli:

@@ -22,6 +22,7 @@ from app.analysis.attribution import (
     score_attributions,
     separability,
     separability_series,
+    session_arrays,
     session_performance,
 )
 from app.experiment.loop import run_session
@@ -323,3 +324,173 @@ def test_bad_input_is_a_value_error_naming_the_problem() -> None:
         score_attributions(attribute_failures(states, targets, ~success), {}, form="hindsight")
     with pytest.raises(ValueError, match="seed"):
         validate(SCENARIOS["lapses"], seeds=())
+
+
+# ------------------------------------------------------------------ the label-noise mixture (method="mixture")
+def test_the_posterior_of_a_1d_two_class_example_is_the_hand_computed_one() -> None:
+    """One unit, targets at 0 and 2, unit variance, eps = 0.2 split evenly (omega = 0.5) between the other target
+    and no target, whose density is 0 here: a state at 0.5 assigned target 0 has
+    P(own) = 0.8 phi(0.5) / (0.8 phi(0.5) + 0.1 phi(1.5)) = 0.281652 / 0.294604 = 0.956037."""
+    from app.analysis.attribution.fits import _log_prior, _normalize
+    from app.analysis.attribution.model import Covariance, component_logpdf
+
+    unit = Covariance(np.ones(1), np.zeros((1, 0)), np.zeros(0), 1.0, 0.0)
+    residuals = np.array([[[0.5 - 0.0], [0.5 - 2.0]]])  # (1 state, 2 targets, 1 unit)
+    log_likelihood, weights = component_logpdf(unit, residuals, np.ones((1, 2)))
+    np.testing.assert_allclose(log_likelihood, [[-0.5 * 0.25 - 0.5 * math.log(2 * math.pi), -0.5 * 2.25 - 0.9189385]])
+    assert (weights == 1.0).all()  # the Gaussian (dof = inf) weighs every state alike
+    none = np.array([[-np.inf]])  # no target: density 0 at this state
+    log_prior = _log_prior(np.array([0]), np.array([False]), 2, np.array([0.2, 0.0]), 0.5)
+    np.testing.assert_allclose(np.exp(log_prior), [[0.8, 0.1, 0.1]])
+    post = _normalize(np.concatenate([log_likelihood, none], axis=1) + log_prior)
+    assert post[0, 0] == pytest.approx(0.956037, abs=1e-6)
+    assert post[0, 2] == 0.0
+
+
+def test_the_student_t_density_is_scipys() -> None:
+    from scipy.stats import multivariate_t
+
+    from app.analysis.attribution.model import component_logpdf, fit_covariance
+
+    rng = np.random.default_rng(0)
+    residuals = rng.normal(size=(200, 5)) @ rng.normal(size=(5, 5))
+    scatter = residuals.T @ residuals
+    covariance = fit_covariance(scatter, 200.0, rank=4)  # rank d - 1 of 5: the full sample covariance
+    sigma = scatter / 200.0
+    points = rng.normal(size=(7, 5))
+    got, weights = component_logpdf(covariance, points, np.array(1.5), dof=10.0)
+    expected = multivariate_t(loc=np.zeros(5), shape=1.5 * sigma, df=10.0).logpdf(points)
+    np.testing.assert_allclose(got, expected, rtol=1e-8)
+    m = np.einsum("ij,jk,ik->i", points, np.linalg.inv(1.5 * sigma), points)
+    np.testing.assert_allclose(weights, 15.0 / (10.0 + m))
+
+
+def test_the_structured_covariance_is_the_dense_one_it_states() -> None:
+    """Sigma = S^1/2 (U diag(l) U' + noise (I - U U')) S^1/2: its Mahalanobis distances and log-determinant equal
+    numpy's on the dense matrix, at each rank."""
+    from app.analysis.attribution.model import fit_covariance
+
+    rng = np.random.default_rng(1)
+    residuals = rng.normal(size=(60, 12)) * rng.uniform(0.5, 3.0, 12) + rng.normal(size=(60, 1)) * np.arange(12)
+    scatter = residuals.T @ residuals
+    points = rng.normal(size=(4, 12))
+    for rank in (0, 1, 3, 11):
+        c = fit_covariance(scatter, 60.0, rank)
+        correlation = c.basis @ np.diag(1.0 - c.shrink) @ c.basis.T  # noise / l_i on the basis
+        values = c.noise / (1.0 - c.shrink)
+        dense = np.diag(c.scale) @ (
+            c.basis @ np.diag(values) @ c.basis.T + c.noise * (np.eye(12) - c.basis @ c.basis.T)
+        )
+        dense = dense @ np.diag(c.scale)
+        assert correlation.shape == (12, 12)
+        np.testing.assert_allclose(c.logdet, np.linalg.slogdet(dense)[1], rtol=1e-9)
+        np.testing.assert_allclose(
+            c.mahalanobis(points), np.einsum("ij,jk,ik->i", points, np.linalg.inv(dense), points), rtol=1e-8
+        )
+
+
+def test_the_rank_is_chosen_by_held_out_likelihood() -> None:
+    """Independent units: the diagonal model (rank 0); a gain shared by every unit: a factor part (rank >= 1)."""
+    from app.analysis.attribution.model import Scatter, select_rank
+
+    rng = np.random.default_rng(2)
+    folds = np.arange(400) % 2
+    independent = rng.normal(size=(400, 20)) * rng.uniform(0.5, 2.0, 20)
+    shared = independent + 1.5 * rng.normal(size=(400, 1)) * rng.uniform(0.5, 1.5, 20)
+    assert select_rank(Scatter.of(independent, np.ones(400), folds)) == 0
+    assert select_rank(Scatter.of(shared, np.ones(400), folds)) >= 1
+
+
+def simulated_session(n: int = 400, d: int = 10, *, seed: int = 0):
+    """A session drawn from the mixture itself: two targets, 15% lapses (half toward the other target, half toward
+    a third mean), a lapse fails, an engaged trial fails 20% of the time. (states, targets, success, lapse)."""
+    rng = np.random.default_rng(seed)
+    means = rng.normal(scale=1.2, size=(3, d))  # targets 0, 1 and the disengaged mean
+    targets = rng.integers(0, 2, n)
+    lapse = rng.random(n) < 0.15
+    intended = np.where(lapse, np.where(rng.random(n) < 0.5, 1 - targets, 2), targets)
+    states = means[intended] + rng.normal(size=(n, d))
+    success = ~lapse & (rng.random(n) >= 0.2)
+    return states, targets, success, lapse
+
+
+def test_the_mixture_is_calibrated_on_sessions_of_its_own_model() -> None:
+    from app.analysis.attribution import expected_calibration_error
+
+    p, truth = [], []
+    for seed in range(3):
+        states, targets, success, lapse = simulated_session(seed=seed)
+        for form in ("hindsight", "causal"):
+            results = attribute_failures(states, targets, success, form=form, method="mixture")
+            p += [r.p_user for r in results if r.determined]
+            truth += [bool(lapse[r.trial - 1]) for r in results if r.determined]
+    p, truth = np.array(p), np.array(truth)
+    assert expected_calibration_error(p, truth) <= 0.05
+    accuracy = 0.5 * (np.mean(p[truth] > 0.5) + np.mean(p[~truth] <= 0.5))
+    assert accuracy >= 0.95
+
+
+def test_the_causal_mixture_is_a_fit_of_the_trials_before_t_within_its_bound() -> None:
+    """The online fit against a from-scratch EM of the trials up to t (t left out of its own means exactly): the
+    same verdict on nearly every failure and p_user within CAUSAL_BOUND on most (the online fit never revises a
+    past posterior)."""
+    from app.analysis.attribution.fits import CAUSAL_BOUND, CausalMixture, hindsight_posteriors
+
+    states, targets, success, _ = simulated_session(160, seed=4)
+    live = CausalMixture(tau=30.0, min_states=3)
+    differences, agree = [], []
+    for i in range(len(states)):
+        online = live.observe(states[i], int(targets[i]), bool(success[i]))
+        if online is None or success[i]:
+            continue
+        batch = hindsight_posteriors(states[: i + 1], targets[: i + 1], success[: i + 1], tau=30.0, min_states=3)
+        p_online, p_batch = 1.0 - online.post[0, targets[i]], 1.0 - batch.post[i, targets[i]]
+        differences.append(abs(p_online - p_batch))
+        agree.append((p_online > 0.5) == (p_batch > 0.5))
+    assert len(differences) > 20
+    assert np.mean(np.array(differences) < CAUSAL_BOUND) >= 0.85
+    assert np.mean(agree) >= 0.95
+
+
+def test_the_causal_mixture_uses_only_the_past() -> None:
+    states, targets, success, _ = simulated_session(120, seed=5)
+    first = attribute_failures(states, targets, success, form="causal", method="mixture")
+    later = states.copy()
+    later[80:] += 20.0
+    again = attribute_failures(later, targets, success, form="causal", method="mixture")
+    assert [a for a in first if a.trial <= 80] == [a for a in again if a.trial <= 80]
+
+
+def test_the_undetermined_rule_and_the_calibration_error() -> None:
+    from app.analysis.attribution import expected_calibration_error, is_undetermined, reliability_figure
+    from app.analysis.attribution.verdict import PRIOR_P_USER, verdict
+
+    assert is_undetermined(0.55, enough_data=True) and is_undetermined(0.99, enough_data=False)
+    assert not is_undetermined(0.7, enough_data=True)
+    few = verdict(3, 0, "causal", 0.9, enough_data=False)
+    assert (few.attribution, few.p_user, few.determined, few.evidence) == (
+        DECODER,
+        PRIOR_P_USER,
+        False,
+        "too_few_states",
+    )
+    near = verdict(9, 1, "hindsight", 0.55)
+    assert near.attribution == USER and not near.determined and near.confidence == pytest.approx(0.55)
+    # Two bins: [0.1: 2 failures, 1 lapse] -> |0.1 - 0.5| * 2/4; [0.9: 2 failures, 2 lapses] -> |0.9 - 1| * 2/4.
+    assert expected_calibration_error([0.1, 0.1, 0.9, 0.9], [True, False, True, True]) == pytest.approx(0.25)
+    figure = reliability_figure({"hindsight": ([0.1, 0.9], [False, True])}, title="t")
+    assert type(figure).__name__ == "Figure" and figure.canvas.get_width_height()[0] > 0
+
+
+def test_the_mixture_through_the_public_api_on_a_simulated_session() -> None:
+    session = run_session(SCENARIOS["lapses"], seed=1)
+    states, targets, success, numbers = session_arrays(session)
+    lapse = {r.trial: r.lapse for r in session.trials}
+    for form in ("hindsight", "causal"):
+        results = attribute_failures(states, targets, success, form=form, trials=numbers, method="mixture")
+        assert [r.trial for r in results] == [int(t) for t in numbers[~success]]
+        assert all(r.form == form and 0.0 <= r.p_user <= 1.0 for r in results)
+        assert all(r.evidence in ("own_target", "no_target", "other_target", "too_few_states") for r in results)
+        assert score_attributions(results, lapse, form=form).balanced_accuracy >= 0.9
+    with pytest.raises(ValueError, match="method"):
+        attribute_failures(states, targets, success, method="later")
