@@ -56,8 +56,12 @@ def main() -> None:
     parser.add_argument("--method", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--figures", type=Path, default=None, help="folder for the reliability diagrams (PNG)")
     parser.add_argument("--compare", action="store_true", help="also score the batch form (the reference)")
+    parser.add_argument("--changes", action="store_true", help="only the table of verdicts the mixture changes")
     args = parser.parse_args()
     apply_thread_policy(n_units=1, n_centers=1)
+    if args.changes:
+        print(changes_table(args.scenario, range(args.first_seed, args.first_seed + args.seeds)))
+        return
     summary = []
     for name in args.scenario:
         for method in args.method:
@@ -65,6 +69,53 @@ def main() -> None:
     print(f"\nseeds {args.first_seed}-{args.first_seed + args.seeds - 1}: balanced accuracy (ECE), hindsight / causal:")
     for line in summary:
         print("  " + line)
+
+
+def changes_table(names: list[str], seeds: range) -> str:
+    """Per scenario and form: the failures whose verdict the mixture changes from the reference's, split by who is
+    right after the change, by the lapse kind (ground truth) and by the mixture's evidence; ``long-session`` on the
+    first seed only (10,000 trials)."""
+    from collections import Counter
+
+    from app.analysis.attribution import attribute_failures, session_arrays
+    from app.experiment.loop import SessionCache, run_session
+
+    rows = [
+        "| scenario | form | failures | changed | now right | now wrong | changed by lapse kind | mixture's evidence |"
+    ]
+    rows.append("|---|---|---|---|---|---|---|---|")
+    with SessionCache() as cache:
+        for name in names:
+            chosen = seeds[:1] if SCENARIOS[name].n_trials > 1000 else seeds
+            totals = {form: Counter() for form in FORMS}
+            kinds = {form: Counter() for form in FORMS}
+            evidence = {form: Counter() for form in FORMS}
+            for seed in chosen:
+                session = run_session(SCENARIOS[name], seed=seed, cache=cache)
+                states, targets, success, numbers = session_arrays(session)
+                truth = {r.trial: r.lapse_kind for r in session.trials}
+                for form in FORMS:
+                    old, new = (
+                        attribute_failures(states, targets, success, form=form, trials=numbers, method=method)
+                        for method in ("reference", "mixture")
+                    )
+                    for a, b in zip(old, new, strict=True):
+                        totals[form]["failures"] += 1
+                        if a.is_user == b.is_user:
+                            continue
+                        lapse = truth[b.trial] != "none"
+                        totals[form]["changed"] += 1
+                        totals[form]["right" if b.is_user == lapse else "wrong"] += 1
+                        kinds[form][truth[b.trial]] += 1
+                        evidence[form][b.evidence] += 1
+            for form in FORMS:
+                t = totals[form]
+                rows.append(
+                    f"| {name} ({len(chosen)} seeds) | {form} | {t['failures']} | {t['changed']} | {t['right']} | "
+                    f"{t['wrong']} | {', '.join(f'{k} {v}' for k, v in sorted(kinds[form].items()))} | "
+                    f"{', '.join(f'{k} {v}' for k, v in sorted(evidence[form].items()))} |"
+                )
+    return "\n".join(rows)
 
 
 def report(name: str, method: str, args: argparse.Namespace) -> str:

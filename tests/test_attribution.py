@@ -329,7 +329,7 @@ def test_bad_input_is_a_value_error_naming_the_problem() -> None:
 # ------------------------------------------------------------------ the label-noise mixture (method="mixture")
 def test_the_posterior_of_a_1d_two_class_example_is_the_hand_computed_one() -> None:
     """One unit, targets at 0 and 2, unit variance, eps = 0.2 split evenly (omega = 0.5) between the other target
-    and no target, whose density is 0 here: a state at 0.5 assigned target 0 has
+    and no target (whose densities are 0 here): a state at 0.5 assigned target 0 has
     P(own) = 0.8 phi(0.5) / (0.8 phi(0.5) + 0.1 phi(1.5)) = 0.281652 / 0.294604 = 0.956037."""
     from app.analysis.attribution.fits import _log_prior, _normalize
     from app.analysis.attribution.model import Covariance, component_logpdf
@@ -339,12 +339,12 @@ def test_the_posterior_of_a_1d_two_class_example_is_the_hand_computed_one() -> N
     log_likelihood, weights = component_logpdf(unit, residuals, np.ones((1, 2)))
     np.testing.assert_allclose(log_likelihood, [[-0.5 * 0.25 - 0.5 * math.log(2 * math.pi), -0.5 * 2.25 - 0.9189385]])
     assert (weights == 1.0).all()  # the Gaussian (dof = inf) weighs every state alike
-    none = np.array([[-np.inf]])  # no target: density 0 at this state
-    log_prior = _log_prior(np.array([0]), np.array([False]), 2, np.array([0.2, 0.0]), 0.5)
-    np.testing.assert_allclose(np.exp(log_prior), [[0.8, 0.1, 0.1]])
+    none = np.array([[-np.inf, -np.inf]])  # no target (at baseline, elsewhere): density 0 at this state
+    log_prior = _log_prior(np.array([0]), np.array([False]), 2, (np.array([0.2, 0.0]), 0.5, 0.5))
+    np.testing.assert_allclose(np.exp(log_prior), [[0.8, 0.1, 0.05, 0.05]])
     post = _normalize(np.concatenate([log_likelihood, none], axis=1) + log_prior)
     assert post[0, 0] == pytest.approx(0.956037, abs=1e-6)
-    assert post[0, 2] == 0.0
+    assert (post[0, 2:] == 0.0).all()
 
 
 def test_the_student_t_density_is_scipys() -> None:
@@ -414,20 +414,24 @@ def simulated_session(n: int = 400, d: int = 10, *, seed: int = 0):
     return states, targets, success, lapse
 
 
-def test_the_mixture_is_calibrated_on_sessions_of_its_own_model() -> None:
-    from app.analysis.attribution import expected_calibration_error
+def test_the_mixture_is_calibrated_on_sessions_of_its_own_model(monkeypatch: pytest.MonkeyPatch) -> None:
+    """On sessions drawn from the model, both forms' posteriors are calibrated (ECE <= 0.05) and accurate. The causal
+    p_user reported by default is tempered (``CAUSAL_TEMPERATURE``, for the simulated cortex's misspecification):
+    here, where the model is right, it is tested untempered."""
+    from app.analysis.attribution import expected_calibration_error, fits
 
-    p, truth = [], []
-    for seed in range(3):
-        states, targets, success, lapse = simulated_session(seed=seed)
-        for form in ("hindsight", "causal"):
+    monkeypatch.setattr(fits, "CAUSAL_TEMPERATURE", 1.0)
+    for form in ("hindsight", "causal"):
+        p, truth = [], []
+        for seed in range(3):
+            states, targets, success, lapse = simulated_session(seed=seed)
             results = attribute_failures(states, targets, success, form=form, method="mixture")
             p += [r.p_user for r in results if r.determined]
             truth += [bool(lapse[r.trial - 1]) for r in results if r.determined]
-    p, truth = np.array(p), np.array(truth)
-    assert expected_calibration_error(p, truth) <= 0.05
-    accuracy = 0.5 * (np.mean(p[truth] > 0.5) + np.mean(p[~truth] <= 0.5))
-    assert accuracy >= 0.95
+        p, truth = np.array(p), np.array(truth)
+        assert len(p) > 250
+        assert expected_calibration_error(p, truth) <= 0.05
+        assert 0.5 * (np.mean(p[truth] > 0.5) + np.mean(p[~truth] <= 0.5)) >= 0.95
 
 
 def test_the_causal_mixture_is_a_fit_of_the_trials_before_t_within_its_bound() -> None:

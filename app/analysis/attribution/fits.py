@@ -25,8 +25,10 @@ never the disengaged sums. Against a batch EM of the trials before t, the differ
 not revised (tests: within ``CAUSAL_BOUND``).
 
 p_user, reported: hindsight, the posterior; causal, the posterior with the log-likelihoods divided by
-``CAUSAL_TEMPERATURE`` (= 2): the online fit's few early states make its likelihood ratios overconfident (measured on
-seeds 0-9 of the validation scenarios: the causal ECE on ``reorganization`` 0.163 -> 0.085; docs/attribution.md).
+``CAUSAL_TEMPERATURE`` (= 3): on the simulated sessions the online fit's likelihood ratios are overconfident (its
+few early states, a model the cortex-like units do not follow exactly). Chosen on seeds 0-9 of the four fast
+validation scenarios among 1, 1.5, 2, 3, 4, 6: the smallest worst-scenario ECE (1: 0.160, 3: 0.092), the pooled
+log-loss near its minimum (0.443 -> 0.294). On sessions drawn from the model itself it is not needed (tests).
 """
 
 from __future__ import annotations
@@ -47,8 +49,8 @@ states commoner than a Gaussian says; measured on seeds 0-9, the t took near-tar
 from 0.88 to 0.96)."""
 MEAN_PRIOR_STATES = 0.5
 """Pseudo-states at the session's mean state in every class mean (a class with no state yet has a mean)."""
-LAMBDA_PRIOR = (4.0, 2.0)
-"""The disengaged width lam's prior: its value and weight in pseudo-states."""
+LAMBDA_PRIOR = (8.0, 2.0)
+"""The width lam of a state disengaged elsewhere: its prior value and weight in pseudo-states."""
 FAILURE_LAPSE_PRIOR = (1.0, 3.0)
 """Beta prior (lapses, engaged) of eps(failure), in pseudo-trials."""
 SUCCESS_LAPSE_PRIOR = (0.5, 10.0)
@@ -62,14 +64,15 @@ REFIT_SHARE = 0.05
 """Causal form: the covariance is refitted from the scatter (one eigendecomposition) once the trials since the last
 refit reach this share of the scatter's memory, min(n, 300): every trial early, every 15 in a long session; its
 rank is re-chosen at trials 16, 32, 64, ... and every 256."""
-CAUSAL_TEMPERATURE = 2.0
+CAUSAL_TEMPERATURE = 3.0
 """The causal p_user divides the log-likelihoods by this (module docstring); the fit itself does not."""
 CAUSAL_BOUND = 0.1
 """Tested bound on |p_user(online) - p_user(batch EM of the trials before t)| (most failures; the verdicts agree)."""
 
 
 class Posterior:
-    """Per trial: the class posterior (n, K + 1; column K = no target) and what the verdict reports."""
+    """Per trial: the class posterior (n, K + 2; columns K and K + 1: no target, at baseline and elsewhere) and what
+    the verdict reports."""
 
     def __init__(
         self,
@@ -81,12 +84,13 @@ class Posterior:
         *,
         temperature: float = 1.0,
     ) -> None:
-        n, k1 = post.shape
+        n, k2 = post.shape
+        k = k2 - 2
         rows = np.arange(n)
         self.post = post
         reported = post if temperature == 1.0 else _normalize(log_likelihood / temperature + log_prior)
         self.p_user = 1.0 - reported[rows, targets]
-        others = np.where(np.arange(k1 - 1)[None, :] == targets[:, None], -np.inf, post[:, :-1])
+        others = np.where(np.arange(k)[None, :] == targets[:, None], -np.inf, post[:, :k])
         self.competitor = others.argmax(axis=1)
         other = log_likelihood.copy()
         other[rows, targets] = -np.inf
@@ -94,7 +98,7 @@ class Posterior:
         self.pointing = log_likelihood[rows, targets] - other.max(axis=1)
         likeliest = log_likelihood.argmax(axis=1)
         self.evidence = np.where(
-            likeliest == targets, "own_target", np.where(likeliest == k1 - 1, "no_target", "other_target")
+            likeliest == targets, "own_target", np.where(likeliest >= k, "no_target", "other_target")
         )
         self.enough = enough
 
@@ -118,24 +122,34 @@ def _two_sided(values: np.ndarray, decay: float) -> np.ndarray:
     return _exp_sums(values, decay) + _exp_sums(values[::-1], decay)[::-1] - 2.0 * values
 
 
-def _rates(post: np.ndarray, targets: np.ndarray, success: np.ndarray) -> tuple[np.ndarray, float]:
-    """(eps by outcome [failure, success], omega) from the posteriors (M-step with the Beta priors)."""
+Rates = tuple[np.ndarray, float, float]
+"""(eps by outcome [failure, success], omega: the wrong-target share of lapses, rho: the baseline share of the
+disengaged)."""
+
+
+def _rates(post: np.ndarray, targets: np.ndarray, success: np.ndarray) -> Rates:
+    """The label-noise rates from the posteriors (M-step with the Beta priors)."""
+    k = post.shape[1] - 2
     lapse = 1.0 - post[np.arange(len(targets)), targets]
     sums = np.array([lapse[~success].sum(), lapse[success].sum()])
     counts = np.array([np.count_nonzero(~success), np.count_nonzero(success)])
-    return _bounded_rates(sums, counts, float((lapse - post[:, -1]).sum()))
+    none = post[:, k:].sum(axis=0)
+    return _bounded_rates(sums, counts, float(lapse.sum() - none.sum()), float(none[0]), float(none.sum()))
 
 
-def _bounded_rates(lapses: np.ndarray, trials: np.ndarray, wrong: float) -> tuple[np.ndarray, float]:
+def _bounded_rates(lapses: np.ndarray, trials: np.ndarray, wrong: float, baseline: float, none: float) -> Rates:
     (a_f, b_f), (a_s, b_s) = FAILURE_LAPSE_PRIOR, SUCCESS_LAPSE_PRIOR
     eps = (lapses + np.array([a_f, a_s])) / (trials + np.array([a_f + b_f, a_s + b_s]))
-    return np.minimum(eps, LAPSE_RATE_MAX), (wrong + 1.0) / (float(lapses.sum()) + 2.0)
+    omega = (wrong + 1.0) / (float(lapses.sum()) + 2.0)
+    return np.minimum(eps, LAPSE_RATE_MAX), omega, (baseline + 1.0) / (none + 2.0)
 
 
-def _log_prior(targets: np.ndarray, success: np.ndarray, k: int, eps: np.ndarray, omega: float) -> np.ndarray:
+def _log_prior(targets: np.ndarray, success: np.ndarray, k: int, rates: Rates) -> np.ndarray:
+    eps, omega, rho = rates
     e = eps[success.astype(np.int64)][:, None]
-    prior = np.broadcast_to(e * omega / max(k - 1, 1), (len(targets), k + 1)).copy()
-    prior[:, k] = e[:, 0] * (1.0 - omega)
+    prior = np.broadcast_to(e * omega / max(k - 1, 1), (len(targets), k + 2)).copy()
+    prior[:, k] = e[:, 0] * (1.0 - omega) * rho
+    prior[:, k + 1] = e[:, 0] * (1.0 - omega) * (1.0 - rho)
     prior[np.arange(len(targets)), targets] = 1.0 - e[:, 0]
     return np.log(prior)
 
@@ -161,7 +175,7 @@ def hindsight_posteriors(
     post = _online_start(x, targets, success, k, tau=tau, min_states=min_states)
     folds = np.arange(n) % 2
     grand = x.mean(axis=0)
-    eps, omega = _rates(post, targets, success)
+    rates = _rates(post, targets, success)
     rank = None
     robust = np.ones_like(post)  # the t precisions of each state in each class
     for iteration in range(EM_ITERATIONS):
@@ -178,17 +192,20 @@ def hindsight_posteriors(
         if rank is None or iteration == EM_ITERATIONS // 2:
             rank = select_rank(scatter)
         covariance = scatter.fit(rank)
-        r0 = learnt[:, k]
+        r0, wide = learnt[:, k:].sum(axis=1), learnt[:, k + 1]
         none_mean = ((r0 @ x) - r0[:, None] * x + MEAN_PRIOR_STATES * grand) / (r0.sum() - r0 + MEAN_PRIOR_STATES)[
             :, None
         ]
-        lam = _lambda(float(r0 @ covariance.mahalanobis(x - none_mean)), float(r0.sum()), d)
-        log_likelihood = np.empty((n, k + 1))
+        lam = _lambda(float(wide @ covariance.mahalanobis(x - none_mean)), float(wide.sum()), d)
+        log_likelihood = np.empty((n, k + 2))
         log_likelihood[:, :k], robust[:, :k] = component_logpdf(covariance, residuals, inflation, DOF)
-        log_likelihood[:, k], robust[:, k] = component_logpdf(covariance, x - none_mean, np.array(lam), DOF)
-        log_prior = _log_prior(targets, success, k, eps, omega)
+        for column, width in ((k, 1.0), (k + 1, lam)):
+            log_likelihood[:, column], robust[:, column] = component_logpdf(
+                covariance, x - none_mean, np.array(width), DOF
+            )
+        log_prior = _log_prior(targets, success, k, rates)
         post = _normalize(log_likelihood + log_prior)
-        eps, omega = _rates(post, targets, success)
+        rates = _rates(post, targets, success)
     labels = np.bincount(targets, minlength=k)
     enough = (labels[targets] - 1 >= min_states) & ((labels >= min_states).sum() - (labels[targets] >= min_states) >= 1)
     return Posterior(post, log_likelihood, log_prior, targets, enough)
@@ -198,7 +215,7 @@ def _online_start(
     states: np.ndarray, targets: np.ndarray, success: np.ndarray, k: int, *, tau: float, min_states: int
 ) -> np.ndarray:
     """EM's start: the online pass's posterior of each failure (``CausalMixture``), the label of each success."""
-    post = np.zeros((len(states), k + 1))
+    post = np.zeros((len(states), k + 2))
     post[np.arange(len(states)), targets] = 1.0
     live = CausalMixture(tau=tau, min_states=min_states, n_targets=k)
     for i in range(len(states)):
@@ -228,6 +245,7 @@ class CausalMixture:
         self.grand_sum = np.zeros(d)
         self.none_sum, self.none_weight, self.none_maha = np.zeros(d), 0.0, 0.0
         self.lapse, self.trials, self.wrong = np.zeros(2), np.zeros(2), 0.0  # per outcome [failure, success]
+        self.baseline, self.none, self.wide_weight = 0.0, 0.0, 0.0
         self.scatter = Scatter.empty(d)
         self.rank, self.refitted, self.reselect = 0, 0, False
         self.covariance: Covariance | None = None
@@ -250,7 +268,7 @@ class CausalMixture:
         k, d = len(self.counts), x.size
         enough = self.labels[target] >= self.min_states and int((self.labels >= self.min_states).sum()) >= 2
         result = None
-        post = np.zeros(k + 1)
+        post = np.zeros(k + 2)
         post[target] = 1.0
         learnt = post.copy()
         if self.n:
@@ -265,13 +283,15 @@ class CausalMixture:
                     self._refit()
                 covariance = self.covariance
                 none_mean = (self.none_sum + MEAN_PRIOR_STATES * grand) / (self.none_weight + MEAN_PRIOR_STATES)
-                lam = _lambda(self.none_maha, self.none_weight, d)
-                log_likelihood = np.empty((1, k + 1))
-                robust = np.empty(k + 1)
+                lam = _lambda(self.none_maha, self.wide_weight, d)
+                log_likelihood = np.empty((1, k + 2))
+                robust = np.empty(k + 2)
                 log_likelihood[0, :k], robust[:k] = component_logpdf(covariance, residuals, inflation, DOF)
-                none_log, none_robust = component_logpdf(covariance, (x - none_mean)[None, :], np.array(lam), DOF)
-                log_likelihood[0, k], robust[k] = none_log[0], none_robust[0]
-                log_prior = _log_prior(np.array([target]), np.array([success]), k, *self._rates())
+                none_log, none_robust = component_logpdf(
+                    covariance, (x - none_mean)[None, :], np.array([1.0, lam]), DOF
+                )
+                log_likelihood[0, k:], robust[k:] = none_log, none_robust
+                log_prior = _log_prior(np.array([target]), np.array([success]), k, self._rates())
                 post = _normalize(log_likelihood + log_prior)[0]
                 result = Posterior(
                     post[None, :], log_likelihood, log_prior, np.array([target]), np.array([True]),
@@ -279,13 +299,14 @@ class CausalMixture:
                 )  # fmt: skip
                 if not success:  # (a success is its target's: module docstring)
                     learnt = post * robust
-                    self.none_maha += learnt[k] * float(covariance.mahalanobis(x - none_mean))
+                    self.none_maha += learnt[k + 1] * float(covariance.mahalanobis(x - none_mean))
+                    self.wide_weight += learnt[k + 1]
             self._add_residuals(residuals / np.sqrt(inflation)[:, None], learnt[:k])
         self._learn(x, target, success, post, learnt)
         return result
 
-    def _rates(self) -> tuple[np.ndarray, float]:
-        return _bounded_rates(self.lapse, self.trials, self.wrong)
+    def _rates(self) -> Rates:
+        return _bounded_rates(self.lapse, self.trials, self.wrong, self.baseline, self.none)
 
     def _add_residuals(self, scaled: np.ndarray, weights: np.ndarray) -> None:
         self.scatter.decay(self.cov_decay)
@@ -309,12 +330,14 @@ class CausalMixture:
         self.squares = self.decay**2 * self.squares + learnt[:k] ** 2
         self.labels[target] += 1
         self.grand_sum += x
-        self.none_sum += learnt[k] * x
-        self.none_weight += learnt[k]
+        self.none_sum += learnt[k:].sum() * x
+        self.none_weight += learnt[k:].sum()
         lapse = 1.0 - post[target]
         self.lapse[int(success)] += lapse
         self.trials[int(success)] += 1.0
-        self.wrong += lapse - post[k]
+        self.wrong += lapse - post[k:].sum()
+        self.baseline += post[k]
+        self.none += post[k:].sum()
         self.n += 1
         if self.n >= 16 and (self.n & (self.n - 1) == 0 or self.n % 256 == 0):
             self.reselect = True  # a rank re-selection is due at the next refit

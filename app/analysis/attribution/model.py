@@ -6,9 +6,11 @@ no target (disengaged):
 
     P(c_t = y_t | s_t)      = 1 - eps(s_t)
     P(c_t = j   | s_t)      = eps(s_t) * omega / (K - 1)        j != y_t
-    P(c_t = none | s_t)     = eps(s_t) * (1 - omega)
-    x_t | c_t = j           ~ N(mu_j(t), Sigma * (1 + 1 / n_j(t)))
-    x_t | c_t = none        ~ N(mu_none, lam * Sigma)            lam >= 1
+    P(c_t = none | s_t)     = eps(s_t) * (1 - omega) * rho       (disengaged at baseline)
+    P(c_t = away | s_t)     = eps(s_t) * (1 - omega) * (1 - rho) (disengaged elsewhere)
+    x_t | c_t = j           ~ t_10(mu_j(t), Sigma * (1 + 1 / n_j(t)))
+    x_t | c_t = none        ~ t_10(mu_none, Sigma)
+    x_t | c_t = away        ~ t_10(mu_none, lam * Sigma)           lam >= 1
 
 This is classification with label noise (the assigned target is a noisy label of the class: Lawrence & Schoelkopf
 2001, ICML; Frenay & Verleysen 2014, IEEE TNNLS) with an extra class for states of no target, as the robust
@@ -29,10 +31,15 @@ sample covariance. q is chosen by the model, not by a constant: the held-out log
 odd trials under the fit of even ones and vice versa (``select_rank``), from the two folds' scatter matrices
 alone (sufficient statistics: no residual is kept).
 
-Assumptions: Gaussian states given the class (Poisson counts over 2 s are near it at rates of a few Hz and up);
-one covariance shared by all classes and by the session (shared gain fluctuations are its low-rank part); a
-disengaged state is a wide Gaussian around one mean (it may point anywhere, lam times the within-class spread);
-targets move slowly against tau (30 trials). Validation: ``benchmarks/attribution.py`` (docs/attribution.md).
+Two kinds of disengagement share one mean mu_none: the untuned baseline (as tight as a target's states: the
+``lapses`` scenario's midway states) and a state tuned elsewhere (lam times as wide: ``near-targets``, the cortex-like
+two-target task); a single width served one kind or the other (measured on seeds 0-9: lam's prior at 2 gave
+``lapses`` causal 0.985 and ``cortex-two-target`` causal 0.876, at 8 0.939 and 0.921).
+
+Assumptions: Student t states (10 degrees of freedom) given the class (Poisson counts over 2 s are near Gaussian at
+rates of a few Hz and up; the heavier tails take gain fluctuations and moving targets); one covariance shared by all
+classes and by the session (shared gain fluctuations are its low-rank part); targets move slowly against tau (30
+trials). Validation: ``benchmarks/attribution.py`` (docs/attribution.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,7 @@
-"""Who failed, the subject or the decoder: a measured attribution of every failed trial.
+"""The reference method of the attribution (trimmed LDA class model, pointing scores, off-axis test): the app's
+default until the mixture (``model``, ``fits``) matches it on every validation scenario (docs/attribution.md).
+
+Who failed, the subject or the decoder: a measured attribution of every failed trial.
 
 The paper ([Bae2013] in docs/references.md) states its aim as "to quantify the individual performance
 of the subject and of the computer agent" (abstract), but argues it from a picture (Section IV, Fig. 3): "most
@@ -80,33 +83,10 @@ Hindsight leaves the trial itself out by a rank-one downdate. The causal form ke
 and cost per trial stay bounded over 10^5 trials. The typical pointing m(t) of step 3 is the intercept at t of the
 time-weighted least-squares line of the kept references' z against their trial, and the spread that of z / line - 1
 (``_typical_trend``): a one-sided window (the session's first trials, the causal form) then follows a subject whose
-modulation grows instead of averaging it. The failed state is judged by a fit without it, so the kept references'
-z, which set m(t), its spread and the user's split, are each taken as if left out of the fit too (its target's mean
-without it and, dense, the pooled covariance less its rank-one part, Sherman-Morrison with the shrinkage held;
-``_Fit.pointing_left_out``): with 98 units and ~100 states the in-fit z of a reference points to its target more,
-and more tightly, than a left-out state can (``near-targets``, seed 5, trial 14: an engaged state at u = 0.14 against
-an in-fit spread of 0.18, called the user's at p_user 1.000; left-out spread 0.39). The trimming also drops the
-references that fail the off-axis test of step 5 (a disengaged state can point to its target along the axis, u ~ 3,
-and would otherwise stay kept and widen the pooled covariance), and only kept references get the off-axis test's
-leave-one-out correction (a trimmed state is not in the fit; the correction inflated a far one, e.g. a wrong-target
-lapse, past the test, so in hindsight no lapse entered the user's split and it stayed at 0.5). Measured on
-``near-targets`` (hindsight / causal balanced accuracy): seeds 0-9 0.881 / 0.877 before, 0.940 / 0.898 after; seeds
-10-29 0.866 / 0.889 before, 0.879 / 0.939 after (``lapses`` 1.000 / 0.995 and 0.976 / 0.970 before, 0.988 / 0.995
-and 0.983 / 0.977 after; ``reorganization`` 0.988 / 0.893 and 0.975 / 0.842 before, 0.988 / 0.893 and 0.975 / 0.836
-after). What was left on ``near-targets`` were mostly the first ~15 trials' engaged failures at a left-out u near 0.
-Their cause was the trimming's reach, not the subject's low early gain: re-judging only the states within
-``REJUDGE_TRIALS`` of a failure left every state farther than that from all earlier failures at its entry flag, kept, so
-the hindsight fit of an early failure still held the lapses of the session's second half (those toward the other target
-drag the means together, the disengaged widen the covariance). Seed 9, trial 10: an engaged state judged at u = 0.07
-(p_user 0.979) by that fit has a left-out u of 0.83 once those lapses are trimmed. So every state is now judged (both
-tests) when it first falls in a failure's window, besides those near the failure (``_Engine.judged``): no new fit or
-inverse, a few vector operations on the new states. Measured (hindsight / causal balanced accuracy): ``near-targets``
-seeds 0-9 0.940 / 0.898 before, 0.975 / 0.898 after; seeds 10-29 0.879 / 0.939 before, 0.955 / 0.939 after;
-``lapses`` 0.988 / 0.995 and 0.983 / 0.977 before, 1.000 / 0.995 and 0.993 / 0.977 after; ``reorganization``
-unchanged (0.988 / 0.893 and 0.975 / 0.836). Re-judging the whole window's pointing at every failure reached 0.993 /
-0.959 in hindsight but cost 30% more time on ``long-session`` (the typical pointing at every state of the window). The
-causal form is unchanged on these sessions: its window reaches only back, where earlier failures have already
-judged the states. States wider
+modulation grows instead of averaging it. The failed state is judged by a fit without it, so the kept references' z are
+taken as if left out of the fit too (``_Fit.pointing_left_out``); the trimming also drops the references that fail
+the off-axis test; every state is judged when it first falls in a failure's window (``_Engine.judged``). The cases
+and the figures behind each of these are in docs/attribution.md ("The reference method's history"). States wider
 than ``DENSE_MAX_UNITS`` (256) units use a diagonal model (per-unit pooled variances, shrunk by the diagonal form of
 Ledoit-Wolf): O(d) memory besides the states, so 100,000 units fit in memory. On the validation scenarios (10 seeds
 each) its balanced accuracy is within 0.01 of the batch form's, or above it (``benchmarks/attribution.py --compare``).
