@@ -1,4 +1,7 @@
-"""Who failed, the subject or the decoder: a measured attribution of every failed trial.
+"""The reference method of the attribution (trimmed LDA class model, pointing scores, off-axis test): the app's
+default until the mixture (``model``, ``fits``) matches it on every validation scenario (docs/attribution.md).
+
+Who failed, the subject or the decoder: a measured attribution of every failed trial.
 
 The paper ([Bae2013] in docs/references.md) states its aim as "to quantify the individual performance
 of the subject and of the computer agent" (abstract), but argues it from a picture (Section IV, Fig. 3): "most
@@ -80,33 +83,10 @@ Hindsight leaves the trial itself out by a rank-one downdate. The causal form ke
 and cost per trial stay bounded over 10^5 trials. The typical pointing m(t) of step 3 is the intercept at t of the
 time-weighted least-squares line of the kept references' z against their trial, and the spread that of z / line - 1
 (``_typical_trend``): a one-sided window (the session's first trials, the causal form) then follows a subject whose
-modulation grows instead of averaging it. The failed state is judged by a fit without it, so the kept references'
-z, which set m(t), its spread and the user's split, are each taken as if left out of the fit too (its target's mean
-without it and, dense, the pooled covariance less its rank-one part, Sherman-Morrison with the shrinkage held;
-``_Fit.pointing_left_out``): with 98 units and ~100 states the in-fit z of a reference points to its target more,
-and more tightly, than a left-out state can (``near-targets``, seed 5, trial 14: an engaged state at u = 0.14 against
-an in-fit spread of 0.18, called the user's at p_user 1.000; left-out spread 0.39). The trimming also drops the
-references that fail the off-axis test of step 5 (a disengaged state can point to its target along the axis, u ~ 3,
-and would otherwise stay kept and widen the pooled covariance), and only kept references get the off-axis test's
-leave-one-out correction (a trimmed state is not in the fit; the correction inflated a far one, e.g. a wrong-target
-lapse, past the test, so in hindsight no lapse entered the user's split and it stayed at 0.5). Measured on
-``near-targets`` (hindsight / causal balanced accuracy): seeds 0-9 0.881 / 0.877 before, 0.940 / 0.898 after; seeds
-10-29 0.866 / 0.889 before, 0.879 / 0.939 after (``lapses`` 1.000 / 0.995 and 0.976 / 0.970 before, 0.988 / 0.995
-and 0.983 / 0.977 after; ``reorganization`` 0.988 / 0.893 and 0.975 / 0.842 before, 0.988 / 0.893 and 0.975 / 0.836
-after). What was left on ``near-targets`` were mostly the first ~15 trials' engaged failures at a left-out u near 0.
-Their cause was the trimming's reach, not the subject's low early gain: re-judging only the states within
-``REJUDGE_TRIALS`` of a failure left every state farther than that from all earlier failures at its entry flag, kept, so
-the hindsight fit of an early failure still held the lapses of the session's second half (those toward the other target
-drag the means together, the disengaged widen the covariance). Seed 9, trial 10: an engaged state judged at u = 0.07
-(p_user 0.979) by that fit has a left-out u of 0.83 once those lapses are trimmed. So every state is now judged (both
-tests) when it first falls in a failure's window, besides those near the failure (``_Engine.judged``): no new fit or
-inverse, a few vector operations on the new states. Measured (hindsight / causal balanced accuracy): ``near-targets``
-seeds 0-9 0.940 / 0.898 before, 0.975 / 0.898 after; seeds 10-29 0.879 / 0.939 before, 0.955 / 0.939 after;
-``lapses`` 0.988 / 0.995 and 0.983 / 0.977 before, 1.000 / 0.995 and 0.993 / 0.977 after; ``reorganization``
-unchanged (0.988 / 0.893 and 0.975 / 0.836). Re-judging the whole window's pointing at every failure reached 0.993 /
-0.959 in hindsight but cost 30% more time on ``long-session`` (the typical pointing at every state of the window). The
-causal form is unchanged on these sessions: its window reaches only back, where earlier failures have already
-judged the states. States wider
+modulation grows instead of averaging it. The failed state is judged by a fit without it, so the kept references' z are
+taken as if left out of the fit too (``_Fit.pointing_left_out``); the trimming also drops the references that fail
+the off-axis test; every state is judged when it first falls in a failure's window (``_Engine.judged``). The cases
+and the figures behind each of these are in docs/attribution.md ("The reference method's history"). States wider
 than ``DENSE_MAX_UNITS`` (256) units use a diagonal model (per-unit pooled variances, shrunk by the diagonal form of
 Ledoit-Wolf): O(d) memory besides the states, so 100,000 units fit in memory. On the validation scenarios (10 seeds
 each) its balanced accuracy is within 0.01 of the batch form's, or above it (``benchmarks/attribution.py --compare``).
@@ -135,15 +115,15 @@ through its ``trials`` records).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
-from enum import StrEnum
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from functools import cache
 from statistics import NormalDist
 from typing import Any, Protocol
 
 import numpy as np
 
+from app.analysis.attribution.verdict import DECODER, FORMS, MIN_STATES_PER_TARGET, USER, TrialAttribution
 from checks import check_choice, check_int, check_real
 
 
@@ -166,19 +146,11 @@ class Session(Protocol):
 
 
 __all__ = [
-    "ATTRIBUTIONS",
-    "DECODER",
-    "EVIDENCE",
-    "FORMS",
     "REFERENCE_WINDOW_TRIALS",
-    "USER",
-    "Attribution",
-    "AttributionScore",
     "CausalAttributor",
     "PerformanceSeries",
     "SessionAttribution",
     "TargetModel",
-    "TrialAttribution",
     "attribute_failures",
     "attribute_session",
     "attribute_state",
@@ -186,7 +158,6 @@ __all__ = [
     "ledoit_wolf_covariance",
     "performance_series",
     "reference_attribute_failures",
-    "score_attributions",
     "separability",
     "separability_series",
     "session_arrays",
@@ -194,26 +165,6 @@ __all__ = [
 ]
 
 
-class Attribution(StrEnum):
-    """Who failed a trial. A ``StrEnum``: members compare equal to, and write as, "user" and "decoder"."""
-
-    USER = "user"
-    """The subject's state points elsewhere (another target, or none)."""
-    DECODER = "decoder"
-    """The state is typical of its target: the decoder had not learned it (also the call while undetermined)."""
-
-
-USER = Attribution.USER
-"""The subject's state points elsewhere (another target, or none)."""
-DECODER = Attribution.DECODER
-"""The state is typical of its target: the decoder had not learned it."""
-ATTRIBUTIONS = (USER, DECODER)
-FORMS = ("hindsight", "causal")
-"""hindsight: every other trial of the session is a reference; causal: only the trials before."""
-EVIDENCE = ("other_target", "no_target", "own_target", "too_few_states")
-"""What the state looks like: the likeliest of the three pointing hypotheses, or too few references to tell."""
-
-MIN_STATES_PER_TARGET = 3
 TIME_CONSTANT_TRIALS = 30.0
 TRIM_ITERATIONS = 3
 MIN_SPREAD = 0.05
@@ -494,56 +445,6 @@ def fit_target_model(
     return TargetModel(modelled, means, covariance, precision, z, numbers, kept, tau)
 
 
-# --------------------------------------------------------------------------- one trial
-@dataclass(frozen=True)
-class TrialAttribution:
-    """The attribution of one failed trial."""
-
-    trial: int
-    """Trial number (from 1, the paper's Fig. 2 axis)."""
-    target: int
-    """Assigned target index."""
-    form: str
-    """"hindsight" or "causal" (see ``FORMS``)."""
-    attribution: Attribution
-    """``USER`` or ``DECODER``."""
-    p_user: float
-    """Posterior probability that the failure is the user's, in [0, 1] (0.5 when undetermined)."""
-    confidence: float
-    """Posterior probability of ``attribution``: max(p_user, 1 - p_user), in [0.5, 1]."""
-    determined: bool
-    """False while too few reference states exist: then ``DECODER`` with p_user = confidence = 0.5."""
-    evidence: str
-    """The likeliest hypothesis for the state: "own_target", "no_target", "other_target" (or "too_few_states")."""
-    pointing: float
-    """u = z / m(t): 1 = typical of its target, 0 = no preference, -1 = typical of the competitor (NaN if
-    undetermined)."""
-    competitor: int
-    """The target the state points to most among the others (-1 if undetermined)."""
-    n_references: int
-    """Reference states the model was fitted on."""
-
-    @property
-    def is_user(self) -> bool:
-        return self.attribution == USER
-
-
-def _undetermined(trial: int, target: int, form: str, n_references: int) -> TrialAttribution:
-    return TrialAttribution(
-        trial=trial,
-        target=target,
-        form=form,
-        attribution=DECODER,
-        p_user=0.5,
-        confidence=0.5,
-        determined=False,
-        evidence="too_few_states",
-        pointing=math.nan,
-        competitor=-1,
-        n_references=n_references,
-    )
-
-
 def attribute_state(
     state: Any,
     target: int,
@@ -656,6 +557,22 @@ def _verdict(
         pointing=u,
         competitor=competitor,
         n_references=n_refs,
+    )
+
+
+def _undetermined(trial: int, target: int, form: str, n_references: int) -> TrialAttribution:
+    return TrialAttribution(
+        trial=trial,
+        target=target,
+        form=form,
+        attribution=DECODER,
+        p_user=0.5,
+        confidence=0.5,
+        determined=False,
+        evidence="too_few_states",
+        pointing=math.nan,
+        competitor=-1,
+        n_references=n_references,
     )
 
 
@@ -1606,100 +1523,4 @@ def session_performance(
     chosen = None if attribution is None else attribution.of(form)
     return performance_series(
         states, targets, success, attributions=chosen, form=form, trials=numbers, window_trials=window_trials
-    )
-
-
-# --------------------------------------------------------------------------- validation
-@dataclass(frozen=True, eq=False)
-class AttributionScore:
-    """Predicted ``user`` against the ground-truth lapse, over failed trials (positive class: user)."""
-
-    form: str
-    true_user: int
-    """Lapse failures called user."""
-    false_decoder: int
-    """Lapse failures called decoder."""
-    true_decoder: int
-    """Engaged failures called decoder."""
-    false_user: int
-    """Engaged failures called user."""
-    undetermined: int
-    """Failures with too few references (called decoder, confidence 0.5)."""
-    p_user: np.ndarray = field(repr=False)
-    """(n_failures,) p_user of each failure scored."""
-    lapse: np.ndarray = field(repr=False)
-    """(n_failures,) bool, its ground truth."""
-
-    @property
-    def n_failures(self) -> int:
-        return self.true_user + self.false_decoder + self.true_decoder + self.false_user
-
-    @property
-    def n_lapse_failures(self) -> int:
-        return self.true_user + self.false_decoder
-
-    @property
-    def n_engaged_failures(self) -> int:
-        return self.true_decoder + self.false_user
-
-    @property
-    def sensitivity(self) -> float:
-        """Share of lapse failures called user (NaN when none)."""
-        n = self.n_lapse_failures
-        return self.true_user / n if n else math.nan
-
-    @property
-    def specificity(self) -> float:
-        """Share of engaged failures called decoder (NaN when none)."""
-        n = self.n_engaged_failures
-        return self.true_decoder / n if n else math.nan
-
-    @property
-    def balanced_accuracy(self) -> float:
-        """Mean of sensitivity and specificity (either alone when the other is undefined)."""
-        values = [v for v in (self.sensitivity, self.specificity) if not math.isnan(v)]
-        return float(np.mean(values)) if values else math.nan
-
-    @property
-    def brier(self) -> float:
-        """Mean squared error of p_user against the lapse (0 = perfect, 0.25 = always 0.5)."""
-        return float(np.mean((self.p_user - self.lapse) ** 2)) if self.p_user.size else math.nan
-
-    def __add__(self, other: AttributionScore) -> AttributionScore:
-        if other.form != self.form:
-            raise ValueError(f"cannot pool a {self.form} score with a {other.form} one")
-        return AttributionScore(
-            form=self.form,
-            true_user=self.true_user + other.true_user,
-            false_decoder=self.false_decoder + other.false_decoder,
-            true_decoder=self.true_decoder + other.true_decoder,
-            false_user=self.false_user + other.false_user,
-            undetermined=self.undetermined + other.undetermined,
-            p_user=np.concatenate([self.p_user, other.p_user]),
-            lapse=np.concatenate([self.lapse, other.lapse]),
-        )
-
-
-def score_attributions(
-    attributions: Iterable[TrialAttribution], lapse: Mapping[int, bool], *, form: str
-) -> AttributionScore:
-    """Score ``attributions`` (one form) against ``lapse`` (ground truth by trial number)."""
-    form = _check_form(form)
-    chosen = list(attributions)
-    if any(a.form != form for a in chosen):
-        raise ValueError(f"every attribution scored must be of form {form!r}")
-    missing = [a.trial for a in chosen if a.trial not in lapse]
-    if missing:
-        raise ValueError(f"no ground-truth lapse for trial(s) {missing[:5]}")
-    truth = np.array([bool(lapse[a.trial]) for a in chosen], dtype=bool)
-    called = np.array([a.is_user for a in chosen], dtype=bool)
-    return AttributionScore(
-        form=form,
-        true_user=int(np.count_nonzero(called & truth)),
-        false_decoder=int(np.count_nonzero(~called & truth)),
-        true_decoder=int(np.count_nonzero(~called & ~truth)),
-        false_user=int(np.count_nonzero(called & ~truth)),
-        undetermined=sum(not a.determined for a in chosen),
-        p_user=np.array([a.p_user for a in chosen], dtype=np.float64),
-        lapse=truth,
     )
