@@ -20,7 +20,7 @@ from __future__ import annotations
 import csv
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -325,23 +325,3 @@ class ProgressObserver(Observer):
 
     def abort(self) -> None:
         self.close()
-
-
-@dataclass
-class Observers:
-    """A session's observers in the order they see each trial, with the ones the pipeline itself talks to."""
-
-    attribution: AttributionObserver
-    items: list[Observer] = field(default_factory=list)
-    recorder: RecorderObserver | None = None
-
-    def observe(self, step: Step) -> None:
-        for observer in self.items:
-            observer.observe(step)
-
-    def finish(self, ending: Ending) -> list[str]:
-        return [error for error in (observer.finish(ending) for observer in self.items) if error is not None]
-
-    def abort(self) -> None:
-        for observer in self.items:
-            observer.abort()

@@ -16,6 +16,7 @@ from __future__ import annotations
 import signal
 import sys
 from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
 
 from app.analysis.attribution import SessionAttribution
 from app.experiment.outputs import OutputError
@@ -38,11 +39,12 @@ from app.runs.sources import Source
 __all__ = ["SessionResult", "drive", "final_attribution", "run_recorded", "standard_observers"]
 
 
+@dataclass(frozen=True, eq=False)
 class SessionResult:
-    """A finished session and its attribution (what ``drive`` returns)."""
+    """A finished session and both forms of its attribution (what ``drive`` returns)."""
 
-    def __init__(self, session: Session, attribution: SessionAttribution) -> None:
-        self.session, self.attribution = session, attribution
+    session: Session
+    attribution: SessionAttribution
 
 
 def drive(
