@@ -1,7 +1,8 @@
 """The ``rlbmi`` commands: each builds its session through the pipeline (``app.runs``) from the parsed flags.
 
 Usage errors (an unknown scenario, a value out of range, an unwritable output) raise ``UsageError`` (exit 2, one
-line on stderr, nothing written); each command imports what it needs when it runs.
+line on stderr, nothing written); each command imports what it needs when it runs. Every output flag of every
+command is in one table (``COMMAND_OUTPUTS``), checked by ``check_command_outputs`` before the command starts.
 """
 
 from __future__ import annotations
@@ -9,12 +10,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
-import os
 import signal
 import sys
-import tempfile
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -30,20 +29,38 @@ if TYPE_CHECKING:
     from app.experiment.scenarios import Scenario
 
 
-def _check_output_path(path: Path, what: str) -> None:
-    """Fail before any work if ``path`` cannot be written, so a bad path costs no run and writes nothing."""
-    folder = path.parent if str(path.parent) else Path(".")
-    if path.is_dir():
-        raise UsageError(f"{what} {path} is a folder, not a file")
-    if not folder.is_dir():
-        raise UsageError(f"{what} folder {folder} does not exist")
-    if not os.access(folder, os.W_OK):
-        raise UsageError(f"{what} folder {folder} is not writable")
-    try:  # the real test (root passes os.access everywhere; some file systems refuse new files anyway)
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as error:
-        raise UsageError(f"{what} folder {folder} is not writable ({error.strerror})") from None
+FILE, FOLDER = "file", "folder"
+OUTPUT_FLAGS: dict[str, str] = {"--save": FILE, "--metrics": FILE, "--summary": FILE, "--nwb": FILE, "--out": FOLDER}
+"""Every output flag of every command (but ``study``'s, checked by the study itself) and the kind it writes."""
+COMMAND_OUTPUTS: dict[str, tuple[str, ...]] = {
+    "run": ("--save", "--metrics"),
+    "replay": ("--save", "--metrics", "--summary"),
+    "compare": ("--save", "--out"),
+    "report": ("--out",),
+    "live": ("--save", "--metrics", "--nwb"),
+}
+"""Command -> its output flags: ``check_command_outputs`` checks each, before any work."""
+COMMAND_INPUTS: dict[str, tuple[str, ...]] = {
+    "replay": ("file",),
+    "compare": ("recording",),
+    "report": ("replay", "metrics"),
+}
+"""Command -> the attributes of ``args`` naming the files it reads (an output may be none of them)."""
+
+
+def check_command_outputs(args: argparse.Namespace) -> None:
+    """The one output check (``app.experiment.outputs.check_outputs``) of every output flag ``COMMAND_OUTPUTS``
+    gives ``args.command``, against each other and the command's inputs: a ``UsageError`` before any work."""
+    flags = COMMAND_OUTPUTS.get(getattr(args, "command", None), ())
+    given = ((flag, getattr(args, flag.removeprefix("--"), None)) for flag in flags)
+    outputs = {flag: Path(path) for flag, path in given if path is not None}
+    names = COMMAND_INPUTS.get(args.command, ())
+    inputs = [Path(path) for path in (getattr(args, name, None) for name in names) if path is not None]
+    folders = [flag for flag in outputs if OUTPUT_FLAGS[flag] == FOLDER]
+    try:
+        check_outputs(outputs, inputs=inputs, folders=folders)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
 
 
 def cmd_scenarios() -> int:
@@ -109,15 +126,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_options(args: argparse.Namespace, *, inputs: Sequence[Path] = ()) -> RunOptions:
-    given = (("--metrics", getattr(args, "metrics", None)), ("--save", args.save))
-    outputs = {flag: path for flag, path in given if path is not None}
-    try:
-        check_outputs(outputs, inputs=inputs)
-    except ValueError as error:
-        raise UsageError(str(error)) from None
-    for flag, path in outputs.items():
-        _check_output_path(path, flag)
+def _run_options(args: argparse.Namespace) -> RunOptions:
     return RunOptions(
         save=args.save,
         serve=args.serve,
@@ -139,7 +148,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         from app.viz.styles import check_action_count
         from decoder.qktd import DivergenceError
 
-    options = _run_options(args, inputs=[args.file])
+    options = _run_options(args)
     try:
         recording = load_recording(args.file, read_options(args))
     except RecordingError as error:
@@ -223,8 +232,6 @@ def _replay_epochs(
     from app.recordings import RecordingError
     from app.runs.epochs import print_outcome, run_epochs
 
-    if args.summary is not None:
-        _check_output_path(args.summary, "--summary")
     try:
         outcome = run_epochs(
             recording,
@@ -263,7 +270,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     if args.recording is not None and args.trials is not None:
         raise UsageError("--trials applies to a scenario; a recording is replayed whole")
-    options = _run_options(args, inputs=[args.recording] if args.recording is not None else [])
+    options = _run_options(args)
     scenario = recording = None
     if args.recording is not None:
         try:
@@ -363,9 +370,7 @@ def cmd_live(args: argparse.Namespace) -> int:
     from app.experiment.scenarios import PAPER_DECODER, merge_decoder_settings
     from app.live.session import LiveConfig, run_live
 
-    options = _run_options(args)
-    if args.nwb is not None:
-        _check_output_path(args.nwb, "--nwb")
+    options = _run_options(args)  # --nwb, like every output, is checked by check_command_outputs (main)
     given = _decoder_overrides(args)
     _check_inert_flags(given, merge_decoder_settings(PAPER_DECODER, given))
     try:

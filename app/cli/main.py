@@ -43,6 +43,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "scenarios":
             return commands.cmd_scenarios()
         if args.command in COMMANDS:
+            commands.check_command_outputs(args)  # every output flag of every command, before any work
             return COMMANDS[args.command](args)
         return commands.cmd_default()
     except UsageError as error:

@@ -10,8 +10,9 @@ is the one that stays.
 
 ``check_outputs`` refuses, before any work, an output that resolves (links followed) to an input or to another
 output, that exists but is not a regular file (a folder, a device, a FIFO), that has more than one hard link (the
-rename would split it from its other names), or whose name is too long for its file system. ``viewer_url``
-checks the address ``--connect`` streams to.
+rename would split it from its other names), whose name is too long for its file system, or whose folder is
+missing or takes no new file; a folder output (``--out``) must be a folder, or be makeable in one that exists.
+``viewer_url`` checks the address ``--connect`` streams to.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import os
 import stat
 import tempfile
 import urllib.parse
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Collection, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -139,9 +140,11 @@ def _identity(path: Path) -> tuple[int, int] | None:
     return info.st_dev, info.st_ino
 
 
-def check_outputs(outputs: Mapping[str, Path], *, inputs: Sequence[Path] = ()) -> None:
-    """Raise ``ValueError`` (one line) when an output would overwrite an input or another output, or is no
-    regular file, or cannot take a temporary file beside it. ``outputs`` maps a flag (``--metrics``) to a path."""
+def check_outputs(outputs: Mapping[str, Path], *, inputs: Sequence[Path] = (), folders: Collection[str] = ()) -> None:
+    """Raise ``ValueError`` (one line) when an output would overwrite an input or another output, is not of its
+    kind (a file: no folder, device, FIFO or socket, one hard link; a ``folders`` flag: a folder), has a name too
+    long for its file system, or lies in a folder that is missing or refuses new files. ``outputs`` maps a flag
+    (``--metrics``) to a path; ``folders`` names the flags whose outputs are folders (``--out``)."""
     seen: dict[Path, str] = {}
     input_ids = {i for i in (_identity(p) for p in inputs) if i is not None}
     input_paths = {resolved(p) for p in inputs}
@@ -154,20 +157,56 @@ def check_outputs(outputs: Mapping[str, Path], *, inputs: Sequence[Path] = ()) -
         seen[target] = flag
         if len(os.fsencode(target.name)) > _name_max(target.parent):
             raise ValueError(f"{flag} {path}: the file name is longer than its file system allows")
-        try:
-            info = os.stat(target)
-        except FileNotFoundError:
-            continue
-        except OSError as error:
-            raise ValueError(f"{flag} {path} cannot be read ({error.strerror})") from None
-        if stat.S_ISDIR(info.st_mode):
-            raise ValueError(f"{flag} {path} is a folder, not a file")
-        if not stat.S_ISREG(info.st_mode):
-            raise ValueError(f"{flag} {path} is not a regular file (a device, FIFO or socket): it is not replaced")
-        if info.st_nlink > 1:
-            raise ValueError(
-                f"{flag} {path} has {info.st_nlink} hard links: writing it would split them; remove it first"
-            )
+        if flag in folders:
+            _check_folder(flag, path, target)
+        else:
+            _check_file(flag, path, target)
+
+
+def _check_file(flag: str, path: Path, target: Path) -> None:
+    try:
+        info = os.stat(target)
+    except FileNotFoundError:
+        _check_writable(flag, target.parent)
+        return
+    except OSError as error:
+        raise ValueError(f"{flag} {path} cannot be read ({error.strerror})") from None
+    if stat.S_ISDIR(info.st_mode):
+        raise ValueError(f"{flag} {path} is a folder, not a file")
+    if not stat.S_ISREG(info.st_mode):
+        raise ValueError(f"{flag} {path} is not a regular file (a device, FIFO or socket): it is not replaced")
+    if info.st_nlink > 1:
+        raise ValueError(f"{flag} {path} has {info.st_nlink} hard links: writing it would split them; remove it first")
+    _check_writable(flag, target.parent)
+
+
+def _check_folder(flag: str, path: Path, target: Path) -> None:
+    try:
+        info = os.stat(target)
+    except FileNotFoundError:
+        _check_writable(flag, target.parent)  # the folder itself is made; its parent must exist
+        return
+    except OSError as error:
+        raise ValueError(f"{flag} {path} cannot be read ({error.strerror})") from None
+    if not stat.S_ISDIR(info.st_mode):
+        kind = "a file" if stat.S_ISREG(info.st_mode) else "a device, FIFO or socket"
+        raise ValueError(f"{flag} {path} is {kind}, not a folder")
+    _check_writable(flag, target, own=True)
+
+
+def _check_writable(flag: str, folder: Path, *, own: bool = False) -> None:
+    """``folder`` exists and takes a new file (tried: root passes ``os.access`` everywhere, and a read-only
+    file system refuses new files whatever the modes say)."""
+    where = f"{flag} {folder}" if own else f"{flag} folder {folder}"
+    if not folder.is_dir():
+        raise ValueError(f"{where} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise ValueError(f"{where} is not writable")
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as error:
+        raise ValueError(f"{where} is not writable ({error.strerror})") from None
 
 
 def _name_max(folder: Path) -> int:

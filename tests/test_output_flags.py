@@ -1,0 +1,190 @@
+"""Every output flag of every command through the one output check (issue 24, deliverable 2).
+
+``app.cli.commands.COMMAND_OUTPUTS`` lists each command's output flags; every one is fed the same bad targets (the
+input, another output, the wrong kind, a device node, a FIFO, a hard link, a symlink to another output, a missing
+parent, a name too long) and must be refused before any work: exit 2, one line on stderr naming the flag, every
+file as it was. A full disk (``os.fsync`` patched to fail as a full disk does) is exit 1, one line, the old file
+kept, no temporary file left.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import stat
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli.commands import COMMAND_OUTPUTS, FOLDER, OUTPUT_FLAGS
+from app.cli.main import main
+
+GRID = ["--grid-size", "16"]
+OTHER_NAMES = {"--save": "other.rrd", "--metrics": "other.csv", "--summary": "other-s.csv", "--nwb": "other.nwb"}
+
+
+@dataclass(frozen=True)
+class Command:
+    name: str
+    argv: Callable[[Path], list[str]]
+    """(the recording) -> the arguments without output flags."""
+    reads: bool
+    """Whether the command reads the recording (an input an output may not be)."""
+
+
+COMMANDS = (
+    Command("run", lambda rec: ["run", "--scenario", "paper-exp1", "--trials", "4", "--headless", *GRID], False),
+    Command("replay", lambda rec: ["replay", str(rec), "--headless", *GRID], True),
+    Command("replay-epochs", lambda rec: ["replay", str(rec), "--epochs", "2", "--headless", *GRID], True),
+    Command(
+        "compare", lambda rec: ["compare", "--decoders", "qktd", "--recording", str(rec), "--headless", *GRID], True
+    ),
+    Command("report", lambda rec: ["report", "--replay", str(rec), *GRID], True),
+    Command(
+        "report-decoders",
+        lambda rec: ["report", "--decoders", "qktd", "--scenario", "paper-exp1", "--trials", "4", *GRID],
+        False,
+    ),
+    Command(
+        "live", lambda rec: ["live", "--neural", "n", "--markers", "m", "--connect-secs", "1", "--headless"], False
+    ),
+)
+
+
+def flags_of(command: Command) -> tuple[str, ...]:
+    return COMMAND_OUTPUTS[command.name.split("-")[0]]
+
+
+def recording(folder: Path) -> Path:
+    rng = np.random.default_rng(0)
+    path = folder / "rec.npz"
+    np.savez(path, states=rng.random((8, 4)) * 20, targets=np.array(["A", "B"] * 4))
+    return path
+
+
+def snapshot(folder: Path) -> dict[str, bytes | str]:
+    """Every entry under ``folder``: a regular file's bytes, else its kind."""
+    seen: dict[str, bytes | str] = {}
+    for path in sorted(folder.rglob("*")):
+        mode = os.lstat(path).st_mode
+        seen[str(path)] = path.read_bytes() if stat.S_ISREG(mode) else stat.filemode(mode)[0]
+    return seen
+
+
+def invoke(argv: list[str], capfd) -> tuple[int, list[str]]:
+    capfd.readouterr()
+    try:
+        code = main(argv)
+    except SystemExit as stop:
+        code = stop.code
+    return code, capfd.readouterr().err.strip().splitlines()
+
+
+def bad_targets(flag: str, command: Command, rec: Path, tmp: Path) -> dict[str, tuple[Path, list[str]]]:
+    """Name -> (the flag's target, other arguments): each must be refused."""
+    kind = OUTPUT_FLAGS[flag]
+    others = [f for f in flags_of(command) if f != flag]
+    cases: dict[str, tuple[Path, list[str]]] = {}
+    if command.reads:
+        cases["the input"] = (rec, [])
+    if others:
+        other = tmp / OTHER_NAMES.get(others[0], "other-folder")
+        cases["another output"] = (other, [others[0], str(other)])
+        link = tmp / "link-to-other"
+        link.symlink_to(other)
+        cases["a symlink to another output"] = (link, [others[0], str(other)])
+    wrong = tmp / "wrong-kind"
+    if kind == FOLDER:
+        wrong.write_bytes(b"old file")
+    else:
+        wrong.mkdir()
+    cases["a file" if kind == FOLDER else "a folder"] = (wrong, [])
+    with_device = tmp / "device"
+    try:
+        os.mknod(with_device, stat.S_IFCHR | 0o600, os.makedev(1, 3))
+        cases["a device node"] = (with_device, [])
+    except PermissionError:
+        pass
+    os.mkfifo(tmp / "fifo")
+    cases["a FIFO"] = (tmp / "fifo", [])
+    (tmp / "linked").write_bytes(b"old linked")
+    os.link(tmp / "linked", tmp / "hard-link")
+    cases["a hard link"] = (tmp / "hard-link", [])
+    cases["a missing parent"] = (tmp / "missing" / "out", [])
+    cases["a name too long"] = (tmp / ("n" * 300), [])
+    return cases
+
+
+def _params() -> list:
+    return [
+        pytest.param(command, flag, id=f"{command.name}-{flag.removeprefix('--')}")
+        for command in COMMANDS
+        for flag in flags_of(command)
+    ]
+
+
+def test_the_table_names_every_output_flag_of_every_command() -> None:
+    from app.cli.parser import build_parser
+
+    parser = build_parser()
+    commands = parser._subparsers._group_actions[0].choices
+    for name, sub in commands.items():
+        if name == "study":
+            continue  # the study's folder is the study's own (app.study)
+        flags = {option for action in sub._actions for option in action.option_strings}
+        given = {flag for flag in OUTPUT_FLAGS if flag in flags and not (name == "report" and flag == "--metrics")}
+        assert given == set(COMMAND_OUTPUTS.get(name, ())), name
+
+
+@pytest.mark.parametrize(("command", "flag"), _params())
+def test_finding_1_2_7_11_every_output_flag_refuses_every_bad_target(command, flag, tmp_path, capfd) -> None:
+    for case, (target, extra) in bad_targets(flag, command, recording(tmp_path), tmp_path).items():
+        before = snapshot(tmp_path)
+        code, err = invoke([*command.argv(tmp_path / "rec.npz"), flag, str(target), *extra], capfd)
+        assert code == 2, (case, err)
+        assert len(err) == 1 and (flag in err[0] or (extra and extra[0] in err[0])), (case, err)
+        assert snapshot(tmp_path) == before, case
+
+
+def test_finding_2_summary_and_metrics_on_one_path_are_refused(tmp_path, capfd) -> None:
+    rec, table = recording(tmp_path), tmp_path / "x.csv"
+    table.write_text("old\n")
+    code, err = invoke(
+        ["replay", str(rec), "--epochs", "2", "--headless", "--summary", str(table), "--metrics", str(table)], capfd
+    )
+    assert code == 2 and len(err) == 1 and "also the" in err[0], err
+    assert table.read_text() == "old\n"
+
+
+@pytest.fixture
+def full_disk(monkeypatch):
+    """Every commit of an output fails as a full disk's write does."""
+
+    def no_space(fd: int) -> None:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", no_space)
+
+
+def _full_disk_params() -> list:
+    return [p for p in _params() if not p.id.startswith("live")]  # live's session needs a rig (app.live's tests)
+
+
+@pytest.mark.parametrize(("command", "flag"), _full_disk_params())
+def test_finding_6_18_a_full_disk_under_every_output_flag_is_exit_1_one_line(
+    command, flag, tmp_path, capfd, full_disk
+) -> None:
+    rec = recording(tmp_path)
+    target = tmp_path / ("out" if OUTPUT_FLAGS[flag] == FOLDER else "old-output")
+    if OUTPUT_FLAGS[flag] == FOLDER:
+        target.mkdir()
+        (target / "old.txt").write_bytes(b"old")
+    else:
+        target.write_bytes(b"old")
+    before = snapshot(tmp_path)
+    code, err = invoke([*command.argv(rec), flag, str(target)], capfd)
+    assert code == 1 and len(err) == 1 and "No space left on device" in err[0], err
+    assert snapshot(tmp_path) == before
