@@ -188,3 +188,122 @@ def test_finding_6_18_a_full_disk_under_every_output_flag_is_exit_1_one_line(
     code, err = invoke([*command.argv(rec), flag, str(target)], capfd)
     assert code == 1 and len(err) == 1 and "No space left on device" in err[0], err
     assert snapshot(tmp_path) == before
+
+
+# ------------------------------------------------------------------ the other findings of these flags
+def test_finding_22_epochs_metrics_and_summary_write_a_symlinks_target(tmp_path, capfd) -> None:
+    rec = recording(tmp_path)
+    links = {}
+    for flag, name in (("--metrics", "m.csv"), ("--summary", "s.csv"), ("--save", "r.rrd")):
+        (tmp_path / name).write_bytes(b"old")
+        links[flag] = tmp_path / f"link-{name}"
+        links[flag].symlink_to(tmp_path / name)
+    argv = ["replay", str(rec), "--epochs", "2", "--headless", *GRID]
+    code, err = invoke([*argv, *(part for flag, link in links.items() for part in (flag, str(link)))], capfd)
+    assert code == 0, err
+    for flag, link in links.items():
+        assert link.is_symlink() and link.resolve().read_bytes() != b"old", flag
+    assert (tmp_path / "s.csv").read_text().startswith("run,epoch,split,success,n")
+    assert not list(tmp_path.glob(".*.partial"))
+
+
+def test_finding_18_compare_and_report_out_at_a_read_only_folder_are_refused_before_the_run(
+    tmp_path, capfd, monkeypatch
+) -> None:
+    import tempfile
+
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    folder.chmod(0o555)
+    if os.geteuid() == 0:  # root writes anywhere: the folder refuses as a read-only file system would
+
+        def refused(*args, **kwargs):
+            raise PermissionError(errno.EROFS, os.strerror(errno.EROFS))
+
+        monkeypatch.setattr(tempfile, "TemporaryFile", refused)
+    rec = recording(tmp_path)
+    for argv in (COMMANDS[3].argv(rec), COMMANDS[5].argv(rec)):
+        code, err = invoke([*argv, "--out", str(folder)], capfd)
+        assert code == 2 and len(err) == 1 and "--out" in err[0] and "not writable" in err[0], err
+    assert list(folder.iterdir()) == []
+
+
+def test_finding_25_epochs_times_runs_is_capped_like_trials_before_any_work(tmp_path, capfd) -> None:
+    rec = recording(tmp_path)
+    argv = ["replay", str(rec), "--epochs", "100000", "--runs", "100", "--headless", "--metrics", str(tmp_path / "m")]
+    code, err = invoke(argv, capfd)
+    assert code == 2 and len(err) == 1 and "80,000,000 trials" in err[0] and "10,000,000" in err[0], err
+    assert not (tmp_path / "m").exists()
+
+
+def test_finding_23_a_stopped_epochs_run_says_where_its_decoder_stopped(tmp_path, capfd, monkeypatch) -> None:
+    import signal
+
+    from app.runs import epochs
+
+    class StopAtOnce:  # as if Ctrl-C came during the first trial
+        signum = signal.SIGINT
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc) -> bool:
+            return False
+
+    rec = recording(tmp_path)
+    argv = ["replay", str(rec), "--epochs", "3", "--runs", "2", "--headless", *GRID]
+    capfd.readouterr()
+    assert main(argv) == 0
+    assert "; last decoder 24 centres" in capfd.readouterr().out  # 3 epochs of 8 trials, every one a centre
+    monkeypatch.setattr(epochs, "StopOnSignal", StopAtOnce)
+    assert main(argv) == 128 + signal.SIGINT
+    out = capfd.readouterr().out
+    assert "1 trials learned; stopped in run 1 of 2, its decoder at 1 centres" in out and "last decoder" not in out
+
+
+def test_finding_23_a_truncated_v5_mat_is_called_truncated(tmp_path, capfd) -> None:
+    import scipy.io
+
+    whole = tmp_path / "whole.mat"
+    scipy.io.savemat(whole, {"states": np.ones((24, 12)), "targets": np.arange(24.0)[:, None] % 2 + 1})
+    for cut in (200, 2000, len(whole.read_bytes()) - 50):
+        cut_file = tmp_path / f"cut{cut}.mat"
+        cut_file.write_bytes(whole.read_bytes()[:cut])
+        code, err = invoke(["replay", str(cut_file), "--headless"], capfd)
+        assert code == 2 and len(err) == 1, err
+        assert "truncated or damaged" in err[0] or "cannot be read as a MAT file" in err[0], err
+        assert "no target variable" not in err[0], err
+
+
+@pytest.mark.parametrize("window", ["٠:٣٠٠", "0:３００", "0:30O", "+0:300", "0:3_00"])
+def test_finding_23_window_ms_takes_ascii_digits_only(window, tmp_path, capfd) -> None:
+    code, err = invoke(["replay", str(tmp_path / "x.mat"), "--headless", "--window-ms", window], capfd)
+    assert code == 2 and len(err) == 1 and "--window-ms" in err[0] and "digits 0-9" in err[0], err
+
+
+@pytest.mark.parametrize(
+    ("flags", "file"),
+    [
+        (["--window-ms", "0:300"], "rec.npz"),
+        (["--states-variable", "rates"], "rec.npz"),
+        (["--go-cue-column", "cue"], "rec.npz"),
+        (["--window-secs", "0.5"], "rec.npz"),
+        (["--target-column", "side"], "rec.npz"),
+        (["--window-ms", "0:300"], "rec.csv"),
+        (["--go-cue-column", "cue"], "rec.mat"),
+    ],
+)
+def test_finding_23_a_format_flag_that_does_not_apply_is_refused(flags, file, tmp_path, capfd) -> None:
+    recording(tmp_path)
+    (tmp_path / "rec.csv").write_text("target,u0\nA,1\nB,2\n")
+    (tmp_path / "rec.mat").write_bytes(b"not read")
+    for argv in (
+        ["replay", str(tmp_path / file), "--headless"],
+        ["compare", "--decoders", "qktd", "--recording", str(tmp_path / file), "--headless"],
+        ["report", "--replay", str(tmp_path / file)],
+        ["stream", "--recording", str(tmp_path / file)],
+    ):
+        code, err = invoke([*argv, *flags], capfd)
+        assert code == 2 and len(err) == 1 and flags[0] in err[0] and "applies to" in err[0], (argv, err)
+    code, err = invoke(["report", "--scenario", "paper-exp1", *flags], capfd)
+    assert code == 2 and len(err) == 1 and flags[0] in err[0] and "none is given" in err[0], err

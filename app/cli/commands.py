@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 from app.cli.decoder_args import check_inert_flags as _check_inert_flags
 from app.cli.decoder_args import decoder_overrides as _decoder_overrides
 from app.cli.errors import EXIT_FAILED, RunFailed, UsageError
-from app.cli.recording_args import read_options
+from app.cli.recording_args import check_read_flags, read_options
 from app.experiment.outputs import PlanError, check_outputs
 from app.runs.options import RunOptions
 from decoder.names import DEFAULT_DECODER
@@ -61,6 +61,21 @@ def check_command_outputs(args: argparse.Namespace) -> None:
         check_outputs(outputs, inputs=inputs, folders=folders)
     except ValueError as error:
         raise UsageError(str(error)) from None
+
+
+def _check_read_flags(args: argparse.Namespace, source: Path | None) -> None:
+    try:
+        check_read_flags(args, source)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+
+
+def _load(args: argparse.Namespace, source: Path) -> Any:
+    """The recording at ``source``, read with the format flags that apply to it (any other given: refused)."""
+    from app.recordings import load_recording
+
+    _check_read_flags(args, source)
+    return load_recording(source, read_options(args))
 
 
 def cmd_scenarios() -> int:
@@ -142,7 +157,7 @@ def _run_options(args: argparse.Namespace) -> RunOptions:
 def cmd_replay(args: argparse.Namespace) -> int:
     with _collector_paused():
         from app.experiment.replay import replay_summary_line
-        from app.recordings import RecordingError, load_recording
+        from app.recordings import RecordingError
         from app.runs.pipeline import run_recorded
         from app.runs.sources import ReplaySource
         from app.viz.styles import check_action_count
@@ -150,7 +165,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     options = _run_options(args)
     try:
-        recording = load_recording(args.file, read_options(args))
+        recording = _load(args, args.file)
     except RecordingError as error:
         raise UsageError(str(error)) from None
     try:  # refused before any work, not after the run (the policy view's class ids are uint16)
@@ -158,6 +173,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise UsageError(f"{args.file}: {error}") from None
     plan, overrides = _epoch_plan(args, recording)
+    _check_epoch_work(plan, recording.n_trials)
     if not plan.single_pass or args.summary is not None:
         return _replay_epochs(args, recording, plan, overrides, options)
     try:
@@ -226,6 +242,18 @@ def _epoch_plan(args: argparse.Namespace, recording: object) -> tuple[object, di
     return plan, overrides
 
 
+def _check_epoch_work(plan: Any, n_trials: int) -> None:
+    """Refuse, before any work, a replay that would learn more trials than ``--trials`` may ask of a run."""
+    from checks import MAX_TRIALS
+
+    total = plan.runs * plan.epochs * n_trials
+    if total > MAX_TRIALS:
+        raise UsageError(
+            f"--epochs {plan.epochs} x --runs {plan.runs} x {n_trials} trials is {total:,} trials to learn: "
+            f"at most {MAX_TRIALS:,} (as --trials)"
+        )
+
+
 def _replay_epochs(
     args: argparse.Namespace, recording: object, plan: object, overrides: dict[str, object], options: RunOptions
 ) -> int:
@@ -248,7 +276,7 @@ def _replay_epochs(
         raise UsageError(str(error)) from None
     print(
         f"replay-{recording.source.stem}: {plan.runs} run(s) x {plan.epochs} epoch(s), "
-        f"{outcome.n_trials} trials learned; last decoder {outcome.n_centers} centres"
+        f"{outcome.n_trials} trials learned{outcome.decoder_line(plan)}"
     )
     print_outcome(outcome, plan)
     if outcome.stop_signal is not None:
@@ -259,7 +287,7 @@ def _replay_epochs(
 def cmd_compare(args: argparse.Namespace) -> int:
     from app.experiment.compare import parse_decoders
     from app.experiment.scenarios import get_scenario
-    from app.recordings import RecordingError, load_recording
+    from app.recordings import RecordingError
     from app.runs.compare import run_comparison
     from app.runs.plan import plan_outputs
     from app.viz.compare import write_figures
@@ -271,10 +299,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.recording is not None and args.trials is not None:
         raise UsageError("--trials applies to a scenario; a recording is replayed whole")
     options = _run_options(args)
+    _check_read_flags(args, args.recording)
     scenario = recording = None
     if args.recording is not None:
         try:
-            recording = load_recording(args.recording, read_options(args))
+            recording = _load(args, args.recording)
         except RecordingError as error:
             raise UsageError(str(error)) from None
         source, n_trials, n_actions = recording.source.stem, recording.n_trials, len(recording.target_labels)
@@ -427,6 +456,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
         scenario = None
         if args.scenario is not None:  # --trials as for run: the same trials as `rlbmi run --trials N`
             scenario = get_scenario(args.scenario).with_overrides(n_trials=args.trials)
+        check_read_flags(args, args.recording)  # (a ValueError: the usage error below)
         subject = open_subject(scenario=scenario, recording=args.recording, seed=args.seed, options=read_options(args))
     except (ValueError, RecordingError) as error:
         raise UsageError(str(error)) from None
@@ -455,6 +485,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from app.experiment.scenarios import get_scenario
     from app.runs.report import write_report
 
+    _check_read_flags(args, args.replay)
     if args.decoders is not None:
         return _report_comparison(args)
 
@@ -471,10 +502,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     recording = None
     if args.replay is not None:
         from app.experiment.replay import replay_scenario
-        from app.recordings import RecordingError, load_recording
+        from app.recordings import RecordingError
 
         try:
-            recording = load_recording(args.replay, read_options(args))
+            recording = _load(args, args.replay)
         except RecordingError as error:
             raise UsageError(str(error)) from None
         scenario = replay_scenario(recording, decoder=given)

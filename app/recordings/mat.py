@@ -116,6 +116,20 @@ def read_mat(source: Path, options: MATOptions, *, labels: tuple[str, ...] | Non
     )
 
 
+def _check_whole(source: Path, present: list[str]) -> None:
+    """Raise when the file ends inside a variable: a truncated v5 file lists only the variables before the cut, so a
+    variable missing from it is the cut's doing, not the file's content."""
+    import scipy.io
+
+    try:
+        scipy.io.loadmat(str(source), variable_names=present or None)
+    except Exception as error:  # scipy raises OSError, ValueError... for a file cut short
+        listed = ", ".join(present) or "no variable"
+        raise RecordingError(
+            f"{source}: the file is truncated or damaged ({one_line(error)}): only {listed} could be listed"
+        ) from None
+
+
 def _missing(source: Path, options: MATOptions, present: list[str]) -> RecordingError:
     listed = ", ".join(sorted(present)) or "none"
     return RecordingError(
@@ -161,6 +175,7 @@ def _read_mat5(source: Path, options: MATOptions) -> dict[str, Any]:
             [options.outcomes_variable] if options.outcomes_variable in present else []
         )
         if options.targets_variable not in present:
+            _check_whole(source, present)
             raise RecordingError(
                 f"{source}: no target variable {options.targets_variable!r} (variables: {', '.join(sorted(present))}); "
                 "choose it with --targets-variable"
@@ -179,6 +194,7 @@ def _read_mat5(source: Path, options: MATOptions) -> dict[str, Any]:
             out["outcomes"] = _mat_vector(source, data[options.outcomes_variable], options.outcomes_variable)
         return out
     if options.trials_variable not in present:
+        _check_whole(source, present)
         raise _missing(source, options, present)
     data = scipy.io.loadmat(
         str(source), variable_names=[options.trials_variable], squeeze_me=False, struct_as_record=True

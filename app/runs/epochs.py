@@ -69,8 +69,19 @@ class EpochOutcome:
     n_trials: int = 0
     """Training trials learned, over every run."""
     stop_signal: int | None = None
-    n_centers: int = 0
-    """Dictionary size of the last run's decoder at its end."""
+    n_centers: int | None = None
+    """Dictionary size of the decoder after the last trial learned (None: none learned, or no centres)."""
+    run: int = 0
+    """The run of the last trial learned."""
+
+    def decoder_line(self, plan: EpochPlan) -> str:
+        """What is true of the decoder at the end: its size after the last trial learned, and whether that is the
+        end of the last run or a stop ("" when no trial was learned or the decoder has no centres)."""
+        if self.n_centers is None:
+            return ""
+        if self.stop_signal is None:
+            return f"; last decoder {self.n_centers} centres"
+        return f"; stopped in run {self.run} of {plan.runs}, its decoder at {self.n_centers} centres"
 
 
 def _number(value: float) -> str:
@@ -296,6 +307,7 @@ def _observe(
     """One item of the epoch loop, to every observer."""
     if isinstance(item, EpochTrial):
         outcome.n_trials += 1
+        outcome.n_centers, outcome.run = item.n_centers, item.run
         if table is not None:
             table.observe(item, last_epoch=item.epoch == plan.epochs)
         if drawing is not None:
@@ -307,8 +319,6 @@ def _observe(
         table.epoch_end(item)
     if drawing is not None:
         drawing.epoch_end(item)
-    if item.last:
-        outcome.n_centers = item.decoder.n_centers or 0
 
 
 def _close(drawing: EpochDrawing | None, summary: list[EpochSummary]) -> str | None:
