@@ -307,3 +307,53 @@ def test_finding_23_a_format_flag_that_does_not_apply_is_refused(flags, file, tm
         assert code == 2 and len(err) == 1 and flags[0] in err[0] and "applies to" in err[0], (argv, err)
     code, err = invoke(["report", "--scenario", "paper-exp1", *flags], capfd)
     assert code == 2 and len(err) == 1 and flags[0] in err[0] and "none is given" in err[0], err
+
+
+# ------------------------------------------------------------------ finding 27: progress where it goes
+class _Terminal:
+    def __init__(self, tty: bool) -> None:
+        self.tty, self.text = tty, []
+
+    def isatty(self) -> bool:
+        return self.tty
+
+    def write(self, text: str) -> int:
+        self.text.append(text)
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+
+@pytest.mark.parametrize("tty", [False, True])
+def test_finding_27_progress_is_a_bar_on_a_terminal_and_ten_lines_elsewhere(tty, monkeypatch) -> None:
+    from app.runs import observers
+
+    clock = iter(range(0, 10**6, 10))  # ten seconds a call: every line is due
+    monkeypatch.setattr(observers.time, "monotonic", lambda: next(clock))
+    stream = _Terminal(tty)
+    progress = observers.ProgressObserver(1000, enabled=True, stream=stream)
+    for _ in range(1000):
+        progress.observe()
+    shown = not progress.bar.disable
+    progress.close()
+    written = "".join(stream.text)
+    if tty:
+        assert shown and not progress.lines
+    else:
+        assert "\r" not in written and progress.bar.disable
+        lines = written.splitlines()
+        assert len(lines) == 10 and lines[0].startswith("progress: 100 of 1000 trials (10%") and "(100%" in lines[-1]
+    quiet = observers.ProgressObserver(1000, enabled=False, stream=_Terminal(tty))
+    for _ in range(1000):
+        quiet.observe()
+    quiet.close()
+    assert quiet.stream.text == []
+
+
+def test_finding_27_a_short_run_writes_no_progress_lines_and_quiet_none(tmp_path, capfd) -> None:
+    rec = recording(tmp_path)
+    for argv in (["run", "--scenario", "paper-exp1", "--trials", "4"], ["replay", str(rec), "--epochs", "2"]):
+        for quiet in ([], ["--quiet"]):
+            code, err = invoke([*argv, "--headless", *GRID, *quiet], capfd)
+            assert code == 0 and err == [], err

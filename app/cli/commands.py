@@ -151,6 +151,7 @@ def _run_options(args: argparse.Namespace) -> RunOptions:
         grid_size=args.grid_size,
         frame_every=args.frame_every,
         metrics=getattr(args, "metrics", None),
+        progress=not getattr(args, "quiet", False),
     )
 
 

@@ -106,6 +106,7 @@ def _run_parser(commands: argparse._SubParsersAction) -> None:
     run.add_argument("--trials", type=trial_count, help="number of trials (default: the scenario's)")
     add_decoder_args(run)
     run.add_argument("--metrics", type=Path, help="write the per-trial table to this CSV file")
+    add_quiet_arg(run)
     add_recording_args(run)
 
 
@@ -120,7 +121,14 @@ def _replay_parser(commands: argparse._SubParsersAction) -> None:
     add_decoder_args(replay)
     replay.add_argument("--metrics", type=Path, help="write the per-trial table to this CSV file")
     add_epoch_args(replay)
+    add_quiet_arg(replay)
     add_recording_args(replay)
+
+
+def add_quiet_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--quiet", action="store_true", help="no progress (a bar on a terminal, else a line per 10%% of the trials)"
+    )
 
 
 def _live_parser(commands: argparse._SubParsersAction) -> None:

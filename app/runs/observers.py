@@ -12,17 +12,18 @@ these, in this order:
 - ``RecorderObserver``: the trial and its frame to the recorder process (Rerun), the summary at the end;
 - ``MetricsObserver``: the per-trial table, written whole at the end; ``GrowingTableObserver``: a live table
   flushed row by row, rewritten whole at the end;
-- ``ProgressObserver``: the progress bar.
+- ``ProgressObserver``: the progress bar on a terminal, one line per 10% of the trials elsewhere.
 """
 
 from __future__ import annotations
 
 import csv
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TextIO
 
 from tqdm import tqdm
 
@@ -299,19 +300,51 @@ PROGRESS_STEPS = 1000
 """The bar moves in at most this many steps: a tqdm update per trial is a microsecond or two of a long run's."""
 
 
-class ProgressObserver(Observer):
-    """The progress bar (shown on sessions longer than a couple of seconds), moved every ``every`` trials."""
+LINE_DELAY_SECS = 5.0
+"""Away from a terminal, progress lines start once a session has run this long (a short one writes none)."""
 
-    def __init__(self, n_trials: int, *, enabled: bool) -> None:
-        self.bar = tqdm(total=n_trials, unit="trial", delay=2.0, disable=not enabled, leave=False, file=sys.stderr)
+
+def _is_terminal(stream: TextIO) -> bool:
+    try:
+        return stream.isatty()
+    except (AttributeError, ValueError):  # a closed or foreign stream: no terminal
+        return False
+
+
+class ProgressObserver(Observer):
+    """Progress on stderr: where it is a terminal, a tqdm bar (shown on sessions longer than a couple of seconds),
+    moved every ``every`` trials; elsewhere (a log file, a pipe) one line per 10% of the trials once the session
+    has run ``LINE_DELAY_SECS``, never a carriage-return update; nothing when not ``enabled`` (``--quiet``)."""
+
+    def __init__(self, n_trials: int, *, enabled: bool, stream: TextIO | None = None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        terminal = enabled and _is_terminal(self.stream)
+        self.lines = enabled and not terminal
+        self.bar = tqdm(total=n_trials, unit="trial", delay=2.0, disable=not terminal, leave=False, file=self.stream)
+        self.n_trials, self.done, self.tenths = n_trials, 0, 0
         self.every = max(1, n_trials // PROGRESS_STEPS)
+        self.started = time.monotonic()
         self._pending = 0
 
     def observe(self, step: Step | None = None) -> None:
+        self.done += 1
+        if self.lines:
+            self._line()
+            return
         self._pending += 1
         if self._pending >= self.every:
             self.bar.update(self._pending)
             self._pending = 0
+
+    def _line(self) -> None:
+        tenths = 10 * self.done // max(1, self.n_trials)
+        if tenths <= self.tenths:
+            return
+        self.tenths = tenths
+        elapsed = time.monotonic() - self.started
+        if elapsed >= LINE_DELAY_SECS:
+            said = f"progress: {self.done} of {self.n_trials} trials ({10 * tenths}%, {elapsed:.0f} s)"
+            print(said, file=self.stream, flush=True)
 
     def close(self) -> None:
         if self._pending:
