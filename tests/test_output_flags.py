@@ -357,3 +357,15 @@ def test_finding_27_a_short_run_writes_no_progress_lines_and_quiet_none(tmp_path
         for quiet in ([], ["--quiet"]):
             code, err = invoke([*argv, "--headless", *GRID, *quiet], capfd)
             assert code == 0 and err == [], err
+
+
+def test_finding_2_summary_on_the_default_recording_path_is_refused(tmp_path, capfd, monkeypatch) -> None:
+    for name in ("RERUN", "DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.chdir(tmp_path)
+    rec = recording(tmp_path)
+    summary = tmp_path / "recordings" / "replay-rec-seed0.rrd"  # where the recording goes without a viewer
+    summary.parent.mkdir()
+    code, err = invoke(["replay", str(rec), "--epochs", "2", *GRID, "--summary", str(summary)], capfd)
+    assert code == 2 and len(err) == 1 and "also the" in err[0], err
+    assert not summary.exists() and not list((tmp_path / "recordings").iterdir())

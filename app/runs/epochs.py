@@ -207,7 +207,14 @@ class EpochDrawing:
 
 
 def _drawing(
-    recording: RecordedSession, plan: EpochPlan, scenario: Any, options: RunOptions, *, name: str, draw_runs: str
+    recording: RecordedSession,
+    plan: EpochPlan,
+    scenario: Any,
+    options: RunOptions,
+    *,
+    name: str,
+    draw_runs: str,
+    summary_path: Path | None,
 ) -> tuple[OutputPlan, EpochDrawing | None]:
     from app.viz.epochs import epoch_blueprint  # Rerun: only when something is recorded
 
@@ -221,6 +228,7 @@ def _drawing(
         n_actions=len(names),
         blueprint=lambda: epoch_blueprint(names),
         live_viewer=False,
+        extra_outputs=None if summary_path is None else {"--summary": summary_path},  # vs a default recording
     )
     outputs.say_notices()
     if not outputs.recording:
@@ -253,7 +261,9 @@ def run_epochs(
     if draw_runs not in DRAW_RUNS:
         raise ValueError(f"draw_runs must be one of {', '.join(DRAW_RUNS)}, got {draw_runs!r}")
     scenario = replay_scenario(recording, decoder=decoder_settings)
-    outputs, drawing = _drawing(recording, plan, scenario, options, name=name, draw_runs=draw_runs)
+    outputs, drawing = _drawing(
+        recording, plan, scenario, options, name=name, draw_runs=draw_runs, summary_path=summary_path
+    )
     table = None
     outcome, errors, completed = EpochOutcome(), [], False
     n_test = math.ceil(plan.test_fraction * recording.n_trials) if plan.test_fraction else 0
