@@ -369,3 +369,17 @@ def test_finding_2_summary_on_the_default_recording_path_is_refused(tmp_path, ca
     code, err = invoke(["replay", str(rec), "--epochs", "2", *GRID, "--summary", str(summary)], capfd)
     assert code == 2 and len(err) == 1 and "also the" in err[0], err
     assert not summary.exists() and not list((tmp_path / "recordings").iterdir())
+
+
+def test_finding_7_an_nwb_through_a_symlink_writes_its_target_and_a_254_byte_name_is_written(tmp_path) -> None:
+    from app.recordings import load_recording
+    from app.recordings.examples import write_example_nwb  # through write_nwb, as the live session's NWB
+
+    target, link = tmp_path / "real.nwb", tmp_path / "link.nwb"
+    target.write_bytes(b"old")
+    link.symlink_to(target)
+    write_example_nwb(link, n_trials=4)
+    assert link.is_symlink() and load_recording(target).n_trials == 4
+    long_name = tmp_path / ("s" * 250 + ".nwb")
+    write_example_nwb(long_name, n_trials=4)
+    assert load_recording(long_name).n_trials == 4 and not list(tmp_path.glob(".*.partial*"))
