@@ -1,7 +1,8 @@
 """The ``rlbmi`` commands: each builds its session through the pipeline (``app.runs``) from the parsed flags.
 
 Usage errors (an unknown scenario, a value out of range, an unwritable output) raise ``UsageError`` (exit 2, one
-line on stderr, nothing written); each command imports what it needs when it runs.
+line on stderr, nothing written); each command imports what it needs when it runs. Every output flag of every
+command is in one table (``COMMAND_OUTPUTS``), checked by ``check_command_outputs`` before the command starts.
 """
 
 from __future__ import annotations
@@ -9,19 +10,17 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
-import os
 import signal
 import sys
-import tempfile
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from app.cli.decoder_args import check_inert_flags as _check_inert_flags
 from app.cli.decoder_args import decoder_overrides as _decoder_overrides
 from app.cli.errors import EXIT_FAILED, RunFailed, UsageError
-from app.cli.recording_args import read_options
+from app.cli.recording_args import check_read_flags, read_options
 from app.experiment.outputs import PlanError, check_outputs
 from app.runs.options import RunOptions
 from decoder.names import DEFAULT_DECODER
@@ -30,20 +29,53 @@ if TYPE_CHECKING:
     from app.experiment.scenarios import Scenario
 
 
-def _check_output_path(path: Path, what: str) -> None:
-    """Fail before any work if ``path`` cannot be written, so a bad path costs no run and writes nothing."""
-    folder = path.parent if str(path.parent) else Path(".")
-    if path.is_dir():
-        raise UsageError(f"{what} {path} is a folder, not a file")
-    if not folder.is_dir():
-        raise UsageError(f"{what} folder {folder} does not exist")
-    if not os.access(folder, os.W_OK):
-        raise UsageError(f"{what} folder {folder} is not writable")
-    try:  # the real test (root passes os.access everywhere; some file systems refuse new files anyway)
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as error:
-        raise UsageError(f"{what} folder {folder} is not writable ({error.strerror})") from None
+FILE, FOLDER = "file", "folder"
+OUTPUT_FLAGS: dict[str, str] = {"--save": FILE, "--metrics": FILE, "--summary": FILE, "--nwb": FILE, "--out": FOLDER}
+"""Every output flag of every command (but ``study``'s, checked by the study itself) and the kind it writes."""
+COMMAND_OUTPUTS: dict[str, tuple[str, ...]] = {
+    "run": ("--save", "--metrics"),
+    "replay": ("--save", "--metrics", "--summary"),
+    "compare": ("--save", "--out"),
+    "report": ("--out",),
+    "live": ("--save", "--metrics", "--nwb"),
+}
+"""Command -> its output flags: ``check_command_outputs`` checks each, before any work."""
+COMMAND_INPUTS: dict[str, tuple[str, ...]] = {
+    "replay": ("file",),
+    "compare": ("recording",),
+    "report": ("replay", "metrics"),
+}
+"""Command -> the attributes of ``args`` naming the files it reads (an output may be none of them)."""
+
+
+def check_command_outputs(args: argparse.Namespace) -> None:
+    """The one output check (``app.experiment.outputs.check_outputs``) of every output flag ``COMMAND_OUTPUTS``
+    gives ``args.command``, against each other and the command's inputs: a ``UsageError`` before any work."""
+    flags = COMMAND_OUTPUTS.get(getattr(args, "command", None), ())
+    given = ((flag, getattr(args, flag.removeprefix("--"), None)) for flag in flags)
+    outputs = {flag: Path(path) for flag, path in given if path is not None}
+    names = COMMAND_INPUTS.get(args.command, ())
+    inputs = [Path(path) for path in (getattr(args, name, None) for name in names) if path is not None]
+    folders = [flag for flag in outputs if OUTPUT_FLAGS[flag] == FOLDER]
+    try:
+        check_outputs(outputs, inputs=inputs, folders=folders)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+
+
+def _check_read_flags(args: argparse.Namespace, source: Path | None) -> None:
+    try:
+        check_read_flags(args, source)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+
+
+def _load(args: argparse.Namespace, source: Path) -> Any:
+    """The recording at ``source``, read with the format flags that apply to it (any other given: refused)."""
+    from app.recordings import load_recording
+
+    _check_read_flags(args, source)
+    return load_recording(source, read_options(args))
 
 
 def cmd_scenarios() -> int:
@@ -109,15 +141,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_options(args: argparse.Namespace, *, inputs: Sequence[Path] = ()) -> RunOptions:
-    given = (("--metrics", getattr(args, "metrics", None)), ("--save", args.save))
-    outputs = {flag: path for flag, path in given if path is not None}
-    try:
-        check_outputs(outputs, inputs=inputs)
-    except ValueError as error:
-        raise UsageError(str(error)) from None
-    for flag, path in outputs.items():
-        _check_output_path(path, flag)
+def _run_options(args: argparse.Namespace) -> RunOptions:
     return RunOptions(
         save=args.save,
         serve=args.serve,
@@ -127,21 +151,22 @@ def _run_options(args: argparse.Namespace, *, inputs: Sequence[Path] = ()) -> Ru
         grid_size=args.grid_size,
         frame_every=args.frame_every,
         metrics=getattr(args, "metrics", None),
+        progress=not getattr(args, "quiet", False),
     )
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
     with _collector_paused():
         from app.experiment.replay import replay_summary_line
-        from app.recordings import RecordingError, load_recording
+        from app.recordings import RecordingError
         from app.runs.pipeline import run_recorded
         from app.runs.sources import ReplaySource
         from app.viz.styles import check_action_count
         from decoder.qktd import DivergenceError
 
-    options = _run_options(args, inputs=[args.file])
+    options = _run_options(args)
     try:
-        recording = load_recording(args.file, read_options(args))
+        recording = _load(args, args.file)
     except RecordingError as error:
         raise UsageError(str(error)) from None
     try:  # refused before any work, not after the run (the policy view's class ids are uint16)
@@ -149,6 +174,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise UsageError(f"{args.file}: {error}") from None
     plan, overrides = _epoch_plan(args, recording)
+    _check_epoch_work(plan, recording.n_trials)
     if not plan.single_pass or args.summary is not None:
         return _replay_epochs(args, recording, plan, overrides, options)
     try:
@@ -217,14 +243,24 @@ def _epoch_plan(args: argparse.Namespace, recording: object) -> tuple[object, di
     return plan, overrides
 
 
+def _check_epoch_work(plan: Any, n_trials: int) -> None:
+    """Refuse, before any work, a replay that would learn more trials than ``--trials`` may ask of a run."""
+    from checks import MAX_TRIALS
+
+    total = plan.runs * plan.epochs * n_trials
+    if total > MAX_TRIALS:
+        raise UsageError(
+            f"--epochs {plan.epochs} x --runs {plan.runs} x {n_trials} trials is {total:,} trials to learn: "
+            f"at most {MAX_TRIALS:,} (as --trials)"
+        )
+
+
 def _replay_epochs(
     args: argparse.Namespace, recording: object, plan: object, overrides: dict[str, object], options: RunOptions
 ) -> int:
     from app.recordings import RecordingError
     from app.runs.epochs import print_outcome, run_epochs
 
-    if args.summary is not None:
-        _check_output_path(args.summary, "--summary")
     try:
         outcome = run_epochs(
             recording,
@@ -241,7 +277,7 @@ def _replay_epochs(
         raise UsageError(str(error)) from None
     print(
         f"replay-{recording.source.stem}: {plan.runs} run(s) x {plan.epochs} epoch(s), "
-        f"{outcome.n_trials} trials learned; last decoder {outcome.n_centers} centres"
+        f"{outcome.n_trials} trials learned{outcome.decoder_line(plan)}"
     )
     print_outcome(outcome, plan)
     if outcome.stop_signal is not None:
@@ -252,7 +288,7 @@ def _replay_epochs(
 def cmd_compare(args: argparse.Namespace) -> int:
     from app.experiment.compare import parse_decoders
     from app.experiment.scenarios import get_scenario
-    from app.recordings import RecordingError, load_recording
+    from app.recordings import RecordingError
     from app.runs.compare import run_comparison
     from app.runs.plan import plan_outputs
     from app.viz.compare import write_figures
@@ -263,11 +299,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError(str(error)) from None
     if args.recording is not None and args.trials is not None:
         raise UsageError("--trials applies to a scenario; a recording is replayed whole")
-    options = _run_options(args, inputs=[args.recording] if args.recording is not None else [])
+    options = _run_options(args)
+    _check_read_flags(args, args.recording)
     scenario = recording = None
     if args.recording is not None:
         try:
-            recording = load_recording(args.recording, read_options(args))
+            recording = _load(args, args.recording)
         except RecordingError as error:
             raise UsageError(str(error)) from None
         source, n_trials, n_actions = recording.source.stem, recording.n_trials, len(recording.target_labels)
@@ -363,9 +400,7 @@ def cmd_live(args: argparse.Namespace) -> int:
     from app.experiment.scenarios import PAPER_DECODER, merge_decoder_settings
     from app.live.session import LiveConfig, run_live
 
-    options = _run_options(args)
-    if args.nwb is not None:
-        _check_output_path(args.nwb, "--nwb")
+    options = _run_options(args)  # --nwb, like every output, is checked by check_command_outputs (main)
     given = _decoder_overrides(args)
     _check_inert_flags(given, merge_decoder_settings(PAPER_DECODER, given))
     try:
@@ -422,6 +457,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
         scenario = None
         if args.scenario is not None:  # --trials as for run: the same trials as `rlbmi run --trials N`
             scenario = get_scenario(args.scenario).with_overrides(n_trials=args.trials)
+        check_read_flags(args, args.recording)  # (a ValueError: the usage error below)
         subject = open_subject(scenario=scenario, recording=args.recording, seed=args.seed, options=read_options(args))
     except (ValueError, RecordingError) as error:
         raise UsageError(str(error)) from None
@@ -450,6 +486,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from app.experiment.scenarios import get_scenario
     from app.runs.report import write_report
 
+    _check_read_flags(args, args.replay)
     if args.decoders is not None:
         return _report_comparison(args)
 
@@ -466,10 +503,10 @@ def cmd_report(args: argparse.Namespace) -> int:
     recording = None
     if args.replay is not None:
         from app.experiment.replay import replay_scenario
-        from app.recordings import RecordingError, load_recording
+        from app.recordings import RecordingError
 
         try:
-            recording = load_recording(args.replay, read_options(args))
+            recording = _load(args, args.replay)
         except RecordingError as error:
             raise UsageError(str(error)) from None
         scenario = replay_scenario(recording, decoder=given)

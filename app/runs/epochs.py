@@ -69,8 +69,19 @@ class EpochOutcome:
     n_trials: int = 0
     """Training trials learned, over every run."""
     stop_signal: int | None = None
-    n_centers: int = 0
-    """Dictionary size of the last run's decoder at its end."""
+    n_centers: int | None = None
+    """Dictionary size of the decoder after the last trial learned (None: none learned, or no centres)."""
+    run: int = 0
+    """The run of the last trial learned."""
+
+    def decoder_line(self, plan: EpochPlan) -> str:
+        """What is true of the decoder at the end: its size after the last trial learned, and whether that is the
+        end of the last run or a stop ("" when no trial was learned or the decoder has no centres)."""
+        if self.n_centers is None:
+            return ""
+        if self.stop_signal is None:
+            return f"; last decoder {self.n_centers} centres"
+        return f"; stopped in run {self.run} of {plan.runs}, its decoder at {self.n_centers} centres"
 
 
 def _number(value: float) -> str:
@@ -196,7 +207,14 @@ class EpochDrawing:
 
 
 def _drawing(
-    recording: RecordedSession, plan: EpochPlan, scenario: Any, options: RunOptions, *, name: str, draw_runs: str
+    recording: RecordedSession,
+    plan: EpochPlan,
+    scenario: Any,
+    options: RunOptions,
+    *,
+    name: str,
+    draw_runs: str,
+    summary_path: Path | None,
 ) -> tuple[OutputPlan, EpochDrawing | None]:
     from app.viz.epochs import epoch_blueprint  # Rerun: only when something is recorded
 
@@ -210,6 +228,7 @@ def _drawing(
         n_actions=len(names),
         blueprint=lambda: epoch_blueprint(names),
         live_viewer=False,
+        extra_outputs=None if summary_path is None else {"--summary": summary_path},  # vs a default recording
     )
     outputs.say_notices()
     if not outputs.recording:
@@ -242,7 +261,9 @@ def run_epochs(
     if draw_runs not in DRAW_RUNS:
         raise ValueError(f"draw_runs must be one of {', '.join(DRAW_RUNS)}, got {draw_runs!r}")
     scenario = replay_scenario(recording, decoder=decoder_settings)
-    outputs, drawing = _drawing(recording, plan, scenario, options, name=name, draw_runs=draw_runs)
+    outputs, drawing = _drawing(
+        recording, plan, scenario, options, name=name, draw_runs=draw_runs, summary_path=summary_path
+    )
     table = None
     outcome, errors, completed = EpochOutcome(), [], False
     n_test = math.ceil(plan.test_fraction * recording.n_trials) if plan.test_fraction else 0
@@ -296,6 +317,7 @@ def _observe(
     """One item of the epoch loop, to every observer."""
     if isinstance(item, EpochTrial):
         outcome.n_trials += 1
+        outcome.n_centers, outcome.run = item.n_centers, item.run
         if table is not None:
             table.observe(item, last_epoch=item.epoch == plan.epochs)
         if drawing is not None:
@@ -307,8 +329,6 @@ def _observe(
         table.epoch_end(item)
     if drawing is not None:
         drawing.epoch_end(item)
-    if item.last:
-        outcome.n_centers = item.decoder.n_centers or 0
 
 
 def _close(drawing: EpochDrawing | None, summary: list[EpochSummary]) -> str | None:
