@@ -112,15 +112,10 @@ def check_inert_flags(
     ``given``: the flags given (``decoder_overrides``); ``settings``: the decoder settings the run ends up with (the
     scenario's or protocol's, merged with the flags by ``app.experiment.scenarios.merge_decoder_settings``);
     ``epsilon_decay_epochs``: ``--epsilon-decay-epochs``."""
+    from app.experiment.scenarios import inert_settings  # the presets import sim: only when a command runs
+
     flags = decoder_flags()
-    problems = []
-    if "kernel_size_factor" in given and settings.get("kernel_size_rule", "paper") != "lab":
-        problems.append("--kernel-size-factor scales the lab rule only: add --kernel-size-rule lab")
-    decays = [flags[key] for key in ("epsilon_decay", "epsilon_decay_every") if key in given]
-    if epsilon_decay_epochs:
-        decays.append("--epsilon-decay-epochs")
-    if decays and not settings.get("epsilon", 0.0):
-        verb = "decays" if len(decays) == 1 else "decay"
-        problems.append(f"{', '.join(decays)} {verb} epsilon, which is 0 here (greedy): add --epsilon")
+    extra = ["--epsilon-decay-epochs"] if epsilon_decay_epochs else []
+    problems = inert_settings(given, settings, spell=lambda key: flags.get(key, key), extra_decays=extra)
     if problems:
         raise UsageError("; ".join(problems))

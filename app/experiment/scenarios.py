@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -61,6 +61,29 @@ def merge_decoder_settings(base: Mapping[str, Any], overrides: Mapping[str, Any]
         accepted = decoder_spec(name).names  # raises on an unknown name
         base = {k: v for k, v in base.items() if k in TASK_SETTINGS and k in accepted}
     return {**base, **overrides}
+
+
+def inert_settings(
+    given: Iterable[str],
+    settings: Mapping[str, Any],
+    *,
+    spell: Callable[[str], str] = str,
+    extra_decays: Sequence[str] = (),
+) -> list[str]:
+    """The problems (one phrase each) of decoder settings ``given`` that the run's other ``settings`` (merged, as
+    ``merge_decoder_settings`` gives them) make do nothing: ``kernel_size_factor`` without the lab rule, an
+    epsilon decay with epsilon 0. The one rule for the flags (``app.cli.decoder_args.check_inert_flags``) and a
+    study's conditions (``app.study.spec``); ``spell`` names a setting as its caller's user wrote it (a flag, a
+    grid key); ``extra_decays``: other decays given, already spelled (``--epsilon-decay-epochs``)."""
+    given = set(given)
+    problems = []
+    if "kernel_size_factor" in given and settings.get("kernel_size_rule", "paper") != "lab":
+        problems.append(f"{spell('kernel_size_factor')} scales the lab rule only: add {spell('kernel_size_rule')} lab")
+    decays = [spell(key) for key in ("epsilon_decay", "epsilon_decay_every") if key in given] + list(extra_decays)
+    if decays and not settings.get("epsilon", 0.0):
+        verb = "decays" if len(decays) == 1 else "decay"
+        problems.append(f"{', '.join(decays)} {verb} epsilon, which is 0 here (greedy): add {spell('epsilon')}")
+    return problems
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ import pyarrow.parquet as pq
 
 from app.experiment.outputs import TEMP_SUFFIX, OutputError, atomic_file, atomic_path
 from app.experiment.table import actions_of, arrow_fields, column_names, has_optional
+from app.runs.signals import hold_signals
 from app.study.spec import RunKey, SpecError, StudySpec, format_value, spec_from_mapping
 from app.study.worker import FAILED, OK, RunResult
 
@@ -166,8 +167,8 @@ class StudyDir:
             data = tomllib.loads(self.spec_path.read_text(encoding="utf-8"))
         except FileNotFoundError:
             raise SpecError(f"{self.path} holds no study ({SPEC_FILE} is missing)") from None
-        except (OSError, tomllib.TOMLDecodeError) as error:
-            raise SpecError(f"{self.spec_path} cannot be read: {error}") from None
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
+            raise SpecError(f"{self.spec_path} cannot be read: {' '.join(str(error).split())}") from None
         return spec_from_mapping(data, base_dir=self.path)
 
     def prepare(self, spec: StudySpec) -> None:
@@ -178,9 +179,15 @@ class StudyDir:
             if self.read_spec().as_dict() != spec.as_dict():
                 raise SpecError(f"--out {self.path} holds another study ({self.spec_path} differs); give a new folder")
             return
+        if self.path.is_dir() and any(not _own_leftover(p.name) for p in self.path.iterdir()):
+            raise SpecError(
+                f"--out {self.path} is a folder that holds no study ({SPEC_FILE} is missing) and is not empty: "
+                "give a new or empty folder"
+            )
         try:
             self.path.mkdir(parents=True, exist_ok=True)
-            write_atomic(self.spec_path, spec.to_toml(), what="the study spec")
+            with hold_signals():  # a Ctrl-C now lands after the file is written or removed, never between
+                write_atomic(self.spec_path, spec.to_toml(), what="the study spec")
         except OSError as error:
             raise SpecError(f"--out {self.path} cannot be written ({error.strerror})") from None
         except OutputError as error:
@@ -228,7 +235,7 @@ class StudyDir:
         if trials:
             all_trials = pa.concat_tables(trials, promote_options="permissive")
             tags = all_trials.select([*KEY_COLUMNS, "_part"]).to_pylist()
-            mask = pa.array([(t["source"], t["condition"], t["seed"], t["_part"]) in keep for t in tags])
+            mask = pa.array([(t["source"], t["condition"], t["seed"], t["_part"]) in keep for t in tags], pa.bool_())
             out_trials = _canonical_trials(all_trials.filter(mask).drop_columns(["_part"]))
         else:
             out_trials = pa.table({})
@@ -263,6 +270,11 @@ class StudyDir:
         if not runs.num_rows:
             return []
         return [r for r in runs.select([*KEY_COLUMNS, "status", "error"]).to_pylist() if r["status"] == FAILED]
+
+
+def _own_leftover(name: str) -> bool:
+    """A file a study's start-up may leave in its folder before ``study.toml`` exists: a temporary spec."""
+    return name.startswith(f".{SPEC_FILE}.") and name.endswith(TEMP_SUFFIX)
 
 
 def _tagged(table: pa.Table, part: str) -> pa.Table:

@@ -27,7 +27,15 @@ from pathlib import Path
 from typing import Any
 
 from app.experiment.loop import make_decoder
-from app.experiment.scenarios import DECODER_NAME, PAPER_DECODER, SCENARIOS, Scenario, decoder_name, get_scenario
+from app.experiment.scenarios import (
+    DECODER_NAME,
+    PAPER_DECODER,
+    SCENARIOS,
+    Scenario,
+    decoder_name,
+    get_scenario,
+    inert_settings,
+)
 from app.recordings import FORMATS
 from checks import MAX_TRIALS
 from decoder.names import declared_flags, decoder_names, decoder_spec
@@ -153,38 +161,63 @@ def known_settings(scenarios: Iterable[Scenario] = ()) -> dict[str, Setting]:
 
 
 # ------------------------------------------------------------------ seeds
-_RANGE = re.compile(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?")
+MAX_RUNS = 1_000_000
+"""Most runs in one study (sources x conditions x seeds), refused before anything is written: a million runs
+of a few seconds each is already days of work on a cluster, and the study's spec, tables and Ray's object store
+grow with it (10^7 seeds took 3.7 GB before the first run). Split a larger study into several folders."""
+
+MAX_SEED = 2**63 - 1
+"""The largest seed: ``seed`` is a 64-bit integer column of the tables (and numpy's generators take it)."""
+
+_RANGE = re.compile(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", re.ASCII)
+_SEEDS_EXPECTED = "expected a range like '0-99' or a list of whole numbers"
 
 
-def parse_seeds(value: Any) -> tuple[int, ...]:
-    """ "0-99", "0-9,20,30-32", a whole number or a list of whole numbers -> the seeds, in order, distinct."""
-    seeds: list[int] = []
+def _seed(value: int) -> int:
+    if value < 0:
+        raise SpecError(f"seeds: must be >= 0, got {value}")
+    if value > MAX_SEED:
+        raise SpecError(f"seeds: must be < 2**63, got {value}")
+    return value
+
+
+def _seed_items(value: Any) -> Iterable[range]:
+    """The seeds of ``value`` as ranges, each checked (bounds) before it is expanded."""
     if isinstance(value, str):
         for part in value.split(","):
             match = _RANGE.fullmatch(part)
             if match is None:
-                raise SpecError(f"seeds: expected a range like '0-99' or a list of whole numbers, got {value!r}")
-            low, high = int(match[1]), int(match[2] if match[2] is not None else match[1])
+                raise SpecError(f"seeds: {_SEEDS_EXPECTED}, got {value!r}")
+            low, high = _seed(int(match[1])), _seed(int(match[2] if match[2] is not None else match[1]))
             if high < low:
                 raise SpecError(f"seeds: range {part.strip()!r} runs backwards")
-            seeds.extend(range(low, high + 1))
+            yield range(low, high + 1)
     elif isinstance(value, int) and not isinstance(value, bool):
-        seeds = [value]
+        yield range(_seed(value), value + 1)
     elif isinstance(value, list):
         for item in value:
             if isinstance(item, bool) or not isinstance(item, int):
                 raise SpecError(f"seeds: expected whole numbers, got {item!r}")
-            seeds.append(item)
+            yield range(_seed(item), item + 1)
     else:
-        raise SpecError(f"seeds: expected a range like '0-99' or a list of whole numbers, got {value!r}")
+        raise SpecError(f"seeds: {_SEEDS_EXPECTED}, got {value!r}")
+
+
+def parse_seeds(value: Any, *, limit: int = MAX_RUNS) -> tuple[int, ...]:
+    """ "0-99", "0-9,20,30-32", a whole number or a list of whole numbers -> the seeds, in order, distinct; each
+    in [0, 2**63), at most ``limit`` of them (counted before a range is expanded), in time linear in their number."""
+    seeds: list[int] = []
+    seen: set[int] = set()
+    for block in _seed_items(value):
+        if len(seeds) + len(block) > limit:
+            raise SpecError(f"seeds: more than {limit:,} seeds (a study has at most {MAX_RUNS:,} runs)")
+        for seed in block:
+            if seed in seen:
+                raise SpecError(f"seeds: {seed} appears more than once")
+            seen.add(seed)
+            seeds.append(seed)
     if not seeds:
         raise SpecError("seeds: no seeds")
-    negative = [s for s in seeds if s < 0]
-    if negative:
-        raise SpecError(f"seeds: must be >= 0, got {negative[0]}")
-    repeated = sorted({s for s in seeds if seeds.count(s) > 1}) if len(set(seeds)) != len(seeds) else []
-    if repeated:
-        raise SpecError(f"seeds: {repeated[0]} appears more than once")
     return tuple(seeds)
 
 
@@ -273,6 +306,14 @@ class StudySpec:
             raise SpecError("scenarios / recordings: a study needs at least one scenario or recording")
         if not self.seeds:
             raise SpecError("seeds: no seeds")
+        n_runs = (
+            (len(self.scenarios) + len(self.recordings)) * math.prod(len(v) for _, v in self.grid) * len(self.seeds)
+        )
+        if n_runs > MAX_RUNS:
+            raise SpecError(
+                f"the study has {n_runs:,} runs (sources x conditions x seeds), more than the {MAX_RUNS:,} a study "
+                "may have: split it into several studies"
+            )
         keys = [key for key, _ in self.grid]
         product = itertools.product(*(values for _, values in self.grid))
         object.__setattr__(
@@ -322,12 +363,28 @@ class StudySpec:
 
 
 def _toml(value: Any) -> str:
-    # The spec holds text, whole numbers, finite floats and lists of them: JSON's spelling is TOML's for these.
+    # The spec holds text, whole numbers, finite floats and lists of them.
     if isinstance(value, list):
         return "[" + ", ".join(_toml(v) for v in value) + "]"
     if isinstance(value, float):
         return repr(value)
+    if isinstance(value, str):
+        return toml_string(value)
     return json.dumps(value)
+
+
+def toml_string(text: str) -> str:
+    """``text`` as a TOML basic string: every character as itself but the quote, the backslash and the control
+    characters TOML refuses raw, which are escaped (JSON's escapes would write a character beyond the BMP as a
+    surrogate pair, which TOML refuses)."""
+    return '"' + "".join(_TOML_ESCAPES.get(c) or (f"\\u{ord(c):04x}" if _toml_control(c) else c) for c in text) + '"'
+
+
+_TOML_ESCAPES = {'"': '\\"', "\\": "\\\\", "\n": "\\n", "\t": "\\t", "\r": "\\r"}
+
+
+def _toml_control(char: str) -> bool:
+    return ord(char) < 0x20 or ord(char) == 0x7F
 
 
 # ------------------------------------------------------------------ parsing
@@ -365,6 +422,8 @@ def load_spec(path: Path) -> StudySpec:
         raise SpecError(f"spec {path} does not exist") from None
     except OSError as error:
         raise SpecError(f"spec {path} cannot be read ({error.strerror})") from None
+    except UnicodeDecodeError as error:
+        raise SpecError(f"spec {path} is not UTF-8 text (byte {error.start}); a TOML spec is UTF-8") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
@@ -417,6 +476,10 @@ def _recording_path(text: str, base_dir: Path | None) -> str:
     if not path.is_absolute():
         path = (base_dir or Path.cwd()) / path
     path = path.resolve()
+    try:
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:  # a name of bytes that are not UTF-8: study.toml (UTF-8) could not hold it
+        raise SpecError(f"recordings: {text!r}: the path is not UTF-8 text; rename the file") from None
     if not path.is_file():
         raise SpecError(
             f"recordings: {text} does not exist" if not path.exists() else f"recordings: {text} is a folder"
@@ -460,6 +523,9 @@ def _check_decoders(spec: StudySpec) -> None:
             settings = {k: v for k, v in condition.values if k not in RUN_SETTINGS}
             try:
                 scenario = base.with_overrides(decoder=settings)
+                inert = inert_settings(settings.keys() - {DECODER_NAME}, scenario.decoder)
+                if inert:  # conditions that would differ only by their label
+                    raise ValueError("; ".join(inert))
                 declared = decoder_spec(decoder_name(scenario.decoder))
                 for key in settings.keys() & set(declared.names):
                     declared.param(key).check(settings[key])
