@@ -3,8 +3,8 @@
 ``run`` checks the spec before anything starts (one line naming the key, exit 2), runs what is not yet done in
 ``--out`` on Ray, writes the tables, figures and recording, prints the summary and exits 0, or 1 when runs
 failed (with the count), or 130 / 143 when stopped by SIGINT / SIGTERM (every finished batch kept). ``show``
-prints the summary of a study folder (finished or not); ``query`` runs DuckDB SQL over its tables (views
-``runs`` and ``trials``).
+prints the summary of a study folder (finished or not); ``query`` runs read-only DuckDB SQL over its tables
+(``runs`` and ``trials``; ``app.study.query``: nothing else can be read, nothing written).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from app.study.results import StudyDir
+from app.study.results import StudyDir, runs_table, trials_table
 from app.study.spec import SpecError, StudySpec, load_spec, spec_from_args
 from app.study.summary import format_summary, learning_curves, summarize
 from app.viz.study import RECORDING_FILE, summary_markdown, write_figures, write_recording
@@ -117,23 +117,15 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_query(args: argparse.Namespace) -> int:
-    import duckdb
+    from app.study.query import query_tables
 
-    _, folder = _existing(args.dir)
+    spec, folder = _existing(args.dir)
     runs, trials = folder.merged()
-    con = duckdb.connect()
-    try:
-        con.register("runs", runs)
-        con.register("trials", trials)
-        try:
-            result = con.sql(args.sql)
-        except duckdb.Error as error:
-            raise SpecError(f"query: {' '.join(str(error).split())}") from None
-        if result is None:
-            return 0
-        print(format_rows(result.columns, result.fetchall()))
-    finally:
-        con.close()
+    runs = runs if runs.num_columns else runs_table(spec, [])  # a study stopped before its first batch
+    trials = trials if trials.num_columns else trials_table([])
+    result = query_tables({"runs": runs, "trials": trials}, args.sql)
+    if result is not None:
+        print(format_rows(*result))
     return 0
 
 
