@@ -54,16 +54,43 @@ def write_outputs(spec: StudySpec, folder: StudyDir) -> list[Path]:
     return paths
 
 
+HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+"""HTTP/2's client preface and an empty SETTINGS frame: a gRPC server (Ray's GCS) answers with a SETTINGS frame."""
+HTTP2_SETTINGS = 4
+"""The type of an HTTP/2 SETTINGS frame (byte 3 of its 9-byte header)."""
+
+
 def check_address(address: str, *, timeout_secs: float = 5.0) -> None:
-    """Refuse a ``HOST:PORT`` where nothing listens, in one line (Ray itself would retry for minutes)."""
+    """Refuse, in one line and within ``timeout_secs``, a ``HOST:PORT`` where nothing listens or where what
+    listens does not speak gRPC (an HTTP server, a database): Ray would retry its GCS there for minutes. Only the
+    HTTP/2 greeting is exchanged (no request is sent); a signal interrupts the wait (start-up handlers)."""
     host, sep, port = address.rpartition(":")
-    if not sep or not host or not port.isdigit() or "://" in address:
+    if not sep or not host or not port.isascii() or not port.isdigit() or "://" in address:
         raise SpecError(f"--address {address!r}: expected HOST:PORT of a Ray head (ray start --head --port=PORT)")
     try:
-        with socket.create_connection((host, int(port)), timeout=timeout_secs):
-            pass
-    except OSError as error:
-        raise SpecError(f"--address {address}: no Ray cluster answers there ({error.strerror or error})") from None
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_secs) as connection:
+            connection.sendall(HTTP2_PREFACE)
+            header = _read_exactly(connection, 9)
+    except TimeoutError:
+        raise SpecError(f"--address {address}: no answer within {timeout_secs:g} s; is it a Ray head?") from None
+    except (OSError, ValueError, OverflowError) as error:
+        reason = getattr(error, "strerror", None) or error
+        raise SpecError(f"--address {address}: no Ray cluster answers there ({reason})") from None
+    if len(header) < 9 or header[3] != HTTP2_SETTINGS:
+        raise SpecError(
+            f"--address {address}: something listens there but it is not a Ray head (it does not speak gRPC); "
+            "give the port of ray start --head --port=PORT"
+        )
+
+
+def _read_exactly(connection: socket.socket, size: int) -> bytes:
+    data = b""
+    while len(data) < size:
+        chunk = connection.recv(size - len(data))
+        if not chunk:
+            break
+        data += chunk
+    return data
 
 
 def cmd_run(args: argparse.Namespace) -> int:

@@ -23,8 +23,8 @@ from types import FrameType
 from typing import Any
 
 import ray
-from tqdm import tqdm
 
+from app.study.progress import Progress
 from app.study.results import StudyDir
 from app.study.spec import RunTask, StudySpec
 from app.study.worker import FAILED, RunResult, failed_run, one_line, run_batch
@@ -90,6 +90,8 @@ class _Signals:
     def __init__(self) -> None:
         self._previous: dict[int, object] = {}
         self.signum: int | None = None
+        self.in_flight: dict[ray.ObjectRef, list[RunTask]] = {}
+        """The batches sent and not yet written."""
 
     def _handle(self, signum: int, frame: FrameType | None) -> None:
         if self.signum is None:
@@ -126,7 +128,11 @@ def run_study(
     progress: bool = True,
     on_batch: Callable[[list[RunResult]], None] | None = None,
 ) -> StudyOutcome:
-    """Run every run of ``spec`` not yet done in ``folder``; write each batch as it finishes; merge at the end."""
+    """Run every run of ``spec`` not yet done in ``folder``; write each batch as it finishes; merge at the end.
+
+    Ray's start (or joining ``address``) runs under the command's start-up signal handlers: Ctrl-C or SIGTERM
+    there unwinds at once (``KeyboardInterrupt``; Ray is left, the folder kept as it was). Once the batches are
+    sent, a signal asks the study to stop (``_Signals``)."""
     start = time.perf_counter()
     folder.prepare(spec)
     done = folder.done()
@@ -135,54 +141,66 @@ def run_study(
     if not pending:
         folder.consolidate(spec)
         return StudyOutcome(spec.n_runs, skipped, 0, 0, wall_secs=time.perf_counter() - start)
-    finished = failed = 0
-    ray_secs = 0.0
-    with _Signals() as stop:
+    try:
+        ray_start = time.perf_counter()
+        cpus = start_ray(address=address, workers=workers)
+        ray_secs = time.perf_counter() - ray_start
+        in_flight_limit = workers or cpus
+        size = batch_size or batch_size_for(len(pending), in_flight_limit)
+        batches = [pending[i : i + size] for i in range(0, len(pending), size)]
+        bar = Progress(len(pending), enabled=progress)
         try:
-            ray_start = time.perf_counter()
-            cpus = start_ray(address=address, workers=workers)
-            ray_secs = time.perf_counter() - ray_start
-            in_flight_limit = workers or cpus
-            size = batch_size or batch_size_for(len(pending), in_flight_limit)
-            queue = iter([pending[i : i + size] for i in range(0, len(pending), size)])
-            bar = tqdm(total=len(pending), unit="run", disable=not progress, file=sys.stderr, dynamic_ncols=True)
-            in_flight: dict[ray.ObjectRef, list[RunTask]] = {}
-            plugins = ray.put(plugins_for_workers())
-            try:
-                while stop.signum is None:
-                    while len(in_flight) < in_flight_limit and (batch := next(queue, None)) is not None:
-                        in_flight[_batch_task.remote(batch, plugins)] = batch
-                    if not in_flight:
-                        break
-                    ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=WAIT_SECS)
-                    if not ready or stop.signum is not None:
-                        continue  # a batch ending after a stop request may have been cut by the same Ctrl-C
-                    results = _results(ready[0], in_flight.pop(ready[0]))
-                    folder.write_batch(spec, results)
-                    if on_batch is not None:
-                        on_batch(results)
-                    finished += len(results)
-                    failed += sum(r.run["status"] == FAILED for r in results)
-                    bar.update(len(results))
-                    bar.set_postfix_str(f"failed {failed}" if failed else "", refresh=False)
+            with _Signals() as stop:
+                finished, failed = _send(spec, folder, batches, in_flight_limit, bar, stop, on_batch)
                 if stop.signum is not None:
-                    bar.write(
-                        f"{signal.Signals(stop.signum).name}: stopping; finished batches are kept", file=sys.stderr
-                    )
+                    bar.write(f"{signal.Signals(stop.signum).name}: stopping; finished batches are kept")
                     if address is not None:  # a cluster's tasks would run on: cancel them
-                        for ref in in_flight:
+                        for ref in stop.in_flight:
                             ray.cancel(ref, force=True)
                     # A local Ray is stopped whole by ``_shutdown`` (its workers with it). Cancelling there raced the
                     # workers' own end on a terminal's Ctrl-C (the whole process group gets it) and crashed Ray's
                     # task manager now and then ("An unexpected system state has occurred"): exit 1, not 130.
-            finally:
-                bar.close()
         finally:
-            _shutdown()
-            folder.consolidate(spec)
+            bar.close()
+    finally:
+        _shutdown()
+        folder.consolidate(spec)
     return StudyOutcome(
         spec.n_runs, skipped, finished, failed, stop.signum, time.perf_counter() - start, ray_start_secs=ray_secs
     )
+
+
+def _send(
+    spec: StudySpec,
+    folder: StudyDir,
+    batches: list[list[RunTask]],
+    in_flight_limit: int,
+    bar: Progress,
+    stop: _Signals,
+    on_batch: Callable[[list[RunResult]], None] | None,
+) -> tuple[int, int]:
+    """Keep ``in_flight_limit`` batches on Ray and write each as it finishes, until all are or a stop is asked;
+    returns (runs finished, runs failed). The batches still in flight are left in ``stop.in_flight``."""
+    finished = failed = 0
+    queue = iter(batches)
+    in_flight = stop.in_flight
+    plugins = ray.put(plugins_for_workers())
+    while stop.signum is None:
+        while len(in_flight) < in_flight_limit and (batch := next(queue, None)) is not None:
+            in_flight[_batch_task.remote(batch, plugins)] = batch
+        if not in_flight:
+            break
+        ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=WAIT_SECS)
+        if not ready or stop.signum is not None:
+            continue  # a batch ending after a stop request may have been cut by the same Ctrl-C
+        results = _results(ready[0], in_flight.pop(ready[0]))
+        folder.write_batch(spec, results)
+        if on_batch is not None:
+            on_batch(results)
+        finished += len(results)
+        failed += sum(r.run["status"] == FAILED for r in results)
+        bar.update(len(results), failed=failed)
+    return finished, failed
 
 
 def _results(ref: ray.ObjectRef, batch: list[RunTask]) -> list[RunResult]:
