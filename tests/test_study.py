@@ -7,6 +7,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -362,3 +363,306 @@ def test_duckdb_joins_the_trials_to_their_grid_values_as_the_readme_shows(tmp_pa
     # The same counts from the tables themselves.
     frame = trials.to_pandas().merge(runs.to_pandas(), on=["source", "condition", "seed"])
     assert frame.groupby("step_size").size().to_dict() == {0.1: 6, 0.5: 6}
+
+
+# ---------------------------------------------------------------- issue 24's findings
+def _finished_study(tmp_path: Path, *, status: str = OK) -> StudyDir:
+    spec = spec_from_args(scenarios=["paper-exp1"], recordings=[], seeds="0-3", grid=[])
+    folder = StudyDir(tmp_path / "s")
+    folder.prepare(spec)
+    folder.write_batch(spec, _results(spec, [t.key for t in spec.tasks()], status=status))
+    folder.consolidate(spec)
+    return folder
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _main_error(capsys, *argv: str) -> tuple[int, str]:
+    """``rlbmi ARGV`` in this process: its exit code and its stderr (which must be one line)."""
+    from app.cli.main import main
+
+    code = main(list(argv))
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    return code, err.strip()
+
+
+def test_finding_8_out_at_a_folder_that_is_not_a_study_is_refused(tmp_path: Path, capsys) -> None:
+    other = tmp_path / "other"
+    (other / "parts").mkdir(parents=True)
+    (other / "trials.parquet").write_bytes(b"somebody's table")
+    (other / "parts" / "x.parquet").write_bytes(b"somebody's part")
+    before = _snapshot(other)
+    code, err = _main_error(capsys, "study", "run", "--scenario", "paper-exp1", "--out", str(other), "--quiet")
+    assert code == 2 and "holds no study (study.toml is missing) and is not empty" in err
+    assert _snapshot(other) == before and not (other / "study.toml").exists()
+    # An empty folder is a new study's folder.
+    spec = spec_from_args(scenarios=["paper-exp1"], recordings=[], seeds="0", grid=[])
+    (tmp_path / "empty").mkdir()
+    StudyDir(tmp_path / "empty").prepare(spec)
+    assert StudyDir(tmp_path / "empty").read_spec().as_dict() == spec.as_dict()
+
+
+QUERY_REFUSED = {
+    "read_csv": ("select * from read_csv('/etc/passwd')", "file system operations are disabled"),
+    "read_text": ("select * from read_text('{dir}/study.toml')", "file system operations are disabled"),
+    "glob": ("select * from glob('{dir}/*')", "file system operations are disabled"),
+    "a path as a table": ("select * from '{dir}/runs.parquet'", "file system operations are disabled"),
+    "copy": ("COPY (select 1) TO '{dir}/runs.parquet'", "COPY statements are refused"),
+    "copy from a select's result": ("COPY runs TO '{dir}/../x.csv'", "COPY statements are refused"),
+    "export": ("EXPORT DATABASE '{dir}/../x'", "EXPORT statements are refused"),
+    "attach": ("ATTACH '{dir}/../x.db' AS x", "ATTACH statements are refused"),
+    "install": ("INSTALL httpfs", "LOAD statements are refused"),
+    "load": ("LOAD httpfs", "LOAD statements are refused"),
+    "set": ("SET enable_external_access = true", "SET statements are refused"),
+    "create": ("CREATE TABLE x AS SELECT 1", "CREATE statements are refused"),
+    "drop": ("select 1; DROP TABLE runs", "DROP statements are refused"),
+}
+
+
+@pytest.mark.parametrize("case", list(QUERY_REFUSED))
+def test_finding_9_query_cannot_read_other_files_or_write_any(tmp_path: Path, capsys, case: str) -> None:
+    folder = _finished_study(tmp_path)
+    before = _snapshot(folder.path)
+    sql, message = QUERY_REFUSED[case]
+    code, err = _main_error(capsys, "study", "query", str(folder.path), sql.format(dir=folder.path))
+    assert code == 2 and err.startswith("rlbmi study: error: query: ") and message in err, err
+    assert _snapshot(folder.path) == before and sorted(p.name for p in tmp_path.iterdir()) == ["s"]
+    assert main_ok(["study", "show", str(folder.path)])
+
+
+def main_ok(argv: list[str]) -> bool:
+    from app.cli.main import main
+
+    return main(argv) == 0
+
+
+def test_finding_9_query_sandbox_is_locked_after_the_tables_are_loaded(tmp_path: Path) -> None:
+    import duckdb
+
+    from app.study.query import sandbox
+
+    folder = _finished_study(tmp_path)
+    runs, trials = folder.merged()
+    con = sandbox({"runs": runs, "trials": trials})
+    try:
+        assert con.sql("select count(*) from runs").fetchall() == [(4,)]  # in memory: no file behind the tables
+        settings = dict(con.sql("select name, value from duckdb_settings()").fetchall())
+        assert settings["enable_external_access"] == "false" and settings["lock_configuration"] == "true"
+        assert settings["python_enable_replacements"] == "false"
+        with pytest.raises(duckdb.Error, match="configuration"):
+            con.execute("SET enable_external_access = true")
+        hidden = pa_table = runs  # noqa: F841 - a Python variable a replacement scan would find
+        with pytest.raises(duckdb.Error):
+            con.sql("select * from pa_table").fetchall()
+    finally:
+        con.close()
+
+
+def test_finding_10_address_where_something_else_listens_is_refused_in_one_line() -> None:
+    import http.server
+    import socket
+    import threading
+
+    from app.cli.study import check_address
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        with pytest.raises(SpecError, match="not a Ray head"):
+            check_address(f"127.0.0.1:{server.server_address[1]}")
+    finally:
+        server.shutdown()
+        server.server_close()
+    with socket.socket() as silent:  # listens and never answers: a bounded wait
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        start = time.monotonic()
+        with pytest.raises(SpecError, match=r"no answer within 0\.5 s"):
+            check_address(f"127.0.0.1:{silent.getsockname()[1]}", timeout_secs=0.5)
+        assert time.monotonic() - start < 3
+
+
+def test_finding_10_ctrl_c_during_the_address_check_is_honoured_at_once() -> None:
+    import signal
+    import socket
+    import threading
+
+    from app.cli.study import check_address
+
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        timer = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
+        start = time.monotonic()
+        timer.start()
+        with pytest.raises(KeyboardInterrupt):
+            check_address(f"127.0.0.1:{silent.getsockname()[1]}", timeout_secs=30)
+        assert time.monotonic() - start < 1.3
+
+
+def test_finding_13_seed_list_is_parsed_in_linear_time() -> None:
+    start = time.monotonic()
+    with pytest.raises(SpecError, match="seeds: 5 appears more than once"):
+        parse_seeds("0-199999,5")  # quadratic: about 2 minutes
+    assert len(parse_seeds("0-999999")) == 10**6
+    assert time.monotonic() - start < 10
+
+
+def test_finding_13_runs_per_study_are_capped_before_anything_is_written(tmp_path: Path, capsys) -> None:
+    from app.study.spec import MAX_RUNS
+
+    assert MAX_RUNS == 10**6
+    with pytest.raises(SpecError, match="seeds: more than 1,000,000 seeds"):
+        parse_seeds("0-9999999")
+    with pytest.raises(SpecError, match="the study has 1,200,000 runs"):
+        spec_from_args(scenarios=["paper-exp1", "lapses"], recordings=[], seeds="0-599999", grid=[])
+    out = tmp_path / "s"
+    code, err = _main_error(capsys, "study", "run", "--scenario", "paper-exp1", "--seeds", "0-10000000", "--out",
+                            str(out))  # fmt: skip
+    assert code == 2 and "more than 1,000,000 seeds" in err and not out.exists()
+
+
+def test_finding_15_a_study_whose_every_run_fails_keeps_its_errors(tmp_path: Path, capsys) -> None:
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a recording")
+    spec = spec_from_args(scenarios=[], recordings=[str(junk)], seeds="0-2", grid=[])
+    worker = StudyWorker()
+    results = [worker.run(task) for task in spec.tasks()]
+    assert {r.run["status"] for r in results} == {FAILED}
+    folder = StudyDir(tmp_path / "s")
+    folder.prepare(spec)
+    folder.write_batch(spec, results)
+    runs, trials = folder.consolidate(spec)
+    assert runs.num_rows == 3 and trials.num_rows == 0
+    stored = pq.read_table(folder.runs_path)
+    assert set(stored.column("status").to_pylist()) == {FAILED} and all(stored.column("error").to_pylist())
+    assert len(folder.failed()) == 3 and folder.done() == set()
+    assert main_ok(["study", "show", str(folder.path)])
+    assert "0 runs finished, 3 failed, of 3" in capsys.readouterr().out
+    assert main_ok(["study", "query", str(folder.path), "select count(*) from runs where error is not null"])
+    assert capsys.readouterr().out.split()[-1] == "3"
+    assert [t.key for t in spec.tasks() if t.key not in folder.done()] == [t.key for t in spec.tasks()]  # resume
+
+
+def test_finding_16_a_recording_path_beyond_the_bmp_reads_back(tmp_path: Path) -> None:
+    import tomllib
+
+    from app.study.spec import toml_string
+
+    folder = tmp_path / "rec dir"
+    folder.mkdir()
+    recording = folder / '\U0001f600 m2 "q" \\ \x7f.npz'
+    np.savez(recording, states=np.ones((4, 3)), targets=np.array([0, 1, 0, 1]))
+    spec = spec_from_args(scenarios=[], recordings=[str(recording)], seeds="0", grid=[])
+    study = StudyDir(tmp_path / "s")
+    study.prepare(spec)
+    assert study.read_spec().as_dict() == spec.as_dict()
+    for text in ["\U0001f600", "a\tb\nc\r\x00\x1f\x7f", '"\\', "é ü \u2028"]:
+        assert tomllib.loads(f"x = {toml_string(text)}")["x"] == text
+
+
+def test_finding_17_seeds_of_2_63_or_more_are_refused() -> None:
+    assert parse_seeds(str(2**63 - 1)) == (2**63 - 1,)
+    for value in [2**63, [0, 2**64], f"0,{2**63}", f"{2**63}-{2**63 + 1}"]:
+        with pytest.raises(SpecError, match=r"seeds: must be < 2\*\*63"):
+            parse_seeds(value)
+
+
+def test_finding_18_a_spec_that_is_not_utf8_is_one_line(tmp_path: Path, capsys) -> None:
+    spec = tmp_path / "s.toml"
+    spec.write_bytes(b'scenarios = ["paper-exp1\xff"]\n')
+    code, err = _main_error(capsys, "study", "run", str(spec), "--out", str(tmp_path / "o"))
+    assert code == 2 and "is not UTF-8 text" in err and not (tmp_path / "o").exists()
+
+
+def test_finding_18_a_query_that_fails_as_it_runs_is_one_line(tmp_path: Path, capsys) -> None:
+    folder = _finished_study(tmp_path)
+    code, err = _main_error(capsys, "study", "query", str(folder.path), "select cast(source as int) from runs")
+    assert code == 2 and "query: Conversion Error" in err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("signum", ["SIGINT", "SIGTERM"])
+def test_finding_18_ctrl_c_during_a_query_is_one_line(tmp_path: Path, signum: str) -> None:
+    import signal
+
+    folder = _finished_study(tmp_path)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "app", "study", "query", str(folder.path), "select count(*) from range(10**12)"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+    )  # fmt: skip
+    time.sleep(8)  # started and querying (the query takes hours)
+    assert process.poll() is None
+    process.send_signal(getattr(signal, signum))
+    start = time.monotonic()
+    _, err = process.communicate(timeout=30)
+    assert time.monotonic() - start < 2
+    assert process.returncode == 128 + getattr(signal, signum)
+    assert err.strip().splitlines() == [f"{signum}: stopped; no new output written (old files untouched)"]
+
+
+def test_finding_21_studies_refuse_inert_settings_as_the_cli_does() -> None:
+    from app.cli.decoder_args import check_inert_flags
+    from app.cli.errors import UsageError
+
+    with pytest.raises(SpecError, match="epsilon_decay decays epsilon, which is 0 here"):
+        spec_from_args(scenarios=["paper-exp2"], recordings=[], seeds="0", grid=["epsilon_decay=0.9,0.99"])
+    with pytest.raises(SpecError, match="kernel_size_factor scales the lab rule only"):
+        spec_from_args(scenarios=["paper-exp2"], recordings=[], seeds="0", grid=["kernel_size_factor=1,2"])
+    spec_from_args(scenarios=["paper-exp2"], recordings=[], seeds="0", grid=["epsilon=0.1", "epsilon_decay=0.9,0.99"])
+    # The command line's messages, from the same rule.
+    with pytest.raises(UsageError, match=r"^--kernel-size-factor scales the lab rule only: add --kernel-size-rule lab"):
+        check_inert_flags({"kernel_size_factor": 2.0}, {})
+    with pytest.raises(UsageError, match=r"^--epsilon-decay, --epsilon-decay-epochs decay epsilon, which is 0 here"):
+        check_inert_flags({"epsilon_decay": 0.9}, {"epsilon": 0.0}, epsilon_decay_epochs=3)
+
+
+def test_finding_26_ctrl_c_as_the_spec_is_written_leaves_no_partial_file(tmp_path: Path, monkeypatch) -> None:
+    import signal
+    import tempfile
+
+    from app.runs.signals import install_startup_handlers
+
+    real = tempfile.mkstemp
+
+    def mkstemp_then_ctrl_c(*args, **kwargs):  # Ctrl-C the instant the temporary file exists
+        made = real(*args, **kwargs)
+        os.kill(os.getpid(), signal.SIGINT)
+        return made
+
+    spec = spec_from_args(scenarios=["paper-exp1"], recordings=[], seeds="0", grid=[])
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    install_startup_handlers()
+    try:
+        monkeypatch.setattr(tempfile, "mkstemp", mkstemp_then_ctrl_c)
+        with pytest.raises(KeyboardInterrupt):
+            StudyDir(tmp_path / "s").prepare(spec)
+            time.sleep(2)  # the held signal is raised once the spec is written
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    assert [p.name for p in (tmp_path / "s").iterdir()] == ["study.toml"]
+    assert StudyDir(tmp_path / "s").read_spec().as_dict() == spec.as_dict()
+
+
+def test_finding_27_progress_is_lines_per_tenth_off_a_terminal() -> None:
+    import io
+
+    from app.study.progress import Progress
+
+    stream = io.StringIO()
+    bar = Progress(1000, stream=stream)
+    for done in range(1000):
+        bar.update(1, failed=1 if done > 500 else 0)
+    bar.close()
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 10 and "\r" not in stream.getvalue()
+    assert lines[0].startswith("runs: 10% (100/1000), ") and lines[-1].startswith("runs: 100% (1000/1000), 1 failed")
+    quiet = io.StringIO()
+    bar = Progress(1000, enabled=False, stream=quiet)
+    bar.update(1000)
+    bar.write("SIGINT: stopping")
+    assert quiet.getvalue() == "SIGINT: stopping\n"

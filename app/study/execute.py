@@ -27,6 +27,7 @@ import ray
 from app.study.progress import Progress
 from app.study.results import StudyDir
 from app.study.spec import RunTask, StudySpec
+from app.study.watchdog import RayWatchdog
 from app.study.worker import FAILED, RunResult, failed_run, one_line, run_batch
 from decoder.names import plugin_decoders
 
@@ -141,17 +142,20 @@ def run_study(
     if not pending:
         folder.consolidate(spec)
         return StudyOutcome(spec.n_runs, skipped, 0, 0, wall_secs=time.perf_counter() - start)
+    watchdog = RayWatchdog() if address is None else None  # a cluster's processes are not the study's to end
     try:
         ray_start = time.perf_counter()
         cpus = start_ray(address=address, workers=workers)
         ray_secs = time.perf_counter() - ray_start
+        after_batch = _watching(watchdog, on_batch)
+        after_batch(None)
         in_flight_limit = workers or cpus
         size = batch_size or batch_size_for(len(pending), in_flight_limit)
         batches = [pending[i : i + size] for i in range(0, len(pending), size)]
         bar = Progress(len(pending), enabled=progress)
         try:
             with _Signals() as stop:
-                finished, failed = _send(spec, folder, batches, in_flight_limit, bar, stop, on_batch)
+                finished, failed = _send(spec, folder, batches, in_flight_limit, bar, stop, after_batch)
                 if stop.signum is not None:
                     bar.write(f"{signal.Signals(stop.signum).name}: stopping; finished batches are kept")
                     if address is not None:  # a cluster's tasks would run on: cancel them
@@ -164,10 +168,27 @@ def run_study(
             bar.close()
     finally:
         _shutdown()
+        if watchdog is not None:
+            watchdog.close()
         folder.consolidate(spec)
     return StudyOutcome(
         spec.n_runs, skipped, finished, failed, stop.signum, time.perf_counter() - start, ray_start_secs=ray_secs
     )
+
+
+def _watching(
+    watchdog: RayWatchdog | None, on_batch: Callable[[list[RunResult]], None] | None
+) -> Callable[[list[RunResult] | None], None]:
+    """What runs after Ray's start (None) and after each batch: Ray's new processes to the watchdog, then
+    ``on_batch``."""
+
+    def after(results: list[RunResult] | None) -> None:
+        if watchdog is not None:
+            watchdog.watch()
+        if results is not None and on_batch is not None:
+            on_batch(results)
+
+    return after
 
 
 def _send(
@@ -177,7 +198,7 @@ def _send(
     in_flight_limit: int,
     bar: Progress,
     stop: _Signals,
-    on_batch: Callable[[list[RunResult]], None] | None,
+    after_batch: Callable[[list[RunResult] | None], None],
 ) -> tuple[int, int]:
     """Keep ``in_flight_limit`` batches on Ray and write each as it finishes, until all are or a stop is asked;
     returns (runs finished, runs failed). The batches still in flight are left in ``stop.in_flight``."""
@@ -195,8 +216,7 @@ def _send(
             continue  # a batch ending after a stop request may have been cut by the same Ctrl-C
         results = _results(ready[0], in_flight.pop(ready[0]))
         folder.write_batch(spec, results)
-        if on_batch is not None:
-            on_batch(results)
+        after_batch(results)
         finished += len(results)
         failed += sum(r.run["status"] == FAILED for r in results)
         bar.update(len(results), failed=failed)
