@@ -347,3 +347,59 @@ def test_study_joins_a_cluster_through_address(tmp_path: Path, ray_cluster: str,
     assert runs.equals(reference[0]) and trials.equals(reference[1])  # local or cluster: the same tables
     # The cluster was joined, not started: the study's own tree held no raylet.
     assert not any("raylet" in c for c in watched.seen.values())
+
+
+# ---------------------------------------------------------------- issue 24's findings
+def test_finding_15_and_27_a_study_whose_every_run_fails_on_ray(tmp_path: Path) -> None:
+    """Every run fails: runs.parquet holds the errors, show / query / a resume work; stderr is a pipe here, so
+    the progress is whole lines per tenth of the runs (finding 27), no ``\\r``."""
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a recording")
+    out = tmp_path / "s"
+    command = [
+        sys.executable,
+        "-m",
+        "app",
+        "study",
+        "run",
+        "--recording",
+        str(junk),
+        "--seeds",
+        "0-9",
+        "--out",
+        str(out),
+    ]
+    done = subprocess.run([*command, "--batch-size", "1"], capture_output=True, text=True, env=ENV, timeout=300)
+    assert done.returncode == 1, done.stderr
+    assert "\r" not in done.stderr and "Traceback" not in done.stderr
+    progress = [line for line in done.stderr.splitlines() if line.startswith("runs: ")]
+    assert len(progress) == 10 and progress[-1].startswith("runs: 100% (10/10), 10 failed")
+    assert "10 runs failed; first: " in done.stderr
+    runs = pq.read_table(out / "runs.parquet")
+    assert runs.num_rows == 10 and set(runs.column("status").to_pylist()) == {FAILED}
+    assert all(error.startswith("RecordingError") for error in runs.column("error").to_pylist())
+    show = subprocess.run([sys.executable, "-m", "app", "study", "show", str(out)], capture_output=True, text=True,
+                          env=ENV, timeout=120)  # fmt: skip
+    assert show.returncode == 0 and "0 runs finished, 10 failed, of 10" in show.stdout, show.stderr
+    query = subprocess.run([sys.executable, "-m", "app", "study", "query", str(out), "select count(error) from runs"],
+                           capture_output=True, text=True, env=ENV, timeout=120)  # fmt: skip
+    assert query.returncode == 0 and query.stdout.split()[-1] == "10", query.stderr
+    quiet = subprocess.run([*command, "--quiet"], capture_output=True, text=True, env=ENV, timeout=300)  # a resume
+    assert quiet.returncode == 1 and not [line for line in quiet.stderr.splitlines() if line.startswith("runs: ")]
+
+
+def test_finding_26_a_killed_driver_leaves_no_ray_agents(tmp_path: Path) -> None:
+    out = tmp_path / "s"
+    watched = start(*FAULT_STUDY, "--out", str(out), "--workers", "2", "--batch-size", "2")
+    try:
+        wait_for(lambda: len(list((out / "parts").glob("runs-*.parquet"))) >= 1, what="a finished batch")
+        time.sleep(0.5)
+        agents = [pid for pid, command in watched.seen.items() if "agent" in command.lower()]  # Ray's two agents
+        assert len(agents) >= 1, list(watched.seen.values())
+        os.kill(watched.process.pid, signal.SIGKILL)
+        watched.stdout, watched.stderr = watched.process.communicate(timeout=30)  # its pipes closed
+        start_wait = time.monotonic()
+        assert_no_ray_left(watched, timeout=20.0)  # without the watchdog the agents stay about 60 s
+        assert time.monotonic() - start_wait < 20
+    finally:
+        _kill_tree(watched)
