@@ -13,6 +13,7 @@ import argparse
 import math
 import socket
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -67,8 +68,10 @@ def check_address(address: str, *, timeout_secs: float = 5.0) -> None:
     host, sep, port = address.rpartition(":")
     if not sep or not host or not port.isascii() or not port.isdigit() or "://" in address:
         raise SpecError(f"--address {address!r}: expected HOST:PORT of a Ray head (ray start --head --port=PORT)")
+    deadline = time.monotonic() + timeout_secs
     try:
         with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_secs) as connection:
+            connection.settimeout(max(0.01, deadline - time.monotonic()))  # one bound for the whole exchange
             connection.sendall(HTTP2_PREFACE)
             header = _read_exactly(connection, 9)
     except TimeoutError:
