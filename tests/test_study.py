@@ -666,3 +666,23 @@ def test_finding_27_progress_is_lines_per_tenth_off_a_terminal() -> None:
     bar.update(1000)
     bar.write("SIGINT: stopping")
     assert quiet.getvalue() == "SIGINT: stopping\n"
+
+
+def test_finding_26_the_watchdog_ends_only_what_started_after_it() -> None:
+    from app.study.watchdog import RayWatchdog
+
+    before = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        watchdog = RayWatchdog()
+        after = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])  # as Ray's processes
+        try:
+            watchdog.watch()
+            watchdog.close()  # as when the driver ends, however it ends
+            assert after.wait(timeout=20) != 0
+            assert before.poll() is None
+        finally:
+            after.kill()
+            after.wait()
+    finally:
+        before.kill()
+        before.wait()

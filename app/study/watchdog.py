@@ -37,10 +37,12 @@ for pid, started in watched:
 
 
 class RayWatchdog:
-    """``watch()`` after Ray has started (and now and then after: its workers come later); ``close()`` at the end."""
+    """Made just before Ray starts; ``watch()`` after it has started (and now and then after: its workers come
+    later) sends the processes that appeared since; ``close()`` at the end."""
 
     def __init__(self) -> None:
-        self._sent: set[tuple[int, float]] = set()
+        # Made just before Ray starts: the processes this one has now are not Ray's, and are never sent.
+        self._sent: set[tuple[int, float]] = set(_descendants())
         self._process: subprocess.Popen[str] | None = None
         try:
             self._process = subprocess.Popen(
@@ -56,16 +58,14 @@ class RayWatchdog:
             self._process = None
 
     def watch(self) -> None:
-        """Send the driver's descendants not sent yet (Ray's processes: the driver starts no others)."""
+        """Send the processes of this one's tree that appeared since the watchdog was made (Ray's) and are not
+        sent yet."""
         if self._process is None or self._process.stdin is None:
             return
         lines = []
         try:
-            for child in psutil.Process(os.getpid()).children(recursive=True):
-                if child.pid == self._process.pid:
-                    continue
-                key = (child.pid, child.create_time())
-                if key not in self._sent:
+            for key in _descendants():
+                if key not in self._sent and key[0] != self._process.pid:
                     self._sent.add(key)
                     lines.append(f"{key[0]} {key[1]!r}\n")
             if lines:
@@ -84,3 +84,16 @@ class RayWatchdog:
         with contextlib.suppress(subprocess.TimeoutExpired):
             self._process.wait(timeout=5)
         self._process = None
+
+
+def _descendants() -> list[tuple[int, float]]:
+    """(pid, start time) of this process's descendants."""
+    found = []
+    try:
+        children = psutil.Process(os.getpid()).children(recursive=True)
+    except psutil.Error:
+        return []
+    for child in children:
+        with contextlib.suppress(psutil.Error):
+            found.append((child.pid, child.create_time()))
+    return found
