@@ -591,7 +591,7 @@ def test_finding_18_ctrl_c_during_a_query_is_one_line(tmp_path: Path, signum: st
 
     folder = _finished_study(tmp_path)
     process = subprocess.Popen(
-        [sys.executable, "-m", "app", "study", "query", str(folder.path), "select count(*) from range(10**12)"],
+        [sys.executable, "-m", "app", "study", "query", str(folder.path), "select count(*) from range(1000000000000)"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
     )  # fmt: skip
     time.sleep(8)  # started and querying (the query takes hours)
@@ -599,7 +599,7 @@ def test_finding_18_ctrl_c_during_a_query_is_one_line(tmp_path: Path, signum: st
     process.send_signal(getattr(signal, signum))
     start = time.monotonic()
     _, err = process.communicate(timeout=30)
-    assert time.monotonic() - start < 2
+    assert time.monotonic() - start < 3, err  # about 0.3 s; slack for a loaded 2-core machine
     assert process.returncode == 128 + getattr(signal, signum)
     assert err.strip().splitlines() == [f"{signum}: stopped; no new output written (old files untouched)"]
 
