@@ -586,7 +586,8 @@ def test_finding_18_a_query_that_fails_as_it_runs_is_one_line(tmp_path: Path, ca
 
 @pytest.mark.slow
 @pytest.mark.parametrize("signum", ["SIGINT", "SIGTERM"])
-def test_finding_18_ctrl_c_during_a_query_is_one_line(tmp_path: Path, signum: str) -> None:
+@pytest.mark.parametrize("delay_secs", [3.0, 8.0])  # at start-up or while the tables load; while the query runs
+def test_finding_18_ctrl_c_during_a_query_is_one_line(tmp_path: Path, signum: str, delay_secs: float) -> None:
     import signal
 
     folder = _finished_study(tmp_path)
@@ -594,7 +595,7 @@ def test_finding_18_ctrl_c_during_a_query_is_one_line(tmp_path: Path, signum: st
         [sys.executable, "-m", "app", "study", "query", str(folder.path), "select count(*) from range(1000000000000)"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
     )  # fmt: skip
-    time.sleep(8)  # started and querying (the query takes hours)
+    time.sleep(delay_secs)  # the query takes hours
     assert process.poll() is None
     process.send_signal(getattr(signal, signum))
     start = time.monotonic()

@@ -12,6 +12,7 @@ DuckDB starts, and DuckDB never sees their paths.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from typing import Any
 
@@ -69,53 +70,54 @@ def check_read_only(con: duckdb.DuckDBPyConnection, sql: str) -> None:
             )
 
 
-def run_query(con: duckdb.DuckDBPyConnection, sql: str) -> tuple[list[str], list[tuple[Any, ...]]] | None:
-    """Columns and rows of the last statement of ``sql`` (None when it gives none). A query DuckDB refuses or
-    that fails is a ``SpecError`` (one line). The query runs in a thread so that a signal reaches the main thread
-    at once whatever DuckDB is doing: Ctrl-C or SIGTERM interrupts the query and is raised again here
-    (``KeyboardInterrupt`` / ``app.runs.signals.StopNow``: one line, exit 130 / 143)."""
-    check_read_only(con, sql)
-    outcome: dict[str, Any] = {}
-    cursor = con.cursor()  # the query's own connection to the database: the main thread may interrupt it
+def _execute(tables: dict[str, pa.Table], sql: str, state: dict[str, Any]) -> None:
+    """The query thread's work: the sandbox, the check, the query; its result or error left in ``state``."""
+    try:
+        con = state["con"] = sandbox(tables)
+        try:
+            check_read_only(con, sql)
+            cursor = state["cursor"] = con.cursor()  # the query's own handle: the main thread may interrupt it
+            if not state.get("stopping"):
+                result = cursor.sql(sql)
+                state["rows"] = None if result is None else (list(result.columns), result.fetchall())
+        finally:
+            con.close()
+    except Exception as error:  # handed to the main thread
+        state["error"] = error
+
+
+def query_tables(tables: dict[str, pa.Table], sql: str) -> tuple[list[str], list[tuple[Any, ...]]] | None:
+    """Columns and rows of the last statement of ``sql`` over ``tables`` in their ``sandbox`` (None when it gives
+    none). A query refused or that fails is a ``SpecError`` (one line). Everything DuckDB does runs in a thread so
+    that a signal reaches the main thread at once whatever DuckDB is doing: Ctrl-C or SIGTERM interrupts the query
+    and is raised again here (``KeyboardInterrupt`` / ``app.runs.signals.StopNow``: one line, exit 130 / 143)."""
+    state: dict[str, Any] = {}
+    done = threading.Event()  # not Thread.join: a join cut by a signal marks the thread ended while it runs on
 
     def work() -> None:
         try:
-            result = cursor.sql(sql)
-            outcome["rows"] = None if result is None else (list(result.columns), result.fetchall())
-        except Exception as error:  # handed to the main thread
-            outcome["error"] = error
+            _execute(tables, sql, state)
+        finally:
+            done.set()
 
-    thread = threading.Thread(target=work, name="study-query", daemon=True)
-    thread.start()
+    threading.Thread(target=work, name="study-query", daemon=True).start()
     try:
-        while thread.is_alive():
-            thread.join(JOIN_SECS)
+        while not done.wait(JOIN_SECS):
+            pass
     except KeyboardInterrupt:  # StopNow (SIGTERM) is one too
-        cursor.interrupt()
-        thread.join(INTERRUPT_SECS)
+        state["stopping"] = True
+        for handle in (state.get("cursor"), state.get("con")):  # the query, or the tables' loading
+            if handle is not None:
+                with contextlib.suppress(duckdb.Error):
+                    handle.interrupt()
+        done.wait(INTERRUPT_SECS)  # the query stops within milliseconds; the connection is closed by then
         raise
-    error = outcome.get("error")
+    error = state.get("error")
     if isinstance(error, duckdb.Error):
         raise SpecError(f"query: {_one_line(error)}") from None
     if error is not None:
         raise error
-    cursor.close()
-    return outcome["rows"]
-
-
-def query_tables(tables: dict[str, pa.Table], sql: str) -> tuple[list[str], list[tuple[Any, ...]]] | None:
-    """``run_query`` of ``sql`` over ``tables`` in their ``sandbox``, closed after (unless a query interrupted
-    by a signal is still stopping: the process is ending then)."""
-    con = sandbox(tables)
-    try:
-        result = run_query(con, sql)
-    except KeyboardInterrupt:
-        raise
-    except BaseException:
-        con.close()
-        raise
-    con.close()
-    return result
+    return state.get("rows")
 
 
 JOIN_SECS = 0.1
