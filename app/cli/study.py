@@ -3,8 +3,8 @@
 ``run`` checks the spec before anything starts (one line naming the key, exit 2), runs what is not yet done in
 ``--out`` on Ray, writes the tables, figures and recording, prints the summary and exits 0, or 1 when runs
 failed (with the count), or 130 / 143 when stopped by SIGINT / SIGTERM (every finished batch kept). ``show``
-prints the summary of a study folder (finished or not); ``query`` runs DuckDB SQL over its tables (views
-``runs`` and ``trials``).
+prints the summary of a study folder (finished or not); ``query`` runs read-only DuckDB SQL over its tables
+(``runs`` and ``trials``; ``app.study.query``: nothing else can be read, nothing written).
 """
 
 from __future__ import annotations
@@ -13,10 +13,11 @@ import argparse
 import math
 import socket
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
-from app.study.results import StudyDir
+from app.study.results import StudyDir, runs_table, trials_table
 from app.study.spec import SpecError, StudySpec, load_spec, spec_from_args
 from app.study.summary import format_summary, learning_curves, summarize
 from app.viz.study import RECORDING_FILE, summary_markdown, write_figures, write_recording
@@ -54,16 +55,45 @@ def write_outputs(spec: StudySpec, folder: StudyDir) -> list[Path]:
     return paths
 
 
+HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])
+"""HTTP/2's client preface and an empty SETTINGS frame: a gRPC server (Ray's GCS) answers with a SETTINGS frame."""
+HTTP2_SETTINGS = 4
+"""The type of an HTTP/2 SETTINGS frame (byte 3 of its 9-byte header)."""
+
+
 def check_address(address: str, *, timeout_secs: float = 5.0) -> None:
-    """Refuse a ``HOST:PORT`` where nothing listens, in one line (Ray itself would retry for minutes)."""
+    """Refuse, in one line and within ``timeout_secs``, a ``HOST:PORT`` where nothing listens or where what
+    listens does not speak gRPC (an HTTP server, a database): Ray would retry its GCS there for minutes. Only the
+    HTTP/2 greeting is exchanged (no request is sent); a signal interrupts the wait (start-up handlers)."""
     host, sep, port = address.rpartition(":")
-    if not sep or not host or not port.isdigit() or "://" in address:
+    if not sep or not host or not port.isascii() or not port.isdigit() or "://" in address:
         raise SpecError(f"--address {address!r}: expected HOST:PORT of a Ray head (ray start --head --port=PORT)")
+    deadline = time.monotonic() + timeout_secs
     try:
-        with socket.create_connection((host, int(port)), timeout=timeout_secs):
-            pass
-    except OSError as error:
-        raise SpecError(f"--address {address}: no Ray cluster answers there ({error.strerror or error})") from None
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_secs) as connection:
+            connection.settimeout(max(0.01, deadline - time.monotonic()))  # one bound for the whole exchange
+            connection.sendall(HTTP2_PREFACE)
+            header = _read_exactly(connection, 9)
+    except TimeoutError:
+        raise SpecError(f"--address {address}: no answer within {timeout_secs:g} s; is it a Ray head?") from None
+    except (OSError, ValueError, OverflowError) as error:
+        reason = getattr(error, "strerror", None) or error
+        raise SpecError(f"--address {address}: no Ray cluster answers there ({reason})") from None
+    if len(header) < 9 or header[3] != HTTP2_SETTINGS:
+        raise SpecError(
+            f"--address {address}: something listens there but it is not a Ray head (it does not speak gRPC); "
+            "give the port of ray start --head --port=PORT"
+        )
+
+
+def _read_exactly(connection: socket.socket, size: int) -> bytes:
+    data = b""
+    while len(data) < size:
+        chunk = connection.recv(size - len(data))
+        if not chunk:
+            break
+        data += chunk
+    return data
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -117,23 +147,15 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_query(args: argparse.Namespace) -> int:
-    import duckdb
+    from app.study.query import query_tables
 
-    _, folder = _existing(args.dir)
+    spec, folder = _existing(args.dir)
     runs, trials = folder.merged()
-    con = duckdb.connect()
-    try:
-        con.register("runs", runs)
-        con.register("trials", trials)
-        try:
-            result = con.sql(args.sql)
-        except duckdb.Error as error:
-            raise SpecError(f"query: {' '.join(str(error).split())}") from None
-        if result is None:
-            return 0
-        print(format_rows(result.columns, result.fetchall()))
-    finally:
-        con.close()
+    runs = runs if runs.num_columns else runs_table(spec, [])  # a study stopped before its first batch
+    trials = trials if trials.num_columns else trials_table([])
+    result = query_tables({"runs": runs, "trials": trials}, args.sql)
+    if result is not None:
+        print(format_rows(*result))
     return 0
 
 
