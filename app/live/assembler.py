@@ -21,8 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.recordings.session import MAX_RATE_HZ  # no neuron fires faster: the replay's own limit
+
 __all__ = [
     "DUPLICATE_SECS",
+    "FAR_SECS",
     "Marker",
     "MarkerKind",
     "ReadyTrial",
@@ -33,6 +36,10 @@ __all__ = [
 
 DUPLICATE_SECS = 1e-3
 """Two go markers less than this apart (s) are one go cue sent twice: the second is ignored."""
+FAR_SECS = 3600.0
+"""A bin or go marker stamped more than this (s) ahead of where the neural stream can be is rejected: the stream's
+clock is the last bin's timestamp plus the time elapsed on this machine since it arrived (a simulated rig faster
+than real time is ahead of the wall clock by its speed, so the wall clock alone would not do)."""
 
 
 class MarkerKind(enum.StrEnum):
@@ -201,6 +208,8 @@ class TrialAssembler:
         if self._channels_seen is not None:
             self.messages.append(f"the neural stream has {channels} channels again")
             self._channels_seen = None
+        timestamps, values = self._drop_far(timestamps, values, arrived_at)
+        timestamps, values = self._drop_glitches(timestamps, values)
         # Out of order or repeated timestamps: dropped (a bin's place in time is all it means).
         last = self.last_secs
         keep = np.empty(timestamps.shape[0], dtype=bool)
@@ -220,7 +229,47 @@ class TrialAssembler:
                 self._gaps.append((self._lost_at, float(timestamps[0])))
                 self._lost_at = None
             self._append(timestamps, values)
+            self._last_arrival = arrived_at
         self._settle(arrived_at)
+
+    def _stream_now(self, arrived_at: float) -> float:
+        """Where the neural stream's clock can be at ``arrived_at`` (``FAR_SECS``)."""
+        if not self._n or not math.isfinite(self._last_arrival):
+            return arrived_at
+        return self.last_secs + max(0.0, arrived_at - self._last_arrival)
+
+    def _far(self, timestamp: float, arrived_at: float) -> bool:
+        return timestamp > self._stream_now(arrived_at) + FAR_SECS
+
+    def _drop_far(self, timestamps: np.ndarray, values: np.ndarray, arrived_at: float) -> tuple[np.ndarray, np.ndarray]:
+        """Bins stamped far ahead of the stream's clock: dropped with a message (never taken as the new order)."""
+        far = timestamps > self._stream_now(arrived_at) + FAR_SECS
+        if far.any():
+            self.messages.append(
+                f"{int(far.sum())} neural sample(s) stamped far ahead of the stream's clock (first at "
+                f"{timestamps[far][0]:.4f} s, the stream at {self._stream_now(arrived_at):.4f} s): dropped"
+            )
+            timestamps, values = timestamps[~far], values[~far]
+        return timestamps, values
+
+    def _drop_glitches(self, timestamps: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bins with a count no neuron can fire in a whole window (``MAX_RATE_HZ``): dropped, and a trial over
+        them skipped, like any other fault (a glitch of 1e11 counts would otherwise become 1e11 spike times)."""
+        limit = MAX_RATE_HZ * self.window_secs
+        with np.errstate(invalid="ignore"):  # NaN and inf are the window's to judge (a NaN / infinite sample)
+            glitch = (np.isfinite(values) & (np.abs(values) > limit)).any(axis=1)
+        if glitch.any():
+            first = values[glitch][0]
+            worst = np.max(np.abs(np.where(np.isfinite(first), first, 0.0)))
+            self.messages.append(
+                f"{int(glitch.sum())} neural sample(s) with a count no neuron can fire (first {worst:g} "
+                f"at {timestamps[glitch][0]:.4f} s; above {MAX_RATE_HZ:g} Hz over the {self.window_secs:g} s window): "
+                f"dropped"
+            )
+            reason = f"a count above {MAX_RATE_HZ:g} Hz over the window (a glitch) was dropped"
+            self._dropped.extend((float(t), reason) for t in timestamps[glitch] if math.isfinite(t))
+            timestamps, values = timestamps[~glitch], values[~glitch]
+        return timestamps, values
 
     def stream_lost(self) -> None:
         """The neural stream is gone: data between its last bin and the first after it returns is missing."""
@@ -242,6 +291,16 @@ class TrialAssembler:
                 return
         if not math.isfinite(timestamp):
             self._out.append(SkippedTrial(math.nan, target, f"go marker {marker.text!r} has no valid time"))
+            return
+        if self._far(timestamp, arrived_at):
+            self._out.append(
+                SkippedTrial(
+                    math.nan,
+                    target,
+                    f"go marker at {timestamp:.4f} s is stamped far ahead of the stream's clock "
+                    f"({self._stream_now(arrived_at):.4f} s): rejected",
+                )
+            )
             return
         if abs(timestamp - self._last_go) < DUPLICATE_SECS:
             self.messages.append(f"duplicate go marker at {timestamp:.4f} s: ignored")
@@ -312,7 +371,10 @@ class TrialAssembler:
         bad = np.argwhere(~np.isfinite(window))
         if bad.size:
             b, u = bad[0]
-            return SkippedTrial(go.go_secs, go.target, f"NaN sample for unit {u} at {ts[lo + b]:.3f} s in its window")
+            what = "NaN" if np.isnan(window[b, u]) else "infinite"
+            return SkippedTrial(
+                go.go_secs, go.target, f"{what} sample for unit {u} at {ts[lo + b]:.3f} s in its window"
+            )
         bad = np.argwhere((window < 0) | (window != np.round(window)))
         if bad.size:
             b, u = bad[0]
@@ -322,6 +384,14 @@ class TrialAssembler:
                 f"unit {u} has {window[b, u]:g} at {ts[lo + b]:.3f} s in its window, not a spike count",
             )
         counts = window.sum(axis=0)
+        if (counts / self.window_secs > MAX_RATE_HZ).any():
+            u = int(np.argmax(counts))
+            return SkippedTrial(
+                go.go_secs,
+                go.target,
+                f"unit {u} fires {counts[u] / self.window_secs:g} Hz in its window, above the {MAX_RATE_HZ:g} Hz a "
+                f"neuron can (a glitch)",
+            )
         if not counts.any():
             # The replay reader refuses a trial where no unit fired; the live loop skips it alike.
             return SkippedTrial(go.go_secs, go.target, "no unit fired in its window")

@@ -26,6 +26,7 @@ __all__ = [
     "InletReader",
     "LostError",
     "StreamEvent",
+    "decode_marker",
     "local_clock",
     "marker_outlet",
     "neural_outlet",
@@ -38,7 +39,27 @@ ACTIONS_STREAM = "rlbmi-actions"
 TIME_CORRECTION_EVERY_SECS = 5.0
 """How often a reader refreshes its clock offset."""
 
+BUFFER_SECS = 360
+"""An inlet's buffer: this many seconds of samples, or this many hundred samples of an irregular stream (liblsl)."""
+
 local_clock = pylsl.local_clock
+
+
+def buffer_samples(nominal_rate_hz: float) -> int:
+    """How many samples an inlet of a stream of that rate buffers before liblsl drops the oldest."""
+    if nominal_rate_hz > 0:
+        return max(1, int(BUFFER_SECS * nominal_rate_hz))
+    return BUFFER_SECS * 100
+
+
+def decode_marker(raw: bytes | str) -> str | bytes:
+    """A marker's text; its bytes as they came when they are not valid UTF-8."""
+    if isinstance(raw, str):
+        return raw
+    try:
+        return bytes(raw).decode("utf-8")
+    except UnicodeDecodeError:
+        return bytes(raw)
 
 
 def resolve(name: str, *, timeout_secs: float) -> pylsl.StreamInfo | None:
@@ -65,11 +86,13 @@ class StreamEvent:
     stream: str
     """Which reader: "neural" or "markers"."""
     kind: str
-    """"data" (samples), "found" (connected; ``channels`` set), "lost" (gone; waiting for it), "failed" (an error)."""
+    """"data" (samples), "found" (connected; ``channels`` set), "lost" (gone; waiting for it), "failed" (an error),
+    "overflow" (the inlet's buffer was full when pulled: liblsl dropped its oldest samples; ``channels`` = the
+    buffer's size in samples)."""
     timestamps: np.ndarray | None = None
     """(n,) sample timestamps on this machine's LSL clock (data)."""
-    values: np.ndarray | list[str] | None = None
-    """(n, channels) float64 (neural) or n strings (markers)."""
+    values: np.ndarray | list[str | bytes] | None = None
+    """(n, channels) float64 (neural) or n markers (str; the raw bytes of one that is not valid UTF-8)."""
     arrived_at: float = math.nan
     """``local_clock()`` just after the samples were pulled."""
     channels: int = 0
@@ -115,7 +138,9 @@ class InletReader(threading.Thread):
             info = resolve(self.stream_name, timeout_secs=self.resolve_secs)
             if info is None:
                 continue
-            inlet = pylsl.StreamInlet(info, max_buflen=360, recover=False)
+            # Markers as raw bytes (as_numpy): one that is not valid UTF-8 is the loop's to report, not the end of
+            # the reader (pylsl's own decoding would raise and lose the whole chunk).
+            inlet = pylsl.StreamInlet(info, max_buflen=BUFFER_SECS, recover=False, as_numpy=not self.numeric)
             try:
                 inlet.open_stream(timeout=5.0)
                 offset = inlet.time_correction(timeout=5.0)
@@ -125,13 +150,13 @@ class InletReader(threading.Thread):
             channels = info.channel_count()
             self.events.put(StreamEvent(self.label, "found", channels=channels, text=info.source_id()))
             try:
-                self._read(inlet, offset, channels)
+                self._read(inlet, offset, channels, info.nominal_srate())
             except LostError:
                 self.events.put(StreamEvent(self.label, "lost", arrived_at=local_clock()))
             finally:
                 inlet.close_stream()
 
-    def _read(self, inlet: pylsl.StreamInlet, offset: float, channels: int) -> None:
+    def _read(self, inlet: pylsl.StreamInlet, offset: float, channels: int, inlet_rate: float) -> None:
         refreshed = local_clock()
         while not self.stop_event.is_set():
             sample, stamp = inlet.pull_sample(timeout=0.1)
@@ -140,7 +165,7 @@ class InletReader(threading.Thread):
             arrived = local_clock()
             samples, stamps = [sample], [stamp]
             more, more_stamps = inlet.pull_chunk(timeout=0.0, max_samples=4096)
-            if more_stamps:
+            if len(more_stamps):
                 samples.extend(more)
                 stamps.extend(more_stamps)
             if arrived - refreshed > TIME_CORRECTION_EVERY_SECS:
@@ -149,7 +174,12 @@ class InletReader(threading.Thread):
                 refreshed = arrived
             timestamps = np.asarray(stamps, dtype=np.float64) + offset
             if self.numeric:
-                values: np.ndarray | list[str] = np.asarray(samples, dtype=np.float64).reshape(len(stamps), channels)
+                values: np.ndarray | list[str | bytes] = np.asarray(samples, dtype=np.float64).reshape(
+                    len(stamps), channels
+                )
             else:
-                values = [str(s[0]) for s in samples]
+                values = [decode_marker(s[0]) for s in samples]
             self.events.put(StreamEvent(self.label, "data", timestamps, values, arrived_at=arrived))
+            capacity = buffer_samples(inlet_rate)
+            if inlet.samples_available() + len(stamps) >= capacity:
+                self.events.put(StreamEvent(self.label, "overflow", arrived_at=arrived, channels=capacity))

@@ -31,16 +31,33 @@ import os
 from collections.abc import Sequence
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from app.experiment.records import TrialRecord
 from app.live.assembler import SkippedTrial
 from app.live.lsl import local_clock
 from app.recordings.nwb import LABELS_SCRATCH, WINDOW_SCRATCH, firing_rates, write_nwb
 
-__all__ = ["spike_times_of_bins", "write_live_nwb"]
+__all__ = ["MAX_SPIKE_TIMES", "DecidedTrial", "spike_times_of_bins", "write_live_nwb"]
+
+MAX_SPIKE_TIMES = 100_000_000
+"""At most this many spike times in one file (800 MB of float64): more is a glitch, refused before any is made."""
+
+
+class DecidedTrial(Protocol):
+    """What the file keeps of a decided trial (a ``TrialRecord``, or a ``JournalTrial`` recovered)."""
+
+    @property
+    def state(self) -> Any: ...
+    @property
+    def target(self) -> int: ...
+    @property
+    def action(self) -> int: ...
+    @property
+    def reward(self) -> float: ...
+    @property
+    def success(self) -> bool: ...
 
 
 def spike_times_of_bins(timestamps: np.ndarray, counts: np.ndarray, edges: np.ndarray) -> list[np.ndarray]:
@@ -61,12 +78,17 @@ def spike_times_of_bins(timestamps: np.ndarray, counts: np.ndarray, edges: np.nd
     gap_bin[1:] = np.diff(ts)
     eps = np.minimum(np.minimum(gap_edge, gap_bin) / 2.0, 1e-3)
     spike_at = ts - eps
-    out = []
-    for u in range(counts.shape[1]):
-        column = counts[:, u]
-        whole = np.where(np.isfinite(column), column, 0.0).astype(np.int64)
-        out.append(np.repeat(spike_at, np.maximum(whole, 0)))
-    return out
+    # Counted in float before any int cast or allocation: a glitched bin (1e11) must not ask for 745 GiB.
+    whole = np.maximum(np.where(np.isfinite(counts), counts, 0.0), 0.0)
+    total = float(whole.sum())
+    if total > MAX_SPIKE_TIMES:
+        b, u = np.unravel_index(int(np.argmax(whole)), whole.shape)
+        raise ValueError(
+            f"the bins hold {total:g} spikes, more than {MAX_SPIKE_TIMES:g} spike times (the largest: {whole[b, u]:g} "
+            f"for unit {u} at {ts[b]:.3f} s): not spike counts"
+        )
+    whole = whole.astype(np.int64)
+    return [np.repeat(spike_at, whole[:, u]) for u in range(counts.shape[1])]
 
 
 def write_live_nwb(
@@ -75,7 +97,7 @@ def write_live_nwb(
     timestamps: np.ndarray,
     counts: np.ndarray,
     go_secs: Sequence[float],
-    trials: Sequence[TrialRecord],
+    trials: Sequence[DecidedTrial],
     target_labels: Sequence[str],
     window_secs: float,
     skipped: Sequence[SkippedTrial] = (),
@@ -113,7 +135,7 @@ def write_live_nwb(
 
 
 def _check_replays(
-    spikes: list[np.ndarray], go: np.ndarray, trials: Sequence[TrialRecord], *, window_secs: float
+    spikes: list[np.ndarray], go: np.ndarray, trials: Sequence[DecidedTrial], *, window_secs: float
 ) -> None:
     """Refuse spike times whose replayed counts would not be each trial's live counts (module docstring)."""
     if not trials or not spikes:
@@ -138,7 +160,7 @@ def _bins_series(ts: np.ndarray, counts: np.ndarray) -> Any:
 
 
 def _add_trials(
-    nwb: Any, go: np.ndarray, trials: Sequence[TrialRecord], labels: tuple[str, ...], *, window_secs: float
+    nwb: Any, go: np.ndarray, trials: Sequence[DecidedTrial], labels: tuple[str, ...], *, window_secs: float
 ) -> None:
     if trials:
         nwb.add_trial_column(name="go_cue_time", description="the go marker's time, s (LSL clock)")

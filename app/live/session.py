@@ -29,13 +29,16 @@ from typing import Any
 import numpy as np
 
 from app.experiment.loop import make_decoder
+from app.experiment.outputs import OutputError
 from app.experiment.records import Session
 from app.experiment.replay import decide, learn_trial
 from app.experiment.scenarios import PAPER_DECODER, REPLAY_TASK, Scenario, merge_decoder_settings
 from app.live.assembler import Marker, MarkerKind, ReadyTrial, SkippedTrial, TrialAssembler, parse_marker
-from app.live.lsl import ACTIONS_STREAM, InletReader, StreamEvent, local_clock, marker_outlet
+from app.live.journal import Journal, journal_path
+from app.live.lsl import ACTIONS_STREAM, InletReader, StreamEvent, local_clock, marker_outlet, resolve
 from app.live.nwb import write_live_nwb
 from app.live.observer import ObserverProcess
+from app.recordings.session import one_line
 from app.runs.describe import decoder_description
 from app.runs.options import RunOptions
 from app.runs.plan import OutputPlan, plan_outputs
@@ -199,7 +202,9 @@ def run_live(
     """Run a live session until the ``end`` marker, ``config.trials`` decided trials, a signal or ``stop``.
 
     ``log`` gets every message (default: stderr). Never raises on bad data from the rig: each fault is a message
-    and, where it touches a trial, a skipped trial.
+    and, where it touches a trial, a skipped trial. Nothing is written (no table, recording, NWB or journal, old
+    ones untouched) until both streams are found. Raises ``OutputError`` when ``--nwb``'s journal holds a session
+    that never ended (``rlbmi recover`` first).
     """
     messages: list[str] = []
 
@@ -208,44 +213,26 @@ def run_live(
         (log or _stderr)(text)
 
     labels = sorted_labels(config.target_labels)
-    scenario = live_scenario(config, labels)
-    plan = plan_recording(config, options, labels)
-    for notice in plan.notices:
-        say(notice)
-    if plan.stream is not None:
-        plan.stream.announce()  # before waiting for the rig's streams: the viewer can be opened at once
-    observer = None
-    if plan.recording or options.metrics is not None:
-        # Forked before this session's threads (the inlet readers, liblsl's) start: the child inherits none.
-        observer = ObserverProcess(
-            plan=plan,
-            options=options,
-            scenario=scenario,
-            seed=config.seed,
-            action_names=labels,  # an action is named by the label of the target it reaches
-            target_labels=labels,
-            description=describe_live(config, scenario),
+    journal_file = journal_path(config.nwb) if config.nwb is not None else None
+    if journal_file is not None and journal_file.exists():
+        raise OutputError(
+            f"{journal_file} holds a live session that never ended: rlbmi recover {journal_file} writes its NWB "
+            f"(or remove the journal)"
         )
-    decoder = make_decoder(scenario, config.seed, len(labels))
-    session = Session(scenario, config.seed, labels, labels, decoder)
-    loop = _LiveLoop(config, labels, labels, decoder, session, observer, say)
-    nwb = None
-    try:
-        with StopOnSignal() as signals:
-            loop.run(stop, signals)
-    finally:
-        loop.shutdown()
+    with StopOnSignal() as signals:
+        failure = _await_streams(config, stop, signals, say)
+        if failure is not None or signals.signum is not None or (stop is not None and stop.is_set()):
+            return _unstarted(config, options, labels, messages, failure, signals.signum)
+        live = _Started(config, options, labels, say)
         try:
-            if config.nwb is not None:  # written while the observer finishes its own files
-                nwb = _write_nwb(config, loop, labels)
-                say(f"nwb: {nwb} ({len(session.trials)} trials, {loop.assembler.n_bins} bins)")
+            live.loop.run(stop, signals)
         finally:
-            if observer is not None:
-                learned = decoder.n_states_seen > 0 and not decoder.in_trial  # an empty decoder has nothing to send
-                observer.close(decoder.state_dict() if learned else None)
-    say(f"latency (window closed -> action pushed): {latency_summary(loop.latencies)}")
+            live.loop.shutdown()
+    nwb = live.finish()
+    loop = live.loop
+    say(f"latency (window closed -> action pushed): {latency_summary(loop.latencies)}{loop.flood_note()}")
     return LiveSession(
-        session=session,
+        session=loop.session,
         skipped=loop.skipped,
         go_secs=loop.go_secs,
         latencies_secs=loop.latencies,
@@ -253,14 +240,148 @@ def run_live(
         counts=loop.assembler.counts.copy(),
         messages=messages,
         nwb=nwb,
-        stream=plan.stream,
-        plan=plan,
+        stream=live.plan.stream,
+        plan=live.plan,
         failure=loop.failure,
     )
 
 
+_STREAM_KINDS = ("neural", "markers")
+
+
+def _await_streams(
+    config: LiveConfig, stop: threading.Event | None, signals: StopOnSignal, say: Callable[[str], None]
+) -> str | None:
+    """Wait until both streams can be resolved (before any output is opened, and before the observer is forked:
+    a resolve leaves no thread behind). The failure (not found within ``connect_secs``), or None: found, or
+    stopped (``signals`` / ``stop`` say so)."""
+    say(f"waiting for the LSL streams {config.neural!r} (neural) and {config.markers!r} (markers)")
+    names = dict(zip(_STREAM_KINDS, (config.neural, config.markers), strict=True))
+    found = dict.fromkeys(_STREAM_KINDS, False)
+    started = local_clock()
+    while not all(found.values()):
+        if signals.signum is not None or (stop is not None and stop.is_set()):
+            return None
+        for kind in _STREAM_KINDS:
+            found[kind] = found[kind] or resolve(names[kind], timeout_secs=0.2) is not None
+        limit = config.connect_secs
+        if limit is not None and not all(found.values()) and local_clock() - started > limit:
+            missing = [kind for kind, ok in found.items() if not ok]
+            failure = f"no {' and no '.join(missing)} stream after {limit:g} s"
+            say(f"gave up: {failure}; nothing written (old files untouched)")
+            return failure
+    return None
+
+
+def _unstarted(
+    config: LiveConfig,
+    options: RunOptions,
+    labels: tuple[str, ...],
+    messages: list[str],
+    failure: str | None,
+    signum: int | None,
+) -> LiveSession:
+    """A session that ended before its streams were found: nothing decided, nothing written."""
+    scenario = live_scenario(config, labels)
+    session = Session(scenario, config.seed, labels, labels, make_decoder(scenario, config.seed, len(labels)))
+    session.interrupted = failure is None
+    session.stop_signal = signum
+    return LiveSession(
+        session=session,
+        skipped=[],
+        go_secs=[],
+        latencies_secs=[],
+        timestamps=np.empty(0),
+        counts=np.empty((0, 0)),
+        messages=messages,
+        plan=OutputPlan(None, None, None, None, 1),
+        failure=failure,
+    )
+
+
+class _Started:
+    """A session whose streams were found: its outputs opened, its observer forked, its journal begun."""
+
+    def __init__(
+        self, config: LiveConfig, options: RunOptions, labels: tuple[str, ...], say: Callable[[str], None]
+    ) -> None:
+        self.config, self.labels, self.say = config, labels, say
+        scenario = live_scenario(config, labels)
+        self.plan = plan = plan_recording(config, options, labels)
+        for notice in plan.notices:
+            say(notice)
+        if plan.stream is not None:
+            plan.stream.announce()
+        self.observer = None
+        if plan.recording or options.metrics is not None:
+            # Forked before this session's threads (the inlet readers, liblsl's) start: the child inherits none.
+            self.observer = ObserverProcess(
+                plan=plan,
+                options=options,
+                scenario=scenario,
+                seed=config.seed,
+                action_names=labels,  # an action is named by the label of the target it reaches
+                target_labels=labels,
+                description=describe_live(config, scenario),
+            )
+        self.decoder = make_decoder(scenario, config.seed, len(labels))
+        session = Session(scenario, config.seed, labels, labels, self.decoder)
+        self.journal = None
+        if config.nwb is not None:
+            self.journal = Journal(
+                journal_path(config.nwb),
+                window_secs=config.window_secs,
+                target_labels=labels,
+                description=_description(config),
+            )
+            if self.journal.error is not None:
+                say(f"journal: {self.journal.error}; the session goes on without one")
+            else:
+                say(f"journal: {self.journal.path} (if this session is killed: rlbmi recover {self.journal.path})")
+        self.loop = _LiveLoop(config, labels, labels, self.decoder, session, self.observer, say, self.journal)
+
+    def finish(self) -> Path | None:
+        """The NWB written (while the observer finishes its own files), the journal removed once it is; then the
+        observer closed. An NWB that cannot be written (a full disk) is a failure in one line, the journal kept."""
+        nwb = None
+        try:
+            if self.config.nwb is not None:
+                nwb = self._write_nwb()
+        finally:
+            if self.observer is not None:
+                decoder = self.decoder
+                learned = decoder.n_states_seen > 0 and not decoder.in_trial  # an empty decoder has nothing to send
+                self.observer.close(decoder.state_dict() if learned else None)
+        return nwb
+
+    def _write_nwb(self) -> Path | None:
+        loop, journal = self.loop, self.journal
+        if journal is not None:
+            journal.close(remove=False)
+        try:
+            nwb = _write_nwb(self.config, loop, self.labels)
+        except Exception as error:  # h5py / hdmf raise many types for a full disk; the journal keeps the session
+            kept = (
+                f"the session is kept in {journal.path}: rlbmi recover {journal.path}"
+                if journal is not None and journal.error is None
+                else "and it has no journal"
+            )
+            loop.failure = loop.failure or f"cannot write the NWB {self.config.nwb} ({one_line(error)}); {kept}"
+            self.say(f"nwb: {loop.failure}")
+            return None
+        if journal is not None:
+            journal.close(remove=True)
+        self.say(f"nwb: {nwb} ({len(loop.session.trials)} trials, {loop.assembler.n_bins} bins)")
+        return nwb
+
+
+def _description(config: LiveConfig) -> str:
+    return f"rlbmi live session: {config.neural} + {config.markers}"
+
+
 def _write_nwb(config: LiveConfig, loop: _LiveLoop, labels: tuple[str, ...]) -> Path:
     assembler = loop.assembler
+    assert config.nwb is not None
     return write_live_nwb(
         config.nwb,
         timestamps=assembler.timestamps,
@@ -270,7 +391,7 @@ def _write_nwb(config: LiveConfig, loop: _LiveLoop, labels: tuple[str, ...]) -> 
         target_labels=labels,
         window_secs=config.window_secs,
         skipped=loop.skipped,
-        description=f"rlbmi live session: {config.neural} + {config.markers}",
+        description=_description(config),
     )
 
 
@@ -288,8 +409,16 @@ class _LiveLoop:
         session: Session,
         observer: ObserverProcess | None,
         say: Callable[[str], None],
+        journal: Journal | None = None,
     ) -> None:
         self.config = config
+        self.journal = journal
+        self._journaled = 0
+        """Bins of the assembler already in the journal."""
+        self.unknown = _Tally("unknown marker")
+        self.undecodable = _Tally("marker that is not valid UTF-8")
+        self.overflows = 0
+        """Times the marker inlet's buffer was found full (liblsl dropped its oldest markers)."""
         self.labels = labels
         self.names = names
         self.decoder = decoder
@@ -318,8 +447,6 @@ class _LiveLoop:
     def run(self, stop: threading.Event | None, signals: StopOnSignal) -> None:
         for reader in self.readers:
             reader.start()
-        self.say(f"waiting for the LSL streams {self.config.neural!r} (neural) and {self.config.markers!r} (markers)")
-        started = local_clock()
         while True:
             if signals.signum is not None:
                 self.session.interrupted = True
@@ -351,18 +478,34 @@ class _LiveLoop:
                 for go in self.assembler.drain_pending():
                     self._skip(SkippedTrial(go, None, "the session ended before its window closed"))
                 return
-            limit = self.config.connect_secs
-            if limit is not None and not all(self.found.values()) and local_clock() - started > limit:
-                missing = [name for name, ok in self.found.items() if not ok]
-                self.failure = f"no {' and no '.join(missing)} stream after {limit:g} s"
-                self.say(f"gave up: {self.failure}")
-                return
 
     def shutdown(self) -> None:
         self.halt.set()
         for reader in self.readers:
             if reader.is_alive():
                 reader.join(timeout=5.0)
+        self._journal_bins()
+        for tally in (self.unknown, self.undecodable):
+            if tally.count > tally.shown:
+                self.say(tally.summary())
+        if self.overflows:
+            self.say(
+                f"marker flood: the marker inlet's buffer was full {self.overflows} time(s); liblsl dropped its "
+                f"oldest markers, so go cues may have been lost without a trial or a skip"
+            )
+
+    def flood_note(self) -> str:
+        """What the latency summary must add after a marker flood (the latencies count from the pull)."""
+        if not self.overflows:
+            return ""
+        return "; the marker inlet overflowed: markers waited in it, so the actions came later than these say"
+
+    def _journal_bins(self) -> None:
+        if self.journal is None or self.assembler.n_bins == self._journaled:
+            return
+        n = self.assembler.n_bins
+        self.journal.bins(self.assembler.timestamps[self._journaled : n], self.assembler.counts[self._journaled : n])
+        self._journaled = n
 
     # ----------------------------------------------------------- handling
     def _handle(self, event: StreamEvent) -> bool:
@@ -372,10 +515,17 @@ class _LiveLoop:
             if event.stream == "neural":
                 assert isinstance(event.values, np.ndarray) and event.timestamps is not None
                 self.assembler.add_bins(event.timestamps, event.values, arrived_at=event.arrived_at)
+                self._journal_bins()
             else:
                 assert isinstance(event.values, list) and event.timestamps is not None
-                for stamp, text in zip(event.timestamps, event.values, strict=True):
-                    self._marker(float(stamp), parse_marker(text), event.arrived_at)
+                self._markers(event.timestamps, event.values, event.arrived_at)
+        elif event.kind == "overflow":
+            self.overflows += 1
+            if self.overflows == 1:
+                self.say(
+                    f"{event.stream} stream {stream!r}: the inlet's buffer is full ({event.channels} samples "
+                    f"waiting): liblsl drops the oldest, go cues among them are lost (the loop is behind the rig)"
+                )
         elif event.kind == "found":
             again = self.found[event.stream]
             self.found[event.stream] = True
@@ -384,7 +534,11 @@ class _LiveLoop:
         elif event.kind == "lost":
             if event.stream == "neural":
                 self.assembler.stream_lost()
-            self.say(f"{event.stream} stream {stream!r} lost: waiting for it to come back (nothing it sent is lost)")
+            since = "" if event.stream != "neural" else f" (its last bin at {self.assembler.last_secs:.3f} s)"
+            self.say(
+                f"{event.stream} stream {stream!r} lost{since}: waiting for it to come back; what it sends meanwhile "
+                f"is not received (trials over the gap are skipped; go cues sent meanwhile have no trial)"
+            )
         elif event.kind == "failed":
             self.failure = f"the {event.stream} stream {stream!r}'s reader failed ({event.text})"
             self.say(f"{event.stream} stream {stream!r}: reader failed ({event.text}); ending the session")
@@ -394,6 +548,15 @@ class _LiveLoop:
         self.assembler.messages.clear()
         self.backlog.extend(self.assembler.pop())
         return True
+
+    def _markers(self, stamps: np.ndarray, texts: list[str | bytes], arrived_at: float) -> None:
+        for stamp, text in zip(stamps, texts, strict=True):
+            if self.journal is not None:
+                self.journal.marker(float(stamp), text)
+            if isinstance(text, bytes):
+                self.undecodable.add(text, self.say)
+                continue
+            self._marker(float(stamp), parse_marker(text), arrived_at)
 
     def _marker(self, stamp: float, marker: Marker, arrived_at: float) -> None:
         if marker.kind == MarkerKind.GO:
@@ -410,7 +573,7 @@ class _LiveLoop:
             self.say("end marker: the session is over")
             self.ended = True
         elif marker.kind == MarkerKind.UNKNOWN:
-            self.say(f"unknown marker {marker.text!r}: ignored")
+            self.unknown.add(marker.text, self.say)
 
     # ----------------------------------------------------------- deciding
     def _decide_backlog(self) -> None:
@@ -424,6 +587,9 @@ class _LiveLoop:
                 self._skip(SkippedTrial(item.go_secs, item.target, "its state has another unit count"))
                 continue
             q, action = decide(self.decoder, state)
+            if self.journal is not None:  # on disk before the rig hears of it: a decided trial is never lost
+                self._journal_bins()
+                self.journal.decided(go_secs=item.go_secs, action=action, target=item.target, state=state)
             self.outlet.push_sample([f"action {self.labels[action]}"])
             pushed = local_clock()
             self.latencies.append(pushed - item.completed_at)
@@ -480,11 +646,44 @@ class _LiveLoop:
         )
         self.session.trials.append(record)
         self.go_secs.append(ready.go_secs)
+        if self.journal is not None:
+            self.journal.learned(
+                go_secs=ready.go_secs, target=target, reward=float(record.reward), success=bool(record.success)
+            )
         if self.observer is not None:
             state = self.decoder.state_dict() if self.observer.wants_decoder(number) else None
             self.observer.trial(record, state)
 
     def _skip(self, item: SkippedTrial) -> None:
         self.skipped.append(item)
+        if self.journal is not None:
+            self.journal.skipped(item)
         where = "" if math.isnan(item.go_secs) else f" at {item.go_secs:.3f} s"
         self.say(f"trial skipped (go cue{where}): {item.reason}")
+
+
+SHOWN_CHARS = 80
+"""A marker quoted in a message is cut to this many characters."""
+
+
+@dataclass
+class _Tally:
+    """Markers of one sort that are ignored: the first ``shown`` said (cut to ``SHOWN_CHARS``), the rest counted
+    (a flood of them, or huge ones, keeps memory and stderr bounded)."""
+
+    what: str
+    shown: int = 5
+    count: int = 0
+
+    def add(self, text: str | bytes, say: Callable[[str], None]) -> None:
+        self.count += 1
+        if self.count <= self.shown:
+            cut = text[:SHOWN_CHARS]
+            more = f" (cut from {len(text)} characters)" if len(text) > SHOWN_CHARS else ""
+            said = f"{self.what} {cut!r}{more}: ignored"
+            if self.count == self.shown:
+                said += "; further ones are counted, not shown"
+            say(said)
+
+    def summary(self) -> str:
+        return f"{self.count} {self.what}s ignored in all ({self.shown} shown)"

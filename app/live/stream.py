@@ -242,6 +242,9 @@ def run_stream(
             iti = rng.poisson(baseline_per_bin, size=(_bins(config.iti_secs, config), subject.n_units))
             clock.bins(neural, iti[:1])  # the bin that closes the window
             action = _await_action(actions, lookup, config.action_timeout_secs, stop)
+            if action is None and stop is not None and stop.is_set():
+                say(f"trial {number}: stopped before its action came")
+                break
             if action is None:
                 say(f"trial {number}: no action within {config.action_timeout_secs:g} s")
             success = subject.feedback(action)
