@@ -12,7 +12,7 @@ import signal
 import sys
 from collections.abc import Sequence
 
-from app.cli import commands
+from app.cli import commands, recover
 from app.cli.errors import EXIT_FAILED, EXIT_USAGE, RunFailed, UsageError
 from app.cli.parser import build_parser
 from app.experiment.outputs import OutputError
@@ -28,6 +28,7 @@ COMMANDS = {
     "live": commands.cmd_live,
     "stream": commands.cmd_stream,
     "study": commands.cmd_study,
+    "recover": recover.cmd_recover,
 }
 """Command name -> its function (``scenarios`` and no command at all are below)."""
 

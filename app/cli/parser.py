@@ -15,6 +15,7 @@ from typing import Any, NoReturn
 from app.cli.decoder_args import add_decoder_args
 from app.cli.errors import EXIT_USAGE
 from app.cli.recording_args import add_read_args
+from app.cli.recover import add_recover_parser
 from app.experiment.outputs import viewer_url
 from checks import MAX_TRIALS, parse_int, parse_real
 from decoder.names import DECODER_NAMES
@@ -95,6 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     for add in (_run_parser, _replay_parser, _live_parser, _stream_parser, _report_parser, _compare_parser):
         add(commands)
     add_study_parser(commands)
+    add_recover_parser(commands)
     return parser
 
 

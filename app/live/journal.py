@@ -28,6 +28,7 @@ from typing import IO, Any
 import numpy as np
 
 from app.live.assembler import SkippedTrial
+from app.recordings.nwb import LIVE_JOURNAL_SUFFIX
 
 __all__ = [
     "FORMAT",
@@ -56,7 +57,7 @@ class JournalError(Exception):
 def journal_path(nwb: str | os.PathLike[str]) -> Path:
     """The journal of the NWB at ``nwb``: ``<nwb>.journal`` beside it."""
     path = Path(nwb)
-    return path.with_name(path.name + ".journal")
+    return path.with_name(path.name + LIVE_JOURNAL_SUFFIX)
 
 
 class Journal:

@@ -247,6 +247,8 @@ def run_live(
 
 
 _STREAM_KINDS = ("neural", "markers")
+RESOLVE_SECS = 0.5
+"""One resolve's wait while looking for the streams (liblsl needs a few of its query waves: 0.2 s is too short)."""
 
 
 def _await_streams(
@@ -263,7 +265,7 @@ def _await_streams(
         if signals.signum is not None or (stop is not None and stop.is_set()):
             return None
         for kind in _STREAM_KINDS:
-            found[kind] = found[kind] or resolve(names[kind], timeout_secs=0.2) is not None
+            found[kind] = found[kind] or resolve(names[kind], timeout_secs=RESOLVE_SECS) is not None
         limit = config.connect_secs
         if limit is not None and not all(found.values()) and local_clock() - started > limit:
             missing = [kind for kind, ok in found.items() if not ok]
@@ -534,10 +536,10 @@ class _LiveLoop:
         elif event.kind == "lost":
             if event.stream == "neural":
                 self.assembler.stream_lost()
-            since = "" if event.stream != "neural" else f" (its last bin at {self.assembler.last_secs:.3f} s)"
+            since = f" after its bin at {self.assembler.last_secs:.3f} s" if event.stream == "neural" else ""
             self.say(
-                f"{event.stream} stream {stream!r} lost{since}: waiting for it to come back; what it sends meanwhile "
-                f"is not received (trials over the gap are skipped; go cues sent meanwhile have no trial)"
+                f"{event.stream} stream {stream!r} lost: waiting for it to come back; what it sends meanwhile is not "
+                f"received{since} (trials over the gap are skipped; go cues sent meanwhile have no trial)"
             )
         elif event.kind == "failed":
             self.failure = f"the {event.stream} stream {stream!r}'s reader failed ({event.text})"

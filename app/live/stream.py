@@ -242,11 +242,13 @@ def run_stream(
             iti = rng.poisson(baseline_per_bin, size=(_bins(config.iti_secs, config), subject.n_units))
             clock.bins(neural, iti[:1])  # the bin that closes the window
             action = _await_action(actions, lookup, config.action_timeout_secs, stop)
-            if action is None and stop is not None and stop.is_set():
-                say(f"trial {number}: stopped before its action came")
-                break
-            if action is None:
-                say(f"trial {number}: no action within {config.action_timeout_secs:g} s")
+            if action is None:  # stopped by a signal while waiting: not a decoder that failed to answer
+                stopped = stop is not None and stop.is_set()
+                say(
+                    f"trial {number}: stopped before its action came"
+                    if stopped
+                    else f"trial {number}: no action within {config.action_timeout_secs:g} s"
+                )
             success = subject.feedback(action)
             if config.reward_markers and success is not None:
                 # On the session's clock (ahead of the wall's when faster than real time): after the window, as a rig's.

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from app.recordings.mat import MATOptions, read_mat
 from app.recordings.npz import read_npz
-from app.recordings.nwb import DEFAULT_WINDOW_SECS, NWBOptions, firing_rates, read_nwb
+from app.recordings.nwb import DEFAULT_WINDOW_SECS, NWBOptions, firing_rates, read_nwb, unfinished_live_session
 from app.recordings.session import OUTCOME_COLUMNS, RecordedSession, RecordingError, check_labels
 from app.recordings.table import TableOptions, read_csv
 
@@ -97,7 +97,8 @@ def load_recording(path: str | PathLike[str], options: ReadOptions | None = None
     options = options if options is not None else ReadOptions()
     source = Path(path)
     if not source.exists():
-        raise RecordingError(f"recording {source} does not exist")
+        unfinished = unfinished_live_session(source)  # a killed live session: its journal names rlbmi recover
+        raise RecordingError(f"recording {source} does not exist" + (f": {unfinished}" if unfinished else ""))
     if source.is_dir():
         raise RecordingError(f"recording {source} is a folder, not a file")
     reader = READERS.get(source.suffix.lower())

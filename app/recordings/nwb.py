@@ -48,6 +48,7 @@ __all__ = [
     "NWBOptions",
     "firing_rates",
     "read_nwb",
+    "unfinished_live_session",
     "write_nwb",
 ]
 
@@ -93,9 +94,30 @@ class _Tables:
     target_labels: tuple[str, ...] | None
 
 
+LIVE_JOURNAL_SUFFIX = ".journal"
+"""``rlbmi live --nwb PATH`` journals its session to ``PATH.journal`` till the NWB is written (``app.live.journal``)."""
+
+
+def unfinished_live_session(source: Path) -> str | None:
+    """Where the NWB of a live session that never ended should be: what to do (``rlbmi recover``), or None."""
+    journal = source.with_name(source.name + LIVE_JOURNAL_SUFFIX)
+    if source.suffix.lower() != ".nwb" or not journal.is_file():
+        return None
+    if not source.exists():
+        return f"its live session did not end (killed?): rlbmi recover {journal} writes it from the session's journal"
+    return (
+        f"{journal} holds a later live session that did not end: rlbmi recover {journal} writes it here "
+        f"(or remove the journal to replay this file)"
+    )
+
+
 def read_nwb(source: Path, options: NWBOptions, *, labels: tuple[str, ...] | None) -> RecordedSession:
     """The session of an NWB file (module docstring). ``labels``: the targets' action order, None: the file's."""
     from pynwb import NWBHDF5IO  # the NWB stack takes a while to import; only NWB replays need it
+
+    unfinished = unfinished_live_session(source)
+    if unfinished is not None:
+        raise RecordingError(f"{source}: {unfinished}")
 
     try:
         with NWBHDF5IO(str(source), mode="r") as io:
