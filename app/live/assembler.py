@@ -226,8 +226,14 @@ class TrialAssembler:
             timestamps, values = timestamps[keep], values[keep]
         if timestamps.size:
             if self._lost_at is not None:
-                self._gaps.append((self._lost_at, float(timestamps[0])))
+                gap = (self._lost_at, float(timestamps[0]))
+                self._gaps.append(gap)
                 self._lost_at = None
+                if math.isfinite(gap[0]):
+                    self.messages.append(
+                        f"the neural stream is back: nothing between its bins at {gap[0]:.3f} and {gap[1]:.3f} s "
+                        f"({gap[1] - gap[0]:.3f} s) was received; trials over that gap are skipped"
+                    )
             self._append(timestamps, values)
             self._last_arrival = arrived_at
         self._settle(arrived_at)
