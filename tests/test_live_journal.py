@@ -31,7 +31,8 @@ ROOT = Path(__file__).resolve().parent.parent
 # on a loaded machine); each child is its own process group, its output in its own log.
 ZYGOTE = """
 import json, os, sys
-import app.cli.main, app.experiment.loop, app.live.session  # before any fork; no LSL object made here
+import app.experiment.loop, app.live.session  # before any fork; no LSL object made here
+from app.cli.main import main
 previous = None
 for line in sys.stdin:
     if previous is not None:
@@ -43,7 +44,7 @@ for line in sys.stdin:
         fd = os.open(request["log"], os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
         os.dup2(fd, 1)
         os.dup2(fd, 2)
-        os._exit(app.cli.main.main(request["argv"]))
+        os._exit(main(request["argv"]))
     previous = pid
     print(pid, flush=True)
 """
@@ -114,7 +115,8 @@ def _kill_once(zygote: subprocess.Popen, folder: Path, k: int, delay: float) -> 
     assert nwb.exists() and not journal.exists()
     n = len(session.trials)
     assert len(heard) <= n <= len(heard) + 1  # a decision is journaled just before its action is pushed
-    if n:
+    assert [t.action for t in session.trials[: len(heard)]] == heard
+    if len({t.target for t in session.trials}) >= 2:  # a replay needs two targets (the recording reader's rule)
         replayed = replay_session(load_recording(nwb)).trials
         assert [t.action for t in replayed] == [t.action for t in session.trials]
         assert [t.action for t in replayed[: len(heard)]] == heard  # as the live run decided
@@ -132,12 +134,14 @@ def test_finding_3_a_live_session_killed_at_20_random_moments_keeps_every_whole_
     counts = []
     try:
         for k in range(20):
-            delay = float(rng.uniform(-1.0, 1.5))
+            # Mostly while trials are decided; a few before the streams may even be found.
+            delay = float(rng.uniform(0.0, 1.0) if rng.random() > 0.15 else -rng.uniform(0.2, 1.5))
             counts.append(_kill_once(zygote, tmp_path, k, delay))
     finally:
-        assert zygote.stdin is not None
+        assert zygote.stdin is not None and zygote.stdout is not None
         zygote.stdin.close()
         zygote.wait(30)
+        zygote.stdout.close()
     recovered, decided = sum(n for n, _ in counts), sum(d for _, d in counts)
     with capsys.disabled():
         print(f"\nkilled 20 times: {recovered} trials recovered of {decided} decided (per kill: {counts})")
