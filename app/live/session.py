@@ -9,8 +9,11 @@ code of a replay, so a replay of the same states decides the same.
 
 Everything else happens in a forked observer process, fed one message per trial: the attribution, the analysis
 frames (from a copy of the decoder's state), the Rerun recording (through ``RecorderProcess``) and the metrics
-table. Logging and file writing never hold up a decision. The NWB file (``app.live.nwb``) is written when the
-session ends, whichever way it ends (the end marker, ``--trials``, Ctrl-C, SIGTERM).
+table. Logging and file writing never hold up a decision. Nothing is opened (the recording, the table, the
+journal) nor the observer forked until both streams are found: a session that never finds them changes no file.
+The NWB file (``app.live.nwb``) is written when the session ends, whichever way it ends (the end marker,
+``--trials``, Ctrl-C, SIGTERM); until then its journal (``app.live.journal``) keeps every decided trial, for
+``rlbmi recover`` after a kill.
 """
 
 from __future__ import annotations
