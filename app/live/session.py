@@ -420,6 +420,7 @@ class _LiveLoop:
         self.journal = journal
         self._journaled = 0
         """Bins of the assembler already in the journal."""
+        self._journal_failed = journal is not None and journal.error is not None  # said once
         self.unknown = _Tally("unknown marker")
         self.undecodable = _Tally("marker that is not valid UTF-8")
         self.overflows = 0
@@ -551,6 +552,9 @@ class _LiveLoop:
         for text in self.assembler.messages:
             self.say(text)
         self.assembler.messages.clear()
+        if self.journal is not None and self.journal.error is not None and not self._journal_failed:
+            self._journal_failed = True
+            self.say(f"journal: {self.journal.error}; the session goes on, no longer journaled")
         self.backlog.extend(self.assembler.pop())
         return True
 
