@@ -330,7 +330,7 @@ def test_a_registered_decoder_decodes_a_live_stream(toy, tmp_path: Path, monkeyp
     argv = ["live", *names, "--actions-out", actions, "--decoder", "toy", "--headless", "--connect-secs", "60"]
     with open("stream.log", "w") as log:
         stream = subprocess.Popen(
-            [sys.executable, "-m", "app", "stream", "--scenario", "paper-exp1", "--trials", "6", "--speed", "100",
+            [sys.executable, "-m", "app", "stream", "--scenario", "paper-exp1", "--trials", "6", "--speed", "20",
              *names, "--actions", actions, "--wait-secs", "60"],
             stdout=subprocess.DEVNULL, stderr=log,
         )  # fmt: skip

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
+import os
 import signal
 import sys
 import threading
@@ -38,12 +39,14 @@ COMMAND_OUTPUTS: dict[str, tuple[str, ...]] = {
     "compare": ("--save", "--out"),
     "report": ("--out",),
     "live": ("--save", "--metrics", "--nwb"),
+    "recover": ("--nwb",),
 }
 """Command -> its output flags: ``check_command_outputs`` checks each, before any work."""
 COMMAND_INPUTS: dict[str, tuple[str, ...]] = {
     "replay": ("file",),
     "compare": ("recording",),
     "report": ("replay", "metrics"),
+    "recover": ("path",),
 }
 """Command -> the attributes of ``args`` naming the files it reads (an output may be none of them)."""
 
@@ -396,11 +399,26 @@ def _report_comparison(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_journal_name(nwb: Path) -> None:
+    """The session's journal (``<nwb>.journal``, ``app.live.journal``) must be a name the file system takes."""
+    from app.live.journal import journal_path
+
+    journal = journal_path(nwb)
+    try:
+        limit = os.pathconf(journal.parent if str(journal.parent) else ".", "PC_NAME_MAX")
+    except (OSError, ValueError):
+        limit = 255
+    if len(os.fsencode(journal.name)) > limit:
+        raise UsageError(f"--nwb {nwb}: its journal {journal.name!r} would be longer than the file system allows")
+
+
 def cmd_live(args: argparse.Namespace) -> int:
     from app.experiment.scenarios import PAPER_DECODER, merge_decoder_settings
     from app.live.session import LiveConfig, run_live
 
     options = _run_options(args)  # --nwb, like every output, is checked by check_command_outputs (main)
+    if args.nwb is not None:
+        _check_journal_name(args.nwb)
     given = _decoder_overrides(args)
     _check_inert_flags(given, merge_decoder_settings(PAPER_DECODER, given))
     try:

@@ -228,10 +228,7 @@ def run_stream(
             rounded |= not np.allclose(counts_total, state * subject.window_secs, rtol=0.0, atol=1e-9)
             clock.bins(neural, rng.poisson(baseline_per_bin, size=(_bins(config.hold_secs, config), subject.n_units)))
             go = clock.now + config.bin_secs / 4.0
-            while True:  # a late action of an earlier trial must not count for this one
-                sample, _ = actions.pull_sample(timeout=0.0)
-                if sample is None:
-                    break
+            _drain(actions)  # a late action of an earlier trial must not count for this one
             clock.wait_until(go)
             text = "go" if config.reward_markers else f"go {labels[target]}"
             markers.push_sample([text], go)
@@ -242,13 +239,8 @@ def run_stream(
             iti = rng.poisson(baseline_per_bin, size=(_bins(config.iti_secs, config), subject.n_units))
             clock.bins(neural, iti[:1])  # the bin that closes the window
             action = _await_action(actions, lookup, config.action_timeout_secs, stop)
-            if action is None:  # stopped by a signal while waiting: not a decoder that failed to answer
-                stopped = stop is not None and stop.is_set()
-                say(
-                    f"trial {number}: stopped before its action came"
-                    if stopped
-                    else f"trial {number}: no action within {config.action_timeout_secs:g} s"
-                )
+            if action is None:
+                say(_no_action(number, config, stop))
             success = subject.feedback(action)
             if config.reward_markers and success is not None:
                 # On the session's clock (ahead of the wall's when faster than real time): after the window, as a rig's.
@@ -269,6 +261,19 @@ def run_stream(
     finally:
         subject.close()
         del neural, markers
+
+
+def _drain(actions: pylsl.StreamInlet) -> None:
+    """Drop the actions already received (late ones of earlier trials)."""
+    while actions.pull_sample(timeout=0.0)[0] is not None:
+        pass
+
+
+def _no_action(number: int, config: StreamConfig, stop: threading.Event | None) -> str:
+    """Why trial ``number`` got no action: stopped by a signal while waiting, or no decoder answered in time."""
+    if stop is not None and stop.is_set():
+        return f"trial {number}: stopped before its action came"
+    return f"trial {number}: no action within {config.action_timeout_secs:g} s"
 
 
 def _bins(secs: float, config: StreamConfig) -> int:

@@ -101,7 +101,10 @@ LIVE_JOURNAL_SUFFIX = ".journal"
 def unfinished_live_session(source: Path) -> str | None:
     """Where the NWB of a live session that never ended should be: what to do (``rlbmi recover``), or None."""
     journal = source.with_name(source.name + LIVE_JOURNAL_SUFFIX)
-    if source.suffix.lower() != ".nwb" or not journal.is_file():
+    try:
+        if source.suffix.lower() != ".nwb" or not journal.is_file():
+            return None
+    except OSError:  # e.g. a name with no room for the suffix: no live session could have journaled there
         return None
     if not source.exists():
         return f"its live session did not end (killed?): rlbmi recover {journal} writes it from the session's journal"
