@@ -383,3 +383,35 @@ def test_finding_7_an_nwb_through_a_symlink_writes_its_target_and_a_254_byte_nam
     long_name = tmp_path / ("s" * 250 + ".nwb")
     write_example_nwb(long_name, n_trials=4)
     assert load_recording(long_name).n_trials == 4 and not list(tmp_path.glob(".*.partial*"))
+
+
+@pytest.mark.slow
+def test_finding_6_a_killed_epochs_replay_keeps_the_old_table_and_leaves_no_temporary_file(tmp_path) -> None:
+    """SIGKILL of ``replay --epochs`` while its table streams: the old table and recording stay, and no temporary
+    file is left (the rows go to an unnamed file until the table is committed)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    rng = np.random.default_rng(1)
+    data = tmp_path / "big.npz"
+    np.savez(data, states=rng.poisson(10.0, (200, 14)).astype(np.float64), targets=np.array(["A", "B"] * 100))
+    table, rrd = tmp_path / "m.csv", tmp_path / "r.rrd"
+    table.write_text("old table\n")
+    rrd.write_bytes(b"old recording")
+    argv = ["-m", "app", "replay", str(data), "--epochs", "1000", "--metrics", str(table), "--save", str(rrd)]
+    child = subprocess.Popen([sys.executable, *argv, "--headless", *GRID], stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and child.poll() is None:  # until its rows are streaming
+        if any(name.startswith(".r.rrd.") for name in os.listdir(tmp_path)):
+            time.sleep(2.0)
+            break
+        time.sleep(0.1)
+    assert child.poll() is None, child.stderr.read()
+    child.send_signal(signal.SIGKILL)
+    child.wait(timeout=30)
+    child.stderr.close()
+    time.sleep(1.0)  # the recorder's own exit removes its unfinished file
+    assert table.read_text() == "old table\n" and rrd.read_bytes() == b"old recording"
+    assert sorted(os.listdir(tmp_path)) == ["big.npz", "m.csv", "r.rrd"]  # no temporary file of either

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import stat
 import tempfile
 import urllib.parse
@@ -89,6 +90,54 @@ def discard(temp: Path | None) -> None:
     if temp is not None:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(temp)
+
+
+class LeftoverGuard:
+    """Temporary files that a small helper process removes if this process dies before it keeps or drops them.
+
+    For outputs written in this process as it goes (a multi-epoch replay's recording): a SIGKILL or the OOM killer
+    ends the process with no chance to clean up, so the helper does it. It is forked once and waits on a pipe; the
+    pipe's end (this process gone) is its signal to remove what is still listed. ``add`` lists a file, ``drop``
+    strikes it (it was committed or discarded), ``close`` ends the helper, which then removes nothing.
+    """
+
+    def __init__(self) -> None:
+        read, self._write = os.pipe()
+        self._pid = os.fork()
+        if self._pid == 0:  # the helper: nothing but reading the list and, at the pipe's end, removing it
+            try:
+                os.close(self._write)
+                for signum in (signal.SIGINT, signal.SIGTERM):  # Ctrl-C reaches the group: the parent decides
+                    signal.signal(signum, signal.SIG_IGN)
+                _guard(read)
+            finally:
+                os._exit(0)
+        os.close(read)
+
+    def add(self, path: Path) -> None:
+        os.write(self._write, b"+" + os.fsencode(path) + b"\n")
+
+    def drop(self, path: Path) -> None:
+        os.write(self._write, b"-" + os.fsencode(path) + b"\n")
+
+    def close(self) -> None:
+        os.write(self._write, b"=\n")  # a clean end: remove nothing
+        os.close(self._write)
+        os.waitpid(self._pid, 0)
+
+
+def _guard(read: int) -> None:
+    listed: set[bytes] = set()
+    pending = b""
+    while chunk := os.read(read, 65536):
+        *lines, pending = (pending + chunk).split(b"\n")
+        for line in lines:
+            if line == b"=":
+                return
+            (listed.add if line[:1] == b"+" else listed.discard)(line[1:])
+    for path in listed:  # the parent died with these still temporary
+        with contextlib.suppress(OSError):
+            os.unlink(path)
 
 
 @contextlib.contextmanager

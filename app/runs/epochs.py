@@ -39,7 +39,7 @@ from app.experiment.epochs import (
     summarize,
 )
 from app.experiment.metrics import metrics_columns, metrics_row
-from app.experiment.outputs import OutputError, atomic_text, commit, discard, make_temp
+from app.experiment.outputs import LeftoverGuard, OutputError, atomic_text, commit, discard, make_temp
 from app.experiment.replay import replay_scenario
 from app.runs.describe import describe_epochs
 from app.runs.observers import FrameObserver, ProgressObserver
@@ -92,11 +92,15 @@ class EpochTable:
     """The metrics table of a multi-epoch replay; with ``attribute``, each run's last epoch is buffered and its
     rows written with who failed (that epoch's training trials judged as one session)."""
 
-    def __init__(self, path: Path, action_names: tuple[str, ...], *, recorded: bool, attribute: bool) -> None:
+    def __init__(
+        self, path: Path, action_names: tuple[str, ...], *, recorded: bool, attribute: bool, guard: LeftoverGuard
+    ) -> None:
         self.path, self.names, self.recorded, self.attribute = path, action_names, recorded, attribute
         self.last_epoch: list[EpochTrial] = []
-        with hold_signals():
+        self.guard = guard
+        with hold_signals():  # a Ctrl-C between making the file and listing it would leave it behind
             self.temp = make_temp(path)
+            guard.add(self.temp)
         self._file: TextIO = open(self.temp, "w", newline="", encoding="utf-8")  # noqa: SIM115 (closed in close)
         self._writer = csv.writer(self._file, lineterminator="\n")
         self._writer.writerow([*EPOCH_COLUMNS, *metrics_columns(action_names, recorded=recorded)])
@@ -137,6 +141,7 @@ class EpochTable:
         if not self._file.closed:
             self._file.close()
         discard(self.temp)
+        self.guard.drop(self.temp)
 
 
 def write_summary(path: Path, scores: list[EpochScore]) -> None:
@@ -170,6 +175,8 @@ class EpochDrawing:
 
     def __init__(self, plan: OutputPlan, recorder: Any, options: RunOptions, *, draw_runs: str) -> None:
         self.plan, self.recorder, self.draw_all = plan, recorder, draw_runs == "all"
+        self.temp = plan.save_temp
+        """The recording's temporary file (listed with the replay's ``LeftoverGuard``)."""
         self.frames = FrameObserver(options.projection, options.grid_size)
         self.pending: EpochTrial | None = None  # the drawn trial not logged yet: the epoch's last gets Fig. 3
         self.offset = 0  # trial offset of the run drawn now (every run drawn: one continuous trial timeline)
@@ -264,6 +271,10 @@ def run_epochs(
     outputs, drawing = _drawing(
         recording, plan, scenario, options, name=name, draw_runs=draw_runs, summary_path=summary_path
     )
+    # Written in this process as the replay goes: if it is killed, the guard removes the unfinished files.
+    guard = LeftoverGuard() if outputs.save_temp is not None or options.metrics is not None else None
+    if outputs.save_temp is not None:
+        guard.add(outputs.save_temp)
     table = None
     outcome, errors, completed = EpochOutcome(), [], False
     n_test = math.ceil(plan.test_fraction * recording.n_trials) if plan.test_fraction else 0
@@ -273,7 +284,10 @@ def run_epochs(
         if options.metrics is not None:
             recorded = recording.outcomes is not None
             attribute = plan.attribution == "last-epoch"
-            table = EpochTable(options.metrics, recording.action_names, recorded=recorded, attribute=attribute)
+            assert guard is not None
+            table = EpochTable(
+                options.metrics, recording.action_names, recorded=recorded, attribute=attribute, guard=guard
+            )
         with StopOnSignal() as stop:
             for item in loop:
                 _observe(item, plan, outcome, table, drawing, progress)
@@ -299,6 +313,10 @@ def run_epochs(
             if drawing is not None:
                 drawing.recorder.close()
             outputs.discard()
+        if guard is not None:
+            if drawing is not None:
+                guard.drop(drawing.temp)
+            guard.close()
     _say(outputs, options, summary_path, errors)
     outputs.serve_until_stopped(stopped=outcome.stop_signal is not None or bool(errors))
     if errors:
