@@ -27,6 +27,7 @@ import numpy as np
 
 from app.experiment.records import ArmScene, LapseKind, Session, TrialRecord
 from app.experiment.scenarios import CENTER_OUT_TASK, TWO_TARGET_TASK, Scenario
+from app.experiment.seeds import derived_seed
 from app.experiment.threads import apply_thread_policy
 from decoder import DEFAULT_DECODER, QKTD, Decoder
 from decoder import make_decoder as make_named_decoder
@@ -44,11 +45,6 @@ def _lapse_kind(value: str) -> LapseKind:
         return _LAPSE_KINDS[value]
     except KeyError:
         return LapseKind(value)  # raises its own ValueError
-
-
-def derived_seed(seed: int, stream: int) -> int:
-    """A seed for one stream of a session, independent of the others (numpy SeedSequence)."""
-    return int(np.random.SeedSequence([seed, stream]).generate_state(1)[0])
 
 
 def make_env(

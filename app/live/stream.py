@@ -33,8 +33,9 @@ from pathlib import Path
 import numpy as np
 import pylsl
 
-from app.experiment.loop import derived_seed, make_env, target_order
+from app.experiment.loop import make_env, target_order
 from app.experiment.scenarios import Scenario
+from app.experiment.seeds import derived_seed
 from app.live.assembler import MarkerKind, parse_marker
 from app.live.lsl import ACTIONS_STREAM, local_clock, marker_outlet, neural_outlet, resolve
 from app.recordings import DEFAULT_WINDOW_SECS, ReadOptions, RecordedSession, load_recording

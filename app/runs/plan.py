@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 import psutil
 
 from app.experiment.outputs import PlanError, check_outputs, commit, discard, make_temp
+from app.experiment.seeds import RECORDING_STREAM, derived_seed
 from app.runs.options import RunOptions
 from app.runs.signals import StopOnSignal, hold_signals
 from app.viz.display import has_display, recording_disabled_by_env
@@ -178,7 +179,7 @@ def plan_outputs(
         with hold_signals():  # a Ctrl-C between creating the file and naming it would leave it behind
             save_temp = make_temp(save) if save is not None and atomic else None
         stream = open_stream(
-            recording_id=f"{name}-seed{seed}-{_recording_suffix(seed)}",
+            recording_id=f"{name}-seed{seed}-{derived_seed(seed, RECORDING_STREAM):08x}",
             blueprint=blueprint(),
             save=None if save is None else str(save_temp if atomic else save),
             serve=options.serve,
@@ -205,12 +206,6 @@ def _default_save(name: str, seed: int, options: RunOptions, extra_outputs: Mapp
     except ValueError as error:
         raise PlanError(str(error)) from None
     return save
-
-
-def _recording_suffix(seed: int) -> str:
-    import numpy as np  # (a recording is being planned: numpy is loaded anyway)
-
-    return f"{int(np.random.SeedSequence([seed, 99]).generate_state(1)[0]):08x}"
 
 
 def _check_frame_memory(grid_size: int, n_actions: int) -> None:

@@ -107,7 +107,6 @@ class Stream:
     """("file", path) and ("grpc", url) sinks; empty: nothing is recorded."""
     blueprint: rrb.Blueprint | None = None
     spawn_viewer: bool = False
-    saved_to: str | None = None
     served_at: str | None = None
     server: Any = None  # a `rerun --serve-web` process to keep alive, then stop
     grpc_port: int = 9876
@@ -174,7 +173,6 @@ def open_stream(
         wait_for_viewer(connect)
     if save is not None:
         stream.sinks.append(("file", str(save)))
-        stream.saved_to = str(save)
     if serve is not None:
         # The rerun binary binds where it is told (the SDK's own server has no bind option): loopback by default.
         for port in (grpc_port, web_port):
