@@ -498,3 +498,46 @@ def test_the_mixture_through_the_public_api_on_a_simulated_session() -> None:
         assert score_attributions(results, lapse, form=form).balanced_accuracy >= 0.9
     with pytest.raises(ValueError, match="method"):
         attribute_failures(states, targets, success, method="later")
+
+
+def test_the_two_sided_time_weighted_sums_are_the_brute_force_ones() -> None:
+    from app.analysis.attribution.fits import _two_sided
+
+    rng = np.random.default_rng(3)
+    for n in (1, 31, 32, 100):
+        values = rng.normal(size=(n, 3, 2))
+        kernel = 0.9 ** np.abs(np.arange(n)[:, None] - np.arange(n)[None, :]) - np.eye(n)
+        np.testing.assert_allclose(_two_sided(values, 0.9), np.einsum("ts,skd->tkd", kernel, values), atol=1e-12)
+
+
+def test_a_warm_started_covariance_update_is_the_eigendecomposition() -> None:
+    """Block power iterations from the basis of a nearby scatter give the same leading eigenvectors (within the
+    eigengap's contraction) as a fresh eigendecomposition."""
+    from app.analysis.attribution.model import fit_covariance
+
+    rng = np.random.default_rng(4)
+    loadings = rng.normal(size=(40, 2)) * 2.0
+    residuals = rng.normal(size=(500, 2)) @ loadings.T + rng.normal(size=(500, 40))
+    earlier, scatter = residuals[:450].T @ residuals[:450], residuals.T @ residuals
+    start = fit_covariance(earlier, 450.0, 2).basis
+    fresh, warm = fit_covariance(scatter, 500.0, 2), fit_covariance(scatter, 500.0, 2, start=start)
+    np.testing.assert_allclose(np.abs(fresh.basis.T @ warm.basis), np.eye(2), atol=1e-4)
+    assert warm.logdet == pytest.approx(fresh.logdet, rel=1e-6)
+    points = rng.normal(size=(5, 40))
+    np.testing.assert_allclose(warm.mahalanobis(points), fresh.mahalanobis(points), rtol=1e-4)
+
+
+def test_the_causal_pass_in_blocks_agrees_with_the_trial_by_trial_fit() -> None:
+    """``causal_posteriors`` takes the states in blocks (the covariance and rates of the trials before the block):
+    against ``CausalMixture.observe`` one trial at a time, the same verdict on nearly every failure."""
+    from app.analysis.attribution.fits import CausalMixture, causal_posteriors
+
+    states, targets, success, _ = simulated_session(600, seed=6)
+    blocks = causal_posteriors(states, targets, success, tau=30.0, min_states=3, n_targets=2)
+    live = CausalMixture(tau=30.0, min_states=3, n_targets=2)
+    single = [live.observe(states[i], int(targets[i]), bool(success[i])) for i in range(len(states))]
+    failed = [i for i in np.flatnonzero(~success) if single[i] is not None]
+    assert len(failed) > 100 and all(blocks.enough[i] for i in failed)
+    agree = [(single[i].p_user[0] > 0.5) == (blocks.p_user[i] > 0.5) for i in failed]
+    close = [abs(single[i].p_user[0] - blocks.p_user[i]) < 0.1 for i in failed]
+    assert np.mean(agree) >= 0.97 and np.mean(close) >= 0.9

@@ -19,7 +19,7 @@ from __future__ import annotations
 from typing import Any
 
 from app.analysis.attribution import reference
-from app.analysis.attribution.fits import mixture_failures
+from app.analysis.attribution.fits import mixture_forms
 from app.analysis.attribution.reference import (
     DENSE_MAX_UNITS,
     REFERENCE_WINDOW_TRIALS,
@@ -121,4 +121,4 @@ def attribute_failures(
     x, y, ok, form, numbers = reference._session_inputs(states, targets, success, form, trials)
     min_states = reference._check_min_states(min_states_per_target)
     tau = reference._check_positive("time_constant_trials", time_constant_trials)
-    return mixture_failures(x, y, ok, numbers, form=form, tau=tau, min_states=min_states)
+    return mixture_forms(x, y, ok, numbers, forms=(form,), tau=tau, min_states=min_states)[form]

@@ -40,9 +40,22 @@ import numpy as np
 from app.analysis.attribution.model import Covariance, Scatter, component_logpdf, select_rank
 from app.analysis.attribution.verdict import TrialAttribution, verdict
 
-__all__ = ["CAUSAL_BOUND", "EM_ITERATIONS", "CausalMixture", "Posterior", "hindsight_posteriors", "mixture_failures"]
+__all__ = [
+    "CAUSAL_BOUND",
+    "EM_ITERATIONS",
+    "CausalMixture",
+    "Posterior",
+    "causal_posteriors",
+    "hindsight_posteriors",
+    "mixture_forms",
+]
 
 EM_ITERATIONS = 8
+"""At most this many EM passes (hindsight)."""
+EM_TOLERANCE = 1e-3
+"""EM stops once no class posterior moved more than this in a pass (after the rank's re-selection)."""
+RANK_ITERATIONS = (0, 1)
+"""The EM passes at which the covariance's rank is (re-)chosen; between them its basis is updated."""
 DOF = 10.0
 """Degrees of freedom of the Student t emissions (Poisson counts, gain fluctuations and a moving target make far
 states commoner than a Gaussian says; measured on seeds 0-9, the t took near-targets' hindsight balanced accuracy
@@ -103,23 +116,28 @@ class Posterior:
         self.enough = enough
 
 
-def _exp_sums(values: np.ndarray, decay: float, *, block: int = 128) -> np.ndarray:
-    """Inclusive S(t) = sum_{s <= t} decay^(t - s) v_s along axis 0 (blockwise cumulative sums: no overflow)."""
-    out = np.empty_like(values)
-    carry = np.zeros(values.shape[1:])
-    powers = decay ** np.arange(block, dtype=np.float64)
-    shape = (-1,) + (1,) * (values.ndim - 1)
-    for start in range(0, len(values), block):
-        chunk = values[start : start + block]
-        p = powers[: len(chunk)].reshape(shape)
-        out[start : start + len(chunk)] = np.cumsum(chunk / p, axis=0) * p + decay * p * carry
-        carry = out[start + len(chunk) - 1]
-    return out
-
-
-def _two_sided(values: np.ndarray, decay: float) -> np.ndarray:
-    """sum_{s != t} decay^|t - s| v_s: the time-weighted sums that leave each trial out."""
-    return _exp_sums(values, decay) + _exp_sums(values[::-1], decay)[::-1] - 2.0 * values
+def _two_sided(values: np.ndarray, decay: float, *, block: int = 32) -> np.ndarray:
+    """sum_{s != t} decay^|t - s| v_s along axis 0: the time-weighted sums that leave each trial out. In blocks of
+    ``block`` trials: within a block one matrix product with the kernel decay^|i - s|, across blocks the forward and
+    backward sums of the blocks before and after, carried block to block (exact; no power of decay overflows)."""
+    n = len(values)
+    flat = values.reshape(n, -1)
+    nb = -(-n // block)
+    v = np.zeros((nb * block, flat.shape[1]))
+    v[:n] = flat
+    v = v.reshape(nb, block, -1)
+    lag = np.arange(block)
+    distance = np.abs(lag[:, None] - lag[None, :])
+    out = np.matmul(np.where(distance > 0, decay**distance, 0.0), v)
+    ends, starts = np.einsum("i,kim->km", decay ** (block - 1 - lag), v), np.einsum("i,kim->km", decay**lag, v)
+    before, after = np.zeros_like(ends), np.zeros_like(ends)
+    carry = decay**block
+    for k in range(1, nb):
+        before[k] = carry * before[k - 1] + ends[k - 1]
+        after[nb - 1 - k] = carry * after[nb - k] + starts[nb - k]
+    out += (decay ** (lag + 1))[None, :, None] * before[:, None, :]
+    out += (decay ** (block - lag))[None, :, None] * after[:, None, :]
+    return out.reshape(nb * block, -1)[:n].reshape(values.shape)
 
 
 Rates = tuple[np.ndarray, float, float]
@@ -165,18 +183,30 @@ def _lambda(weighted_maha: float, weight: float, d: int) -> float:
 
 
 def hindsight_posteriors(
-    states: np.ndarray, targets: np.ndarray, success: np.ndarray, *, tau: float, min_states: int
+    states: np.ndarray,
+    targets: np.ndarray,
+    success: np.ndarray,
+    *,
+    tau: float,
+    min_states: int,
+    start: Posterior | None = None,
 ) -> Posterior:
-    """EM of the whole session (module docstring); the posteriors of every trial, each left out of its means."""
+    """EM of the whole session (module docstring); the posteriors of every trial, each left out of its means.
+    ``start``: the causal pass's posteriors of the same session (computed here when not given)."""
     x = states
     n, d = x.shape
     k = int(targets.max()) + 1
     decay = math.exp(-1.0 / tau)
-    post = _online_start(x, targets, success, k, tau=tau, min_states=min_states)
+    if start is None:
+        start = causal_posteriors(x, targets, success, tau=tau, min_states=min_states, n_targets=k)
+    post = np.zeros((n, k + 2))
+    post[np.arange(n), targets] = 1.0
+    started = ~success & start.enough
+    post[started] = start.post[started]
     folds = np.arange(n) % 2
     grand = x.mean(axis=0)
     rates = _rates(post, targets, success)
-    rank = None
+    rank, covariance = 0, None
     robust = np.ones_like(post)  # the t precisions of each state in each class
     for iteration in range(EM_ITERATIONS):
         learnt = post * robust
@@ -189,9 +219,10 @@ def hindsight_posteriors(
         used = weights > 1e-2
         scaled = residuals[used] / np.sqrt(inflation[used])[:, None]
         scatter = Scatter.of(scaled, weights[used], np.broadcast_to(folds[:, None], used.shape)[used])
-        if rank is None or iteration == EM_ITERATIONS // 2:
+        if iteration in RANK_ITERATIONS:
             rank = select_rank(scatter)
-        covariance = scatter.fit(rank)
+        warm = None if covariance is None or iteration in RANK_ITERATIONS else covariance.basis
+        covariance = scatter.fit(rank, start=warm)
         r0, wide = learnt[:, k:].sum(axis=1), learnt[:, k + 1]
         none_mean = ((r0 @ x) - r0[:, None] * x + MEAN_PRIOR_STATES * grand) / (r0.sum() - r0 + MEAN_PRIOR_STATES)[
             :, None
@@ -199,35 +230,39 @@ def hindsight_posteriors(
         lam = _lambda(float(wide @ covariance.mahalanobis(x - none_mean)), float(wide.sum()), d)
         log_likelihood = np.empty((n, k + 2))
         log_likelihood[:, :k], robust[:, :k] = component_logpdf(covariance, residuals, inflation, DOF)
-        for column, width in ((k, 1.0), (k + 1, lam)):
-            log_likelihood[:, column], robust[:, column] = component_logpdf(
-                covariance, x - none_mean, np.array(width), DOF
-            )
+        log_likelihood[:, k:], robust[:, k:] = component_logpdf(
+            covariance, (x - none_mean)[:, None, :], np.array([1.0, lam]), DOF
+        )
         log_prior = _log_prior(targets, success, k, rates)
-        post = _normalize(log_likelihood + log_prior)
+        previous, post = post, _normalize(log_likelihood + log_prior)
         rates = _rates(post, targets, success)
+        if iteration >= max(RANK_ITERATIONS) and np.abs(post - previous).max() < EM_TOLERANCE:
+            break
     labels = np.bincount(targets, minlength=k)
     enough = (labels[targets] - 1 >= min_states) & ((labels >= min_states).sum() - (labels[targets] >= min_states) >= 1)
     return Posterior(post, log_likelihood, log_prior, targets, enough)
 
 
-def _online_start(
-    states: np.ndarray, targets: np.ndarray, success: np.ndarray, k: int, *, tau: float, min_states: int
-) -> np.ndarray:
-    """EM's start: the online pass's posterior of each failure (``CausalMixture``), the label of each success."""
-    post = np.zeros((len(states), k + 2))
-    post[np.arange(len(states)), targets] = 1.0
-    live = CausalMixture(tau=tau, min_states=min_states, n_targets=k)
-    for i in range(len(states)):
-        result = live.observe(states[i], int(targets[i]), bool(success[i]))
-        if result is not None and not success[i]:
-            post[i] = result.post[0]
-    return post
+def causal_posteriors(
+    states: np.ndarray, targets: np.ndarray, success: np.ndarray, *, tau: float, min_states: int, n_targets: int
+) -> Posterior:
+    """The online fit's posterior of every trial from the trials before it (``CausalMixture``), taken in blocks as
+    long as the covariance's refit interval: within a block the covariance, the rates and the disengaged mean are
+    those of the trials before the block, the class means those of the trials before each state (exact)."""
+    live = CausalMixture(tau=tau, min_states=min_states, n_targets=n_targets)
+    parts, at = [], 0
+    while at < len(states):
+        stop = min(len(states), at + live.block_size())
+        parts.append(live.observe_block(states[at:stop], targets[at:stop], success[at:stop]))
+        at = stop
+    post, log_likelihood, log_prior, enough = (np.concatenate(p) for p in zip(*parts, strict=True))
+    return Posterior(post, log_likelihood, log_prior, targets, enough, temperature=CAUSAL_TEMPERATURE)
 
 
 class CausalMixture:
-    """The model fitted online, trial by trial (module docstring): ``observe`` gives the posterior of a state from
-    the trials before it, then adds the state to the sufficient statistics."""
+    """The model fitted online (module docstring): ``observe`` gives the posterior of a state from the trials
+    before it, then adds the state to the sufficient statistics; ``observe_block`` does so for a few states at once
+    (the covariance, rates and disengaged mean of the trials before the block)."""
 
     def __init__(self, *, tau: float, min_states: int, n_targets: int = 0) -> None:
         self.decay = math.exp(-1.0 / tau)
@@ -259,87 +294,133 @@ class CausalMixture:
             self.squares = np.append(self.squares, np.zeros(extra))
             self.labels = np.append(self.labels, np.zeros(extra, dtype=np.int64))
 
+    def block_size(self) -> int:
+        """Trials until the covariance's next refit: ``REFIT_SHARE`` of the scatter's memory, min(n, 300)."""
+        return max(1, int(REFIT_SHARE * min(self.n, COVARIANCE_TIME_CONSTANT_TRIALS)))
+
     def observe(self, x: np.ndarray, target: int, success: bool) -> Posterior | None:
         """The posterior of ``x`` from the trials before it (None while the model cannot judge it); then it is
         learnt."""
+        post, log_likelihood, log_prior, enough = self.observe_block(
+            np.asarray(x, dtype=np.float64)[None, :], np.array([target]), np.array([success])
+        )
+        if not enough[0]:
+            return None
+        return Posterior(post, log_likelihood, log_prior, np.array([target]), enough, temperature=CAUSAL_TEMPERATURE)
+
+    def observe_block(
+        self, x: np.ndarray, targets: np.ndarray, success: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(posterior, log-likelihood, log prior, enough) of each state of a block from the trials before it (a
+        row without enough data: its label), then the block is learnt. Within the block, a failure's weight in the
+        class means of the later states is its posterior from a first pass without it (two passes)."""
         if self.d is None:
-            self._start(x.size)
-        self._grow(target + 1)
-        k, d = len(self.counts), x.size
-        enough = self.labels[target] >= self.min_states and int((self.labels >= self.min_states).sum()) >= 2
-        result = None
-        post = np.zeros(k + 2)
-        post[target] = 1.0
-        learnt = post.copy()
-        if self.n:
-            grand = self.grand_sum / self.n
-            counts = self.counts + MEAN_PRIOR_STATES
-            means = (self.sums + MEAN_PRIOR_STATES * grand) / counts[:, None]
-            inflation = 1.0 + (self.squares + MEAN_PRIOR_STATES**2) / counts**2
-            residuals = x - means
-            if enough:
-                due = max(1.0, REFIT_SHARE * min(self.n, COVARIANCE_TIME_CONSTANT_TRIALS))
-                if self.covariance is None or self.n - self.refitted >= due:
-                    self._refit()
-                covariance = self.covariance
-                none_mean = (self.none_sum + MEAN_PRIOR_STATES * grand) / (self.none_weight + MEAN_PRIOR_STATES)
-                lam = _lambda(self.none_maha, self.wide_weight, d)
-                log_likelihood = np.empty((1, k + 2))
-                robust = np.empty(k + 2)
-                log_likelihood[0, :k], robust[:k] = component_logpdf(covariance, residuals, inflation, DOF)
-                none_log, none_robust = component_logpdf(
-                    covariance, (x - none_mean)[None, :], np.array([1.0, lam]), DOF
-                )
-                log_likelihood[0, k:], robust[k:] = none_log, none_robust
-                log_prior = _log_prior(np.array([target]), np.array([success]), k, self._rates())
-                post = _normalize(log_likelihood + log_prior)[0]
-                result = Posterior(
-                    post[None, :], log_likelihood, log_prior, np.array([target]), np.array([True]),
-                    temperature=CAUSAL_TEMPERATURE,
-                )  # fmt: skip
-                if not success:  # (a success is its target's: module docstring)
-                    learnt = post * robust
-                    self.none_maha += learnt[k + 1] * float(covariance.mahalanobis(x - none_mean))
-                    self.wide_weight += learnt[k + 1]
-            self._add_residuals(residuals / np.sqrt(inflation)[:, None], learnt[:k])
-        self._learn(x, target, success, post, learnt)
-        return result
+            self._start(x.shape[1])
+        self._grow(int(targets.max()) + 1)
+        b, k = len(x), len(self.counts)
+        rows = np.arange(b)
+        onehot = np.zeros((b, k + 2))
+        onehot[rows, targets] = 1.0
+        before = self.n + rows
+        labels = self.labels + np.cumsum(onehot[:, :k], axis=0) - onehot[:, :k]
+        enough = (
+            (before > 0) & (labels[rows, targets] >= self.min_states) & ((labels >= self.min_states).sum(axis=1) >= 2)
+        )
+        grand = (self.grand_sum + np.cumsum(x, axis=0) - x) / np.maximum(before, 1)[:, None]
+        lags = rows[:, None] - 1 - rows[None, :]
+        lower = np.where(lags >= 0, self.decay ** np.maximum(lags, 0), 0.0)  # decay^(i - 1 - s), s < i
+        learnt = onehot.copy()
+        judged = ~success & enough
+        learnt[judged] = 0.0  # first pass: the block's judged failures not yet in the means
+        post, log_likelihood, log_prior = onehot.copy(), np.zeros((b, k + 2)), np.zeros((b, k + 2))
+        if enough.any() and (self.covariance is None or self.n - self.refitted >= self.block_size()):
+            self._refit()
+        for _ in range(2 if judged[:-1].any() else 1):
+            residuals, inflation = self._residuals(x, learnt[:, :k], grand, lower)
+            if not enough.any():
+                break
+            none_mean = (self.none_sum + MEAN_PRIOR_STATES * grand) / (self.none_weight + MEAN_PRIOR_STATES)
+            lam = _lambda(self.none_maha, self.wide_weight, self.d)
+            log_likelihood[:, :k], robust_k = component_logpdf(self.covariance, residuals, inflation, DOF)
+            log_likelihood[:, k:], robust_none = component_logpdf(
+                self.covariance, (x - none_mean)[:, None, :], np.array([1.0, lam]), DOF
+            )
+            log_prior = _log_prior(targets, success, k, self._rates())
+            post = np.where(enough[:, None], _normalize(log_likelihood + log_prior), onehot)
+            robust = np.concatenate([robust_k, robust_none], axis=1)
+            learnt = np.where(judged[:, None], post * robust, onehot)  # (a success is its target's: docstring)
+        if judged.any():
+            self.none_maha += float(learnt[judged, k + 1] @ self.covariance.mahalanobis((x - none_mean)[judged]))
+            self.wide_weight += float(learnt[judged, k + 1].sum())
+        self._add_residuals(residuals / np.sqrt(inflation)[:, :, None], learnt[:, :k], before)
+        self._learn(x, targets, success, post, learnt)
+        return post, log_likelihood, log_prior, enough
+
+    def _residuals(
+        self, x: np.ndarray, weights: np.ndarray, grand: np.ndarray, lower: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(x_i - mu_j, 1 + 1 / n_j) of each state i of a block and class j, the means of the trials before i."""
+        b, k = weights.shape
+        power = self.decay ** np.arange(b)
+        counts = power[:, None] * self.counts + lower @ weights + MEAN_PRIOR_STATES
+        recent = (lower @ (weights[:, :, None] * x[:, None, :]).reshape(b, -1)).reshape(b, k, -1)
+        sums = power[:, None, None] * self.sums + recent
+        squares = power[:, None] ** 2 * self.squares + lower**2 @ weights**2 + MEAN_PRIOR_STATES**2
+        means = (sums + MEAN_PRIOR_STATES * grand[:, None, :]) / counts[:, :, None]
+        return x[:, None, :] - means, 1.0 + squares / counts**2
 
     def _rates(self) -> Rates:
         return _bounded_rates(self.lapse, self.trials, self.wrong, self.baseline, self.none)
 
-    def _add_residuals(self, scaled: np.ndarray, weights: np.ndarray) -> None:
-        self.scatter.decay(self.cov_decay)
-        for j in np.flatnonzero(weights > 1e-2):
-            self.scatter.add(scaled[j], float(weights[j]), self.n % 2)
+    def _add_residuals(self, scaled: np.ndarray, weights: np.ndarray, before: np.ndarray) -> None:
+        """The block's residuals into the scatter (a state's weight decays with the states after it)."""
+        seen = before > 0
+        self.scatter.decay(self.cov_decay ** int(seen.sum()))
+        weights = weights * (self.cov_decay ** (len(before) - 1 - np.arange(len(before))))[:, None]
+        used = (weights > 1e-2) & seen[:, None]
+        folds = np.broadcast_to((before % 2)[:, None], used.shape)[used]
+        r, w = scaled[used], weights[used]
+        for f in (0, 1):
+            chosen = folds == f
+            if chosen.any():
+                self.scatter.scatter[f] += (r[chosen] * w[chosen, None]).T @ r[chosen]
+                self.scatter.weight[f] += w[chosen].sum()
 
     def _refit(self) -> None:
         if self.reselect or self.covariance is None:
-            self.rank, self.reselect = select_rank(self.scatter), False
+            self.rank, self.reselect, warm = select_rank(self.scatter), False, None
+        else:
+            warm = self.covariance.basis
         if self.scatter.weight.sum() > 0.0:
-            self.covariance = self.scatter.fit(self.rank)
+            self.covariance = self.scatter.fit(self.rank, start=warm)
         else:  # no residual yet: unit variances
             self.covariance = Covariance(np.ones(self.d), np.zeros((self.d, 0)), np.zeros(0), 1.0, 0.0)
         self.refitted = self.n
 
-    def _learn(self, x: np.ndarray, target: int, success: bool, post: np.ndarray, learnt: np.ndarray) -> None:
-        """Add ``x`` to the statistics: the sums with the M-step's weights ``learnt``, the rates with ``post``."""
-        k = len(self.counts)
-        self.sums = self.decay * self.sums + learnt[:k, None] * x
-        self.counts = self.decay * self.counts + learnt[:k]
-        self.squares = self.decay**2 * self.squares + learnt[:k] ** 2
-        self.labels[target] += 1
-        self.grand_sum += x
-        self.none_sum += learnt[k:].sum() * x
-        self.none_weight += learnt[k:].sum()
-        lapse = 1.0 - post[target]
-        self.lapse[int(success)] += lapse
-        self.trials[int(success)] += 1.0
-        self.wrong += lapse - post[k:].sum()
-        self.baseline += post[k]
-        self.none += post[k:].sum()
-        self.n += 1
-        if self.n >= 16 and (self.n & (self.n - 1) == 0 or self.n % 256 == 0):
+    def _learn(
+        self, x: np.ndarray, targets: np.ndarray, success: np.ndarray, post: np.ndarray, learnt: np.ndarray
+    ) -> None:
+        """Add the block to the statistics: the sums with the M-step's weights ``learnt``, the rates with ``post``."""
+        b, k = len(x), len(self.counts)
+        after = self.decay ** (b - 1 - np.arange(b))
+        weights = learnt[:, :k] * after[:, None]
+        self.sums = self.decay**b * self.sums + weights.T @ x
+        self.counts = self.decay**b * self.counts + weights.sum(axis=0)
+        self.squares = self.decay ** (2 * b) * self.squares + ((learnt[:, :k] * after[:, None]) ** 2).sum(axis=0)
+        self.labels += np.bincount(targets, minlength=k)
+        self.grand_sum += x.sum(axis=0)
+        none = learnt[:, k:].sum(axis=1)
+        self.none_sum += none @ x
+        self.none_weight += float(none.sum())
+        lapse = 1.0 - post[np.arange(b), targets]
+        self.lapse += [lapse[~success].sum(), lapse[success].sum()]
+        self.trials += [np.count_nonzero(~success), np.count_nonzero(success)]
+        self.wrong += float((lapse - post[:, k:].sum(axis=1)).sum())
+        self.baseline += float(post[:, k].sum())
+        self.none += float(post[:, k:].sum())
+        first, self.n = self.n, self.n + b
+        due = [m for m in range(first + 1, self.n + 1) if m >= 16 and (m & (m - 1) == 0 or m % 256 == 0)]
+        if due:
             self.reselect = True  # a rank re-selection is due at the next refit
 
 
@@ -364,21 +445,25 @@ def causal_verdict(result: Posterior | None, trial: int, target: int, n_refs: in
     return _verdict_of(result, 0, trial, target, "causal", n_refs)
 
 
-def mixture_failures(
-    states: np.ndarray, targets: np.ndarray, success: np.ndarray, numbers: np.ndarray, *, form: str, tau: float,
-    min_states: int,
-) -> list[TrialAttribution]:  # fmt: skip
-    """The verdict on every failed trial of a session in ``form`` (checked arrays; trial numbers ``numbers``)."""
-    if form == "hindsight":
-        posterior = hindsight_posteriors(states, targets, success, tau=tau, min_states=min_states)
-        return [
-            _verdict_of(posterior, i, int(numbers[i]), int(targets[i]), form, len(states) - 1)
-            for i in np.flatnonzero(~success).tolist()
+def mixture_forms(
+    states: np.ndarray, targets: np.ndarray, success: np.ndarray, numbers: np.ndarray, *, forms: tuple[str, ...],
+    tau: float, min_states: int,
+) -> dict[str, list[TrialAttribution]]:  # fmt: skip
+    """The verdict on every failed trial of a session in each of ``forms`` (checked arrays; trial numbers
+    ``numbers``): one causal pass serves the causal form and starts the hindsight EM."""
+    k = int(targets.max()) + 1
+    causal = causal_posteriors(states, targets, success, tau=tau, min_states=min_states, n_targets=k)
+    failed = np.flatnonzero(~success).tolist()
+    out = {}
+    if "causal" in forms:
+        out["causal"] = [
+            _verdict_of(causal, i, int(numbers[i]), int(targets[i]), "causal", i) if causal.enough[i]
+            else causal_verdict(None, int(numbers[i]), int(targets[i]), i)
+            for i in failed
+        ]  # fmt: skip
+    if "hindsight" in forms:
+        posterior = hindsight_posteriors(states, targets, success, tau=tau, min_states=min_states, start=causal)
+        out["hindsight"] = [
+            _verdict_of(posterior, i, int(numbers[i]), int(targets[i]), "hindsight", len(states) - 1) for i in failed
         ]
-    live = CausalMixture(tau=tau, min_states=min_states)
-    out = []
-    for i in range(len(states)):
-        result = live.observe(states[i], int(targets[i]), bool(success[i]))
-        if not success[i]:
-            out.append(causal_verdict(result, int(numbers[i]), int(targets[i]), i))
     return out

@@ -88,31 +88,62 @@ class Covariance:
         return float((np.trace(z) - projected @ self.shrink) / self.noise)
 
 
-def fit_covariance(scatter: np.ndarray, weight: float, rank: int) -> Covariance:
-    """The rank-``rank`` structured covariance of a weighted scatter matrix (sum of w r r', total weight ``weight``)."""
-    return _structured(_spectrum(scatter, weight), rank)
+def fit_covariance(scatter: np.ndarray, weight: float, rank: int, *, start: np.ndarray | None = None) -> Covariance:
+    """The rank-``rank`` structured covariance of a weighted scatter matrix (sum of w r r', total weight ``weight``).
+
+    Rank 0 needs no eigendecomposition (the isotropic rest of a correlation is its mean diagonal). With ``start``, a
+    basis of the same rank from an earlier fit of a scatter that has changed little since, the q leading
+    eigenvectors are updated by ``SUBSPACE_ITERATIONS`` block power iterations from it (O(d^2 q) instead of the
+    O(d^3) eigendecomposition); the error is the eigengap ratio to that power times the start's."""
+    d = scatter.shape[0]
+    rank = min(rank, d - 1)
+    variance, scale = _variances(scatter, weight)
+    if rank == 0:
+        trace = float(np.sum(np.diagonal(scatter) / weight / variance))
+        return _covariance(variance, np.zeros(0), np.zeros((d, 0)), trace)
+    correlation = scatter / weight / np.outer(scale, scale)
+    if start is None or start.shape != (d, rank) or rank > d // 4:
+        values, vectors = np.linalg.eigh(correlation)
+        return _covariance(variance, values[::-1][:rank], vectors[:, ::-1][:, :rank], float(values.sum()))
+    basis = start
+    for _ in range(SUBSPACE_ITERATIONS):
+        basis = np.linalg.qr(correlation @ basis)[0]
+    values, rotation = np.linalg.eigh(basis.T @ correlation @ basis)
+    return _covariance(variance, values[::-1], basis @ rotation[:, ::-1], float(np.trace(correlation)))
+
+
+SUBSPACE_ITERATIONS = 2
+"""Block power iterations of a warm-started covariance update (``fit_covariance``'s ``start``)."""
+
+
+def _variances(scatter: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarray]:
+    variance = np.diagonal(scatter) / weight
+    variance = np.maximum(variance, _VARIANCE_FLOOR * max(float(variance.mean()), 1e-12))
+    return variance, np.sqrt(variance)
+
+
+def _covariance(variance: np.ndarray, top: np.ndarray, basis: np.ndarray, trace: float) -> Covariance:
+    """The covariance from the q leading eigenpairs of the correlation and its trace (the rest's mean is the
+    isotropic part)."""
+    d, rank = basis.shape
+    noise = max((trace - float(top.sum())) / (d - rank), 1e-6)
+    top = np.maximum(top, noise)
+    logdet_c = float(np.log(top).sum()) + (d - rank) * math.log(noise)
+    return Covariance(np.sqrt(variance), basis, 1.0 - noise / top, noise, float(np.log(variance).sum()) + logdet_c)
 
 
 def _spectrum(scatter: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(per-unit variances, eigenvalues descending, eigenvectors) of the scatter's correlation: one
     eigendecomposition serves every rank."""
-    variance = np.diagonal(scatter) / weight
-    variance = np.maximum(variance, _VARIANCE_FLOOR * max(float(variance.mean()), 1e-12))
-    scale = np.sqrt(variance)
+    variance, scale = _variances(scatter, weight)
     values, vectors = np.linalg.eigh(scatter / weight / np.outer(scale, scale))
     return variance, values[::-1], vectors[:, ::-1]
 
 
 def _structured(spectrum: tuple[np.ndarray, np.ndarray, np.ndarray], rank: int) -> Covariance:
     variance, values, vectors = spectrum
-    d = len(variance)
-    rank = min(rank, d - 1)
-    noise = max(float(values[rank:].mean()), 1e-6)
-    top = np.maximum(values[:rank], noise)
-    logdet_c = float(np.log(top).sum()) + (d - rank) * math.log(noise)
-    return Covariance(
-        np.sqrt(variance), vectors[:, :rank], 1.0 - noise / top, noise, float(np.log(variance).sum()) + logdet_c
-    )
+    rank = min(rank, len(variance) - 1)
+    return _covariance(variance, values[:rank], vectors[:, :rank], float(values.sum()))
 
 
 def candidate_ranks(d: int) -> list[int]:
@@ -159,8 +190,8 @@ class Scatter:
         self.scatter[fold] += weight * np.outer(residual, residual)
         self.weight[fold] += weight
 
-    def fit(self, rank: int) -> Covariance:
-        return fit_covariance(self.scatter.sum(axis=0), float(self.weight.sum()), rank)
+    def fit(self, rank: int, *, start: np.ndarray | None = None) -> Covariance:
+        return fit_covariance(self.scatter.sum(axis=0), float(self.weight.sum()), rank, start=start)
 
 
 def select_rank(scatter: Scatter) -> int:
