@@ -414,13 +414,16 @@ def simulated_session(n: int = 400, d: int = 10, *, seed: int = 0):
     return states, targets, success, lapse
 
 
-def test_the_mixture_is_calibrated_on_sessions_of_its_own_model(monkeypatch: pytest.MonkeyPatch) -> None:
-    """On sessions drawn from the model, both forms' posteriors are calibrated (ECE <= 0.05) and accurate. The causal
-    p_user reported by default is tempered (``CAUSAL_TEMPERATURE``, for the simulated cortex's misspecification):
-    here, where the model is right, it is tested untempered."""
+def test_the_mixture_is_calibrated_on_sessions_of_its_own_model() -> None:
+    """On sessions drawn from the model, both forms' posteriors are calibrated (ECE <= 0.05) and accurate, at the
+    temperature the labels' predictive score chooses (``fits.label_scores``); here, where the model is right, that
+    is T = 1 or near it."""
     from app.analysis.attribution import expected_calibration_error, fits
 
-    monkeypatch.setattr(fits, "CAUSAL_TEMPERATURE", 1.0)
+    states, targets, success, _ = simulated_session(seed=0)
+    causal = fits.causal_posteriors(states, targets, success, tau=30.0, min_states=3, n_targets=2)
+    hindsight = fits.hindsight_posteriors(states, targets, success, tau=30.0, min_states=3, start=causal)
+    assert hindsight.temperature[0] <= 1.5 and np.median(causal.temperature[causal.enough]) <= 1.5
     for form in ("hindsight", "causal"):
         p, truth = [], []
         for seed in range(3):
@@ -541,3 +544,16 @@ def test_the_causal_pass_in_blocks_agrees_with_the_trial_by_trial_fit() -> None:
     agree = [(single[i].p_user[0] > 0.5) == (blocks.p_user[i] > 0.5) for i in failed]
     close = [abs(single[i].p_user[0] - blocks.p_user[i]) < 0.1 for i in failed]
     assert np.mean(agree) >= 0.97 and np.mean(close) >= 0.9
+
+
+def test_the_temperature_is_the_one_that_best_predicts_the_labels() -> None:
+    """``label_scores`` is log P_T(y | x, s) of the label-noise model, worked by hand for one state: two targets,
+    no-target densities 0, eps = 0.2 of which omega = 0.5 to the other target: P(y = 0 | x) is proportional to
+    0.8 L0 + 0.1 L1 and P(y = 1 | x) to 0.8 L1 + 0.1 L0, L_j = p(x | j)^(1/T)."""
+    from app.analysis.attribution.fits import TEMPERATURES, label_scores
+
+    log_likelihood = np.array([[-1.0, -3.0, -np.inf, -np.inf]])
+    got = label_scores(log_likelihood, np.array([0]), np.array([False]), (np.array([0.2, 0.0]), 0.5, 0.5))
+    for t, value in zip(TEMPERATURES, got[0], strict=True):
+        l0, l1 = math.exp(-1.0 / t), math.exp(-3.0 / t)
+        assert value == pytest.approx(math.log((0.8 * l0 + 0.1 * l1) / (0.9 * l0 + 0.9 * l1)), rel=1e-9)

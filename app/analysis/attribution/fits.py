@@ -4,31 +4,35 @@ Both fit the same model. The M-step's weight of a state in a class is its poster
 precision (dof + d) / (dof + m), m its Mahalanobis distance (``model.component_logpdf``): a far state counts less
 in the means and the covariance, which keeps lapses from widening the covariance that should expose them.
 
-Hindsight (``hindsight_posteriors``): EM on the whole session, ``EM_ITERATIONS`` passes. E-step: each trial's class
-posterior; M-step: the time-weighted class means (two-sided exponential weights, the trial itself left out
-exactly: a state never enters its own class means nor its own disengaged mean), the covariance of the leave-one-out
-residuals (rank chosen by held-out likelihood), the disengaged mean and width lam, the label-noise rates. The
-covariance and the rates include the trial itself: one state of n, the bound of the approximation is its weight
-(1/n) in those pooled estimates. EM starts from one online pass (the causal fit): its posteriors of the failures,
-the labels of the successes (started from the labels alone, EM stays where lapses widened the covariance and hide;
-started from the online posteriors of the successes too, it keeps the online pass's early mistakes). Cost O(n K d)
-per pass plus an eigendecomposition per fold and rank candidate: flat per failure in the session's length.
+Hindsight (``hindsight_posteriors``): EM on the whole session, at most ``EM_ITERATIONS`` passes (until no
+posterior moves by ``EM_TOLERANCE``). E-step: each trial's class posterior; M-step: the time-weighted class means
+(two-sided exponential weights, the trial itself left out exactly: a state never enters its own class means nor its
+own disengaged mean), the covariance of the leave-one-out residuals (rank chosen by held-out likelihood, the basis
+then updated from the previous pass's), the disengaged mean and width lam, the label-noise rates. The covariance
+and the rates include the trial itself: one state of n, the bound of the approximation is its weight (1/n) in those
+pooled estimates. EM starts from the causal pass: its posteriors of the failures, the labels of the successes
+(from the labels alone EM stays where lapses widened the covariance and hide them; from the online posteriors of
+the successes too, it keeps the online pass's early mistakes). Cost O(n K d) per pass: flat per failure.
 
 Causal (``CausalMixture``): the model fitted online (Titterington 1984; Cappe & Moulines 2009, online EM): each
 arriving state gets its posterior under the model of the trials before it (its verdict, if it failed), and that
 posterior is its weight in the sufficient statistics: one-sided exponentially weighted class sums, the residuals'
-two-fold scatter, the disengaged sums, the rate counts; O(K d + d^2) per trial, the covariance refitted from the
-scatter now and then (``REFIT_SHARE``). Online, a responsibility is never revised, so a failure mode EM corrects by
-itself would stay: after a reorganization every state looks like no target and nothing would teach the targets'
-new means. So a success enters its own target's sums with weight 1 (the reward says it reached its target) and
-never the disengaged sums. Against a batch EM of the trials before t, the difference is that past posteriors are
-not revised (tests: within ``CAUSAL_BOUND``).
+two-fold scatter, the disengaged sums, the rate counts. Online, a responsibility is never revised, so a failure
+mode EM corrects by itself would stay: after a reorganization every state looks like no target and nothing would
+teach the targets' new means. So a success enters its own target's sums with weight 1 (the reward says it reached
+its target) and never the disengaged sums. Against a batch EM of the trials before t, the difference is that past
+posteriors are not revised (tests: within ``CAUSAL_BOUND``). A session is taken in blocks as long as the
+covariance's refit interval (``REFIT_SHARE`` of its memory): within a block the covariance, the rates and the
+disengaged mean are the block's start's, each state's class means those of every trial before it (the block's
+failures weighted by a first pass's posterior). The covariance is updated from the previous basis (block power
+iterations, O(d^2 q)), its rank re-chosen at trials 16, 32, 64, ...: O(K d + d^2) per trial.
 
-p_user, reported: hindsight, the posterior; causal, the posterior with the log-likelihoods divided by
-``CAUSAL_TEMPERATURE`` (= 3): on the simulated sessions the online fit's likelihood ratios are overconfident (its
-few early states, a model the cortex-like units do not follow exactly). Chosen on seeds 0-9 of the four fast
-validation scenarios among 1, 1.5, 2, 3, 4, 6: the smallest worst-scenario ECE (1: 0.160, 3: 0.092), the pooled
-log-loss near its minimum (0.443 -> 0.294). On sessions drawn from the model itself it is not needed (tests).
+p_user, reported: the posterior with the log-likelihoods divided by a temperature T (the fit itself uses T = 1),
+the T among ``TEMPERATURES`` whose predictive log-score of the assigned targets is best (``label_scores``): over
+the whole session in hindsight, over the trials before t in the causal form (prequential). The labels are mostly
+right, so a model whose likelihood ratios are overconfident (few early states, cortex-like units it does not
+follow exactly) predicts them badly at T = 1; no lapse's ground truth enters. On sessions drawn from the model
+itself T stays near 1 (tests).
 """
 
 from __future__ import annotations
@@ -77,8 +81,12 @@ REFIT_SHARE = 0.05
 """Causal form: the covariance is refitted from the scatter (one eigendecomposition) once the trials since the last
 refit reach this share of the scatter's memory, min(n, 300): every trial early, every 15 in a long session; its
 rank is re-chosen at trials 16, 32, 64, ... and every 256."""
-CAUSAL_TEMPERATURE = 3.0
-"""The causal p_user divides the log-likelihoods by this (module docstring); the fit itself does not."""
+MIN_BLOCK_TRIALS = 1
+"""Causal form: the fewest trials between two refits of the covariance (the block of ``causal_posteriors``)."""
+TEMPERATURES = np.array([1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0])
+"""The temperatures p_user may be reported at (log-likelihoods divided by T; the fit itself uses T = 1): the one
+whose predictive log-score of the assigned targets (``label_scores``) is best, over the whole session (hindsight)
+or over the trials before t (causal, prequential)."""
 CAUSAL_BOUND = 0.1
 """Tested bound on |p_user(online) - p_user(batch EM of the trials before t)| (most failures; the verdicts agree)."""
 
@@ -95,13 +103,14 @@ class Posterior:
         targets: np.ndarray,
         enough: np.ndarray,
         *,
-        temperature: float = 1.0,
+        temperature: float | np.ndarray = 1.0,
     ) -> None:
         n, k2 = post.shape
         k = k2 - 2
         rows = np.arange(n)
         self.post = post
-        reported = post if temperature == 1.0 else _normalize(log_likelihood / temperature + log_prior)
+        self.temperature = np.broadcast_to(np.asarray(temperature, dtype=np.float64), (n,))
+        reported = _normalize(log_likelihood / self.temperature[:, None] + log_prior)
         self.p_user = 1.0 - reported[rows, targets]
         others = np.where(np.arange(k)[None, :] == targets[:, None], -np.inf, post[:, :k])
         self.competitor = others.argmax(axis=1)
@@ -177,6 +186,24 @@ def _normalize(log_joint: np.ndarray) -> np.ndarray:
     return post / post.sum(axis=1, keepdims=True)
 
 
+def label_scores(log_likelihood: np.ndarray, targets: np.ndarray, success: np.ndarray, rates: Rates) -> np.ndarray:
+    """(n, len(TEMPERATURES)): log P_T(y_t | x_t, s_t), the model's predictive probability of each trial's assigned
+    target with the log-likelihoods divided by T: P(y = j | x, s) is prop. to sum_c P(c | y = j, s) p(x | c)^(1/T)
+    (the label-noise prior of the model docstring; targets assigned uniformly). The temperature is chosen by this
+    score of the labels themselves, never by a lapse's ground truth (``TEMPERATURES``)."""
+    eps_by_outcome, omega, rho = rates
+    k = log_likelihood.shape[1] - 2
+    eps = eps_by_outcome[success.astype(np.int64)][:, None, None]
+    scaled = log_likelihood[:, None, :] / TEMPERATURES[None, :, None]
+    like = np.exp(scaled - scaled.max(axis=2, keepdims=True))  # (n, T, K + 2), a common factor per (n, T)
+    own = like[:, :, :k]
+    none = rho * like[:, :, k : k + 1] + (1.0 - rho) * like[:, :, k + 1 :]
+    per_label = (1.0 - eps) * own + eps * omega / max(k - 1, 1) * (own.sum(axis=2, keepdims=True) - own)
+    per_label += eps * (1.0 - omega) * none
+    chosen = per_label[np.arange(len(targets)), :, targets]
+    return np.log(chosen) - np.log(per_label.sum(axis=2))
+
+
 def _lambda(weighted_maha: float, weight: float, d: int) -> float:
     value, prior = LAMBDA_PRIOR
     return max(1.0, (weighted_maha + prior * value * d) / (d * (weight + prior)))
@@ -240,7 +267,8 @@ def hindsight_posteriors(
             break
     labels = np.bincount(targets, minlength=k)
     enough = (labels[targets] - 1 >= min_states) & ((labels >= min_states).sum() - (labels[targets] >= min_states) >= 1)
-    return Posterior(post, log_likelihood, log_prior, targets, enough)
+    scores = label_scores(log_likelihood[enough], targets[enough], success[enough], rates).sum(axis=0)
+    return Posterior(post, log_likelihood, log_prior, targets, enough, temperature=TEMPERATURES[scores.argmax()])
 
 
 def causal_posteriors(
@@ -255,8 +283,8 @@ def causal_posteriors(
         stop = min(len(states), at + live.block_size())
         parts.append(live.observe_block(states[at:stop], targets[at:stop], success[at:stop]))
         at = stop
-    post, log_likelihood, log_prior, enough = (np.concatenate(p) for p in zip(*parts, strict=True))
-    return Posterior(post, log_likelihood, log_prior, targets, enough, temperature=CAUSAL_TEMPERATURE)
+    post, log_likelihood, log_prior, enough, temperature = (np.concatenate(p) for p in zip(*parts, strict=True))
+    return Posterior(post, log_likelihood, log_prior, targets, enough, temperature=temperature)
 
 
 class CausalMixture:
@@ -282,6 +310,7 @@ class CausalMixture:
         self.lapse, self.trials, self.wrong = np.zeros(2), np.zeros(2), 0.0  # per outcome [failure, success]
         self.baseline, self.none, self.wide_weight = 0.0, 0.0, 0.0
         self.scatter = Scatter.empty(d)
+        self.label_scores = np.zeros(len(TEMPERATURES))
         self.rank, self.refitted, self.reselect = 0, 0, False
         self.covariance: Covariance | None = None
         self._grow(self.n_targets)
@@ -296,23 +325,24 @@ class CausalMixture:
 
     def block_size(self) -> int:
         """Trials until the covariance's next refit: ``REFIT_SHARE`` of the scatter's memory, min(n, 300)."""
-        return max(1, int(REFIT_SHARE * min(self.n, COVARIANCE_TIME_CONSTANT_TRIALS)))
+        return max(MIN_BLOCK_TRIALS, int(REFIT_SHARE * min(self.n, COVARIANCE_TIME_CONSTANT_TRIALS)))
 
     def observe(self, x: np.ndarray, target: int, success: bool) -> Posterior | None:
         """The posterior of ``x`` from the trials before it (None while the model cannot judge it); then it is
         learnt."""
-        post, log_likelihood, log_prior, enough = self.observe_block(
+        post, log_likelihood, log_prior, enough, temperature = self.observe_block(
             np.asarray(x, dtype=np.float64)[None, :], np.array([target]), np.array([success])
         )
         if not enough[0]:
             return None
-        return Posterior(post, log_likelihood, log_prior, np.array([target]), enough, temperature=CAUSAL_TEMPERATURE)
+        return Posterior(post, log_likelihood, log_prior, np.array([target]), enough, temperature=temperature)
 
     def observe_block(
         self, x: np.ndarray, targets: np.ndarray, success: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(posterior, log-likelihood, log prior, enough) of each state of a block from the trials before it (a
-        row without enough data: its label), then the block is learnt. Within the block, a failure's weight in the
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(posterior, log-likelihood, log prior, enough, temperature) of each state of a block from the trials before
+        it (a row without enough data: its label), then the block is learnt. The temperature of a state is the best
+        by the label scores of the states before it. Within the block, a failure's weight in the
         class means of the later states is its posterior from a first pass without it (two passes)."""
         if self.d is None:
             self._start(x.shape[1])
@@ -349,12 +379,18 @@ class CausalMixture:
             post = np.where(enough[:, None], _normalize(log_likelihood + log_prior), onehot)
             robust = np.concatenate([robust_k, robust_none], axis=1)
             learnt = np.where(judged[:, None], post * robust, onehot)  # (a success is its target's: docstring)
+        scores = np.zeros((b, len(TEMPERATURES)))
+        if enough.any():
+            scores[enough] = label_scores(log_likelihood[enough], targets[enough], success[enough], self._rates())
+        earlier = self.label_scores + np.cumsum(scores, axis=0) - scores
+        temperature = TEMPERATURES[earlier.argmax(axis=1)]
+        self.label_scores += scores.sum(axis=0)
         if judged.any():
             self.none_maha += float(learnt[judged, k + 1] @ self.covariance.mahalanobis((x - none_mean)[judged]))
             self.wide_weight += float(learnt[judged, k + 1].sum())
         self._add_residuals(residuals / np.sqrt(inflation)[:, :, None], learnt[:, :k], before)
         self._learn(x, targets, success, post, learnt)
-        return post, log_likelihood, log_prior, enough
+        return post, log_likelihood, log_prior, enough, temperature
 
     def _residuals(
         self, x: np.ndarray, weights: np.ndarray, grand: np.ndarray, lower: np.ndarray
