@@ -41,6 +41,7 @@ from app.analysis.attribution import (  # noqa: E402
     METHODS,
     CausalAttributor,
     attribute_failures,
+    attribute_forms,
     session_arrays,
 )
 from app.experiment.loop import SessionCache, make_decoder, run_session  # noqa: E402
@@ -124,29 +125,42 @@ def replay_in_process(path: Path, table: Path) -> tuple[float, float]:
 
 
 def attribution_beside_floor(path: Path) -> None:
-    """The attribution of the recording's states, both forms, by each method, with ~15% and ~50% of the trials
-    failed (drawn, seeded), against the decoder-only floor on the same states."""
+    """The attribution of the recording's states, both forms at once, by each method, with ~15% and ~50% of the
+    trials failed (drawn, seeded), against the decoder-only floor on the same states: wall and CPU (process) time,
+    each the best of three (on a shared machine the CPU time is the steadier figure)."""
     recording = load_recording(path)
     scenario = replay_scenario(recording)
-    floor = min(
-        decoder_floor(recording.states, recording.targets, scenario.decoder, len(recording.target_labels))
-        for _ in range(2)
+    n_actions = len(recording.target_labels)
+    floor = best_of(3, lambda: decoder_floor(recording.states, recording.targets, scenario.decoder, n_actions))
+    print(
+        f"attribution of the replay's states (both forms), decoder-only floor {floor[0] * 1e3:.0f} ms wall, "
+        f"{floor[1] * 1e3:.0f} ms CPU ({load()}):"
     )
-    print(f"attribution of the replay's states (both forms), decoder-only floor {floor * 1e3:.0f} ms ({load()}):")
     rng = np.random.default_rng(0)
     for share in (0.15, 0.5):
         success = rng.random(len(recording.states)) >= share
         for method in METHODS:
-            seconds = {}
-            for form in FORMS:
-                start = time.perf_counter()
-                attribute_failures(recording.states, recording.targets, success, form=form, method=method)
-                seconds[form] = time.perf_counter() - start
-            ratio = (floor + sum(seconds.values())) / floor
+            wall, cpu = best_of(
+                3, lambda success=success, method=method: attribute_forms(
+                    recording.states, recording.targets, success, method=method
+                )
+            )  # fmt: skip
+            ratio, cpu_ratio = (floor[0] + wall) / floor[0], (floor[1] + cpu) / floor[1]
             print(
-                f"  {share:.0%} failed, {method}: hindsight {seconds['hindsight'] * 1e3:.0f} ms, causal "
-                f"{seconds['causal'] * 1e3:.0f} ms; floor + both {ratio:.2f}x the floor" + against(ratio, 2.0, "x")
+                f"  {share:.0%} failed, {method}: both forms {wall * 1e3:.0f} ms wall, {cpu * 1e3:.0f} ms CPU; floor + "
+                f"both {ratio:.2f}x the floor wall, {cpu_ratio:.2f}x CPU" + against(min(ratio, cpu_ratio), 2.0, "x")
             )
+
+
+def best_of(repeats: int, run) -> tuple[float, float]:
+    """(wall s, CPU s) of ``run()``, each the least of ``repeats`` runs."""
+    walls, cpus = [], []
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        run()
+        walls.append(time.perf_counter() - wall)
+        cpus.append(time.process_time() - cpu)
+    return min(walls), min(cpus)
 
 
 def per_failure_to_huge() -> None:
@@ -163,8 +177,7 @@ def per_failure_to_huge() -> None:
         cells = []
         for n in (1_000, 10_000, 100_000):
             start = time.perf_counter()
-            for form in FORMS:
-                attribute_failures(states[:n], targets[:n], success[:n], form=form, method=method)
+            attribute_forms(states[:n], targets[:n], success[:n], method=method)
             cells.append(f"{n:>7} trials {(time.perf_counter() - start) / np.count_nonzero(~success[:n]) * 1e3:.2f} ms")
         print(f"  {method}: " + ", ".join(cells))
 

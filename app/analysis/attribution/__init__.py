@@ -75,6 +75,7 @@ __all__ = [
     "TargetModel",
     "TrialAttribution",
     "attribute_failures",
+    "attribute_forms",
     "attribute_session",
     "attribute_state",
     "expected_calibration_error",
@@ -122,3 +123,29 @@ def attribute_failures(
     min_states = reference._check_min_states(min_states_per_target)
     tau = reference._check_positive("time_constant_trials", time_constant_trials)
     return mixture_forms(x, y, ok, numbers, forms=(form,), tau=tau, min_states=min_states)[form]
+
+
+def attribute_forms(
+    states: Any,
+    targets: Any,
+    success: Any,
+    *,
+    trials: Any = None,
+    min_states_per_target: int = MIN_STATES_PER_TARGET,
+    time_constant_trials: float = TIME_CONSTANT_TRIALS,
+    method: str = DEFAULT_METHOD,
+) -> dict[str, list[TrialAttribution]]:
+    """Both forms' attributions of every failed trial ({form: list in trial order}), as ``attribute_failures``
+    gives each; the mixture's one causal pass serves the causal form and starts the hindsight EM."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    kwargs = {"min_states_per_target": min_states_per_target, "time_constant_trials": time_constant_trials}
+    if method == "reference":
+        return {
+            form: reference.attribute_failures(states, targets, success, form=form, trials=trials, **kwargs)
+            for form in FORMS
+        }
+    x, y, ok, _, numbers = reference._session_inputs(states, targets, success, "hindsight", trials)
+    min_states = reference._check_min_states(min_states_per_target)
+    tau = reference._check_positive("time_constant_trials", time_constant_trials)
+    return mixture_forms(x, y, ok, numbers, forms=FORMS, tau=tau, min_states=min_states)

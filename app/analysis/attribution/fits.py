@@ -78,7 +78,7 @@ EM may find a session whose targets swap identities in part, most successes laps
 COVARIANCE_TIME_CONSTANT_TRIALS = 300.0
 """Causal form: the scatter of residuals forgets with this time constant (drift of the noise, bounded memory)."""
 REFIT_SHARE = 0.05
-"""Causal form: the covariance is refitted from the scatter (one eigendecomposition) once the trials since the last
+"""Causal form: the covariance is refitted from the scatter (block power iterations from the last basis) once the trials since the last
 refit reach this share of the scatter's memory, min(n, 300): every trial early, every 15 in a long session; its
 rank is re-chosen at trials 16, 32, 64, ... and every 256."""
 MIN_BLOCK_TRIALS = 1
