@@ -9,9 +9,10 @@ Modules:
 - ``verdict``: ``TrialAttribution``, the one undetermined rule, the calibration (ECE, reliability diagram);
 - ``scoring``: scores against the simulator's ground truth;
 - ``reference``: the method the app has used so far (a trimmed LDA class model, pointing scores, off-axis test),
-  still the default (``DEFAULT_METHOD``): the mixture does not yet meet its accuracy on ``near-targets`` and
-  ``reorganization`` (docs/attribution.md has both methods' validation). ``attribute_failures(method="mixture")``
-  selects the new model (``benchmarks/attribution.py --method``).
+  still the default (``DEFAULT_METHOD``): on seeds not tuned on the mixture is below its balanced accuracy on
+  ``lapses``, ``near-targets`` and ``reorganization`` (docs/attribution.md has both methods' validation).
+  ``attribute_failures(method="mixture")`` / ``attribute_forms(method="mixture")`` select the new model
+  (``benchmarks/attribution.py --method``).
 """
 
 from __future__ import annotations

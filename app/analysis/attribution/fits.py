@@ -62,8 +62,7 @@ RANK_ITERATIONS = (0, 1)
 """The EM passes at which the covariance's rank is (re-)chosen; between them its basis is updated."""
 DOF = 10.0
 """Degrees of freedom of the Student t emissions (Poisson counts, gain fluctuations and a moving target make far
-states commoner than a Gaussian says; measured on seeds 0-9, the t took near-targets' hindsight balanced accuracy
-from 0.88 to 0.96)."""
+states commoner than a Gaussian says)."""
 MEAN_PRIOR_STATES = 0.5
 """Pseudo-states at the session's mean state in every class mean (a class with no state yet has a mean)."""
 LAMBDA_PRIOR = (8.0, 2.0)
@@ -78,9 +77,10 @@ EM may find a session whose targets swap identities in part, most successes laps
 COVARIANCE_TIME_CONSTANT_TRIALS = 300.0
 """Causal form: the scatter of residuals forgets with this time constant (drift of the noise, bounded memory)."""
 REFIT_SHARE = 0.05
-"""Causal form: the covariance is refitted from the scatter (block power iterations from the last basis) once the trials since the last
-refit reach this share of the scatter's memory, min(n, 300): every trial early, every 15 in a long session; its
-rank is re-chosen at trials 16, 32, 64, ... and every 256."""
+"""Causal form: the covariance is updated from the scatter (block power iterations from the last basis) once the
+trials since the last update reach this share of the scatter's memory, min(n, 300): every trial early, every 15 in
+a long session (the blocks of ``causal_posteriors``); its rank is re-chosen at trials 16, 32, 64, ... and every
+256."""
 MIN_BLOCK_TRIALS = 1
 """Causal form: the fewest trials between two refits of the covariance (the block of ``causal_posteriors``)."""
 TEMPERATURES = np.array([1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0])

@@ -33,8 +33,7 @@ alone (sufficient statistics: no residual is kept).
 
 Two kinds of disengagement share one mean mu_none: the untuned baseline (as tight as a target's states: the
 ``lapses`` scenario's midway states) and a state tuned elsewhere (lam times as wide: ``near-targets``, the cortex-like
-two-target task); a single width served one kind or the other (measured on seeds 0-9: lam's prior at 2 gave
-``lapses`` causal 0.985 and ``cortex-two-target`` causal 0.876, at 8 0.939 and 0.921).
+two-target task); one width cannot serve both (docs/attribution.md has the figures).
 
 Assumptions: Student t states (10 degrees of freedom) given the class (Poisson counts over 2 s are near Gaussian at
 rates of a few Hz and up; the heavier tails take gain fluctuations and moving targets); one covariance shared by all
