@@ -23,9 +23,9 @@ teach the targets' new means. So a success enters its own target's sums with wei
 its target) and never the disengaged sums. Against a batch EM of the trials before t, the difference is that past
 posteriors are not revised (tests: within ``CAUSAL_BOUND``). A session is taken in blocks as long as the
 covariance's refit interval (``REFIT_SHARE`` of its memory): within a block the covariance, the rates and the
-disengaged mean are the block's start's, each state's class means those of every trial before it (the block's
-failures weighted by a first pass's posterior). The covariance is updated from the previous basis (block power
-iterations, O(d^2 q)), its rank re-chosen at trials 16, 32, 64, ...: O(K d + d^2) per trial.
+disengaged mean are the block's start's, each state's class means those of every trial before it but the
+block's own judged failures (a lag shorter than the block). The covariance is updated from the previous basis
+(block power iterations, O(d^2 q)), its rank re-chosen at trials 16, 32, 64, ...: O(K d + d^2) per trial.
 
 p_user, reported: the posterior with the log-likelihoods divided by a temperature T (the fit itself uses T = 1),
 the T among ``TEMPERATURES`` whose predictive log-score of the assigned targets is best (``label_scores``): over
@@ -342,8 +342,8 @@ class CausalMixture:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(posterior, log-likelihood, log prior, enough, temperature) of each state of a block from the trials before
         it (a row without enough data: its label), then the block is learnt. The temperature of a state is the best
-        by the label scores of the states before it. Within the block, a failure's weight in the
-        class means of the later states is its posterior from a first pass without it (two passes)."""
+        by the label scores of the states before it. Within the block, the class means of a state hold the block's
+        earlier successes, not its earlier judged failures (weighted by their posteriors once the block is learnt)."""
         if self.d is None:
             self._start(x.shape[1])
         self._grow(int(targets.max()) + 1)
@@ -359,16 +359,13 @@ class CausalMixture:
         grand = (self.grand_sum + np.cumsum(x, axis=0) - x) / np.maximum(before, 1)[:, None]
         lags = rows[:, None] - 1 - rows[None, :]
         lower = np.where(lags >= 0, self.decay ** np.maximum(lags, 0), 0.0)  # decay^(i - 1 - s), s < i
-        learnt = onehot.copy()
         judged = ~success & enough
-        learnt[judged] = 0.0  # first pass: the block's judged failures not yet in the means
+        learnt = np.where(judged[:, None], 0.0, onehot)  # the block's judged failures: not yet in its means
         post, log_likelihood, log_prior = onehot.copy(), np.zeros((b, k + 2)), np.zeros((b, k + 2))
-        if enough.any() and (self.covariance is None or self.n - self.refitted >= self.block_size()):
-            self._refit()
-        for _ in range(2 if judged[:-1].any() else 1):
-            residuals, inflation = self._residuals(x, learnt[:, :k], grand, lower)
-            if not enough.any():
-                break
+        residuals, inflation = self._residuals(x, learnt[:, :k], grand, lower)
+        if enough.any():
+            if self.covariance is None or self.n - self.refitted >= self.block_size():
+                self._refit()
             none_mean = (self.none_sum + MEAN_PRIOR_STATES * grand) / (self.none_weight + MEAN_PRIOR_STATES)
             lam = _lambda(self.none_maha, self.wide_weight, self.d)
             log_likelihood[:, :k], robust_k = component_logpdf(self.covariance, residuals, inflation, DOF)
