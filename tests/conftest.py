@@ -105,3 +105,21 @@ def write_eight_target_npz(path, *, trials: int = 24, units: int = 12, seed: int
     rates = 10.0 + 6.0 * np.cos(angles[order][:, None] - preferred[None, :]) + rng.normal(0.0, 1.0, (trials, units))
     np.savez(path, states=np.maximum(rates, 0.0), targets=np.array(labels)[order])
     return path
+
+
+def verdict_cells(attribution, trial: int) -> tuple[str, str, str, str]:
+    """The table's four attribution cells of ``trial`` (attribution, attribution_causal, p_user, p_user_causal),
+    worked out from a ``SessionAttribution``'s records by the rule in words, independently of
+    ``app.experiment.verdicts``: undetermined when the model had too little data or p_user is within 0.1 of 0.5,
+    else the model's call; p_user as its repr; all empty where a form has no record of the trial."""
+    words, posteriors = [], []
+    for form in (attribution.hindsight, attribution.causal):
+        found = form.get(trial)
+        if found is None:
+            words.append("")
+            posteriors.append("")
+            continue
+        near = abs(found.p_user - 0.5) < 0.1
+        words.append("undetermined" if not found.determined or near else str(found.attribution))
+        posteriors.append(repr(float(found.p_user)))
+    return (words[0], words[1], posteriors[0], posteriors[1])

@@ -51,7 +51,12 @@ OUTPUT_NAMES = {
 }
 GRID = ["--grid-size", "16"]  # small Q images: the outputs are checked, not the pictures
 METRICS_COLUMNS = ["trial", "target", "action", "reward", "success", "td_error"]  # then q_<action>...
-METRICS_TAIL = ["kernel_size", "n_centers", "lapse", "lapse_kind", "steps", "attribution", "attribution_causal"]
+METRICS_TAIL = [
+    *("kernel_size", "n_centers", "lapse", "lapse_kind", "steps"),
+    *("attribution", "attribution_causal", "p_user", "p_user_causal"),
+]
+ATTRIBUTION_CELLS = ("attribution", "attribution_causal", "p_user", "p_user_causal")
+VERDICTS = ("user", "decoder", "undetermined")
 EPOCH_COLUMNS = ["run", "epoch", "split", "file_trial"]
 SUMMARY_COLUMNS = ["run", "epoch", "split", "success", "n"]
 
@@ -101,10 +106,17 @@ class Command:
     takes: frozenset[str]
     argv: Callable[[str, Path | None, str], list[str]]
     """(source, the recording's path or None for the scenario, decoder) -> the arguments (no output flag)."""
+    attribution: str = "every-trial"
+    """Which rows of its table are attributed: "every-trial" (every failure), or a replay over epochs'
+    ``--attribution``: "last-epoch" (the default), "every-epoch" or "none"."""
 
 
 def _replay(source: str, path: Path | None, decoder: str) -> list[str]:
     return ["replay", str(path), "--decoder", decoder, "--headless", *GRID]
+
+
+def _epochs(source: str, path: Path | None, decoder: str) -> list[str]:
+    return [*_replay(source, path, decoder), "--epochs", "2", "--test-fraction", str(TEST_FRACTION)]
 
 
 def _compare(source: str, path: Path | None, decoder: str) -> list[str]:
@@ -129,7 +141,8 @@ COMMANDS = (
         "replay-epochs",
         FORMATS,
         frozenset({"--save", "--metrics", "--summary"}),
-        lambda s, p, d: [*_replay(s, p, d), "--epochs", "2", "--test-fraction", str(TEST_FRACTION)],
+        _epochs,
+        attribution="last-epoch",
     ),
     Command("compare", ("scenario", *FORMATS), frozenset({"--save", "--out"}), _compare),
     Command("report", ("scenario", *FORMATS), frozenset({"--out"}), _report),
@@ -191,10 +204,18 @@ def action_names(header: list[str]) -> list[str]:
     return [name.removeprefix("q_") for name in header if name.startswith("q_")]
 
 
-def assert_metrics(path: Path, *, n_trials: int, epochs: int | None = None, recorded: bool = False) -> None:
+def assert_metrics(
+    path: Path,
+    *,
+    n_trials: int,
+    epochs: int | None = None,
+    recorded: bool = False,
+    attribution: str = "every-trial",
+) -> None:
     """The documented per-trial table: its columns, one row per trial (per epoch over epochs), and values in range.
 
-    ``epochs``: a replay over epochs with a held-out test set (each epoch holds every file trial once)."""
+    ``epochs``: a replay over epochs with a held-out test set (each epoch holds every file trial once).
+    ``attribution``: which rows are attributed (``Command.attribution``)."""
     assert path.is_file() and path.stat().st_size > 0
     with open(path, newline="", encoding="utf-8") as handle:
         header = next(csv.reader(handle))
@@ -217,6 +238,25 @@ def assert_metrics(path: Path, *, n_trials: int, epochs: int | None = None, reco
     assert all(r["target"] in actions and r["action"] in actions for r in rows)
     assert {r["success"] for r in rows} <= {"0", "1"}
     assert all(r["success"] == str(int(r["action"] == r["target"])) for r in rows)
+    assert_attribution(rows, attribution=attribution, epochs=epochs)
+
+
+def assert_attribution(rows: list[dict[str, str]], *, attribution: str, epochs: int | None) -> None:
+    """The attributed rows (failed ones of the epochs ``attribution`` names, their training trials) hold a verdict
+    and a posterior in [0, 1] in both forms; every other row's four cells are empty."""
+    for row in rows:
+        failed = row["success"] == "0"
+        if attribution == "every-trial":
+            judged = failed
+        else:
+            chosen = {"none": False, "every-epoch": True, "last-epoch": row["epoch"] == str(epochs)}[attribution]
+            judged = failed and row["split"] == "train" and chosen
+        cells = [row[c] for c in ATTRIBUTION_CELLS]
+        if judged:
+            assert cells[0] in VERDICTS and cells[1] in VERDICTS, row
+            assert all(0.0 <= float(p) <= 1.0 for p in cells[2:]), row
+        else:
+            assert cells == ["", "", "", ""], row
 
 
 def assert_summary(path: Path, *, n_trials: int, epochs: int | None) -> None:
@@ -268,11 +308,12 @@ def test_an_output_flag_the_command_takes_is_written(
     assert "Traceback" not in err, err
     assert_only(tmp_path, output.name)
     n_trials = expected_trials(source)
-    epochs = 2 if command.name == "replay-epochs" else None
+    epochs = 2 if command.name.startswith("replay-epochs") else None
     if flag == "--save":
         assert_rrd(output)
     elif flag == "--metrics":
-        assert_metrics(output, n_trials=n_trials, epochs=epochs, recorded=source != "scenario")
+        recorded = source != "scenario"
+        assert_metrics(output, n_trials=n_trials, epochs=epochs, recorded=recorded, attribution=command.attribution)
     elif flag == "--summary":
         assert_summary(output, n_trials=n_trials, epochs=epochs)
     else:
@@ -510,6 +551,11 @@ def test_a_study_over_every_decoder_a_scenario_and_every_format(recordings: dict
     assert (runs.n_trials == expected).all()
     trials = pq.read_table(out / "trials.parquet").to_pandas()
     assert len(trials) == expected.sum()
+    # Every run's failures attributed (both forms: a verdict and a posterior), every success not.
+    failed = ~trials.success.astype(bool)
+    for word, p_user in (("attribution", "p_user"), ("attribution_causal", "p_user_causal")):
+        assert trials[word][failed].isin(VERDICTS).all() and trials[word][~failed].isna().all()
+        assert trials[p_user][failed].between(0.0, 1.0).all() and trials[p_user][~failed].isna().all()
     for name in ("success.png", "learning_curves.png"):
         assert (out / "figures" / name).stat().st_size > 1000
     assert_rrd(out / "study.rrd")

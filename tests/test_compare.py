@@ -72,7 +72,7 @@ def test_on_a_replay_every_decoder_sees_the_same_states_on_one_projection(tmp_pa
     assert not rows["supervised"].reinforcement and "not RL" in rows["supervised"].label
     for row, run in zip(comparison.rows(), comparison.runs, strict=True):
         assert row.successes == sum(t.success for t in run.session.trials) and row.n_trials == 16
-        assert row.user_failures + row.decoder_failures == 16 - row.successes
+        assert row.user_failures + row.decoder_failures + row.undetermined_failures == 16 - row.successes
     assert "not RL" in comparison.table() and "same recorded states" in comparison.handling()
 
 
@@ -128,7 +128,8 @@ def test_compare_cli_records_every_decoder_side_by_side_and_writes_the_figures(t
     with open(out / "compare-session_npz-seed0-summary.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
     assert [r["decoder"] for r in rows] == ["qktd", "mlp", "supervised"] and rows[2]["reinforcement"] == "0"
-    assert all(int(r["successes"]) + int(r["user_failures"]) + int(r["decoder_failures"]) == 12 for r in rows)
+    counts = ("successes", "user_failures", "decoder_failures", "undetermined_failures")
+    assert all(sum(int(r[c]) for c in counts) == 12 for r in rows)
 
 
 def test_decoder_flags_on_the_command_line(tmp_path, capsys) -> None:

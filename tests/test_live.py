@@ -428,7 +428,9 @@ def test_a_signal_closes_the_recording_the_table_and_the_nwb_whole(tmp_path, sig
         rig.join(30)
     assert process.returncode == 128 + signum, err
     rows = _rows(metrics)
-    assert rows and all(row["attribution"] in ("", "user", "decoder") for row in rows)  # the whole final table
+    assert rows and all(
+        row["attribution"] in ("", "user", "decoder", "undetermined") for row in rows
+    )  # the whole final table
     assert rrd_verify(rrd).returncode == 0
     recording = load_recording(nwb)
     assert recording.n_trials == len(rows)

@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import read_table
+from conftest import read_table, verdict_cells
 
 from app.cli.main import main
 from app.experiment.loop import run_session
@@ -183,11 +183,11 @@ def test_the_table_attributes_every_failed_trial_and_no_successful_one(tmp_path)
     rows = read_table(path)
     expected = attribute_session(run_session(get_scenario("lapses"), seed=3))
     for row in rows:
-        cells = (row["attribution"], row["attribution_causal"])
+        cells = (row["attribution"], row["attribution_causal"], row["p_user"], row["p_user_causal"])
         if row["success"] == "1":
-            assert cells == ("", "")
+            assert cells == ("", "", "", "")
         else:
-            assert set(cells) <= {"user", "decoder"} and all(cells)
+            assert set(cells[:2]) <= {"user", "decoder", "undetermined"} and all(cells)
         # Live causal cells and the end-of-run hindsight ones equal an independent attribution of the session.
-        assert cells == expected.cells(int(row["trial"]))
+        assert cells == verdict_cells(expected, int(row["trial"]))
     assert not list(tmp_path.glob(".*partial"))

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import rrd_verify
+from conftest import rrd_verify, verdict_cells
 from rerun.chunk import RrdReader
 
 from app.cli.main import main
@@ -40,6 +40,8 @@ from app.viz.recorder import RecorderProcess, Stream
 from decoder.qktd import QKTD, DivergenceError
 
 PY = sys.executable
+VERDICTS = ("user", "decoder", "undetermined")
+"""The words of a failed trial's attribution cells."""
 RUN = ["run", "--scenario", "paper-exp1", "--headless", "--grid-size", "16"]
 
 
@@ -326,7 +328,8 @@ def test_a_killed_recorder_is_one_line_and_the_table_is_still_whole(tmp_path) ->
     assert [int(r[0]) for r in rows[1:]] == list(range(1, 121))  # every trial: the run went on without it
     full = run_session(get_scenario("reorganization"), seed=1)
     failed = [r for r, t in zip(rows[1:], full.trials, strict=True) if not t.success]
-    assert failed and all(r[-2] in ("user", "decoder") for r in failed)  # hindsight column complete
+    hindsight = rows[0].index("attribution")
+    assert failed and all(r[hindsight] in VERDICTS for r in failed)  # hindsight column complete
     assert rrd.read_bytes() == b"old recording" and partials(tmp_path) == []
 
 
@@ -479,8 +482,9 @@ def test_a_signal_during_the_hindsight_attribution_skips_it_and_writes_a_whole_t
     assert "hindsight attribution is skipped" in capsys.readouterr().err
     rows = rows_of(table)
     assert len(rows) == 31 and rows[0] == metrics_columns(("left", "right"))
-    assert all(r[-2] == "" for r in rows[1:])  # hindsight skipped
-    assert any(r[-1] in ("user", "decoder") for r in rows[1:])  # causal complete
+    hindsight, causal = rows[0].index("attribution"), rows[0].index("attribution_causal")
+    assert all(r[hindsight] == "" == r[hindsight + 2] for r in rows[1:])  # hindsight skipped, its p_user too
+    assert any(r[causal] in VERDICTS for r in rows[1:])  # causal complete
 
 
 def test_a_signal_during_the_trials_keeps_the_hindsight_column(tmp_path, monkeypatch) -> None:
@@ -499,7 +503,7 @@ def test_a_signal_during_the_trials_keeps_the_hindsight_column(tmp_path, monkeyp
     rows = rows_of(table)
     assert len(rows) - 1 in (10, 11)
     failed = [r for r, t in zip(rows[1:], full.trials, strict=False) if not t.success]
-    assert all(r[-2] in ("user", "decoder") for r in failed)
+    assert all(r[rows[0].index("attribution")] in VERDICTS for r in failed)
 
 
 # ------------------------------------------------------------------ item 4: limits
@@ -625,11 +629,12 @@ def test_the_metrics_observer_writes_the_trials_it_saw_once(tmp_path) -> None:
     assert observer.finish(Ending(cut, attribution)) is None
     rows = rows_of(tmp_path / "m.csv")
     assert [int(r[0]) for r in rows[1:]] == list(range(1, 21))
-    assert [r[-2] for r in rows[1:]] == attribution.labels("hindsight")
-    assert [r[-1] for r in rows[1:]] == attribution.labels("causal")
+    assert [tuple(r[-4:]) for r in rows[1:]] == [verdict_cells(attribution, t) for t in range(1, 21)]
     skipped = who.causal_only(cut)
     assert observer.finish(Ending(cut, skipped)) is None
-    assert [r[-2] for r in rows_of(tmp_path / "m.csv")[1:]] == [""] * 20
+    rows = rows_of(tmp_path / "m.csv")[1:]
+    assert [(r[-4], r[-2]) for r in rows] == [("", "")] * 20  # the hindsight form skipped: its cells empty
+    assert [tuple(r[-4:]) for r in rows] == [verdict_cells(skipped, t) for t in range(1, 21)]
     assert partials(tmp_path) == []
 
 

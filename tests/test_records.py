@@ -8,15 +8,16 @@ import pickle
 
 import numpy as np
 import pytest
-from conftest import read_table
+from conftest import read_table, verdict_cells
 
 import sim
-from app.analysis.attribution import DECODER, USER, Attribution, attribute_session
+from app.analysis.attribution import DECODER, USER, Attribution, SessionAttribution, attribute_session
 from app.experiment.live_attribution import LiveAttribution, summary_markdown
 from app.experiment.loop import run_session
 from app.experiment.metrics import metrics_columns, metrics_row, write_metrics, write_table
 from app.experiment.records import NO_GROUND_TRUTH, AttributionSnapshot, LapseKind, TrialLabel
 from app.experiment.scenarios import get_scenario
+from app.experiment.verdicts import form_pair
 from app.viz.recorder import CloseMessage, SummaryMessage, TrialMessage
 
 
@@ -61,7 +62,7 @@ def test_the_table_cells_of_enums_are_the_plain_words(tmp_path) -> None:
     write_metrics(session, table, attribution=attribution)
     rows = read_table(table)
     assert {row["lapse_kind"] for row in rows} <= {"none", "wrong_target", "baseline"}
-    assert {row["attribution"] for row in rows} <= {"", "user", "decoder"}
+    assert {row["attribution"] for row in rows} <= {"", "user", "decoder", "undetermined"}
     assert [row["lapse_kind"] for row in rows] == [str(r.lapse_kind.value) for r in session.trials]
 
 
@@ -76,7 +77,7 @@ def test_the_table_is_the_csv_writer_s_bytes_for_any_cells(tmp_path) -> None:
     writer = csv.writer(expected, lineterminator="\n")
     writer.writerow(metrics_columns(names))
     for record in session.trials:
-        writer.writerow(metrics_row(record, names, attribution=attribution.cells(record.trial)))
+        writer.writerow(metrics_row(record, names, attribution=form_pair(attribution, record.trial)))
     assert table.read_bytes() == expected.getvalue().encode()
 
 
@@ -85,20 +86,22 @@ def test_the_live_snapshot_labels_every_trial_as_the_causal_attribution_does() -
     live = LiveAttribution()
     for record in session.trials:
         called = live.observe(record)
-        assert called is None if record.success else called in (USER, DECODER)
+        assert called is None if record.success else called is live.causal[record.trial]
     snapshot = live.live(with_separability=True)
     assert isinstance(snapshot, AttributionSnapshot) and snapshot.labels.shape == (40,)
-    expected = [
-        TrialLabel.SUCCESS
-        if r.success
-        else (TrialLabel.USER if live.causal[r.trial].attribution == USER else TrialLabel.DECODER)
-        for r in session.trials
-    ]
+    # The label is the table's word of the trial (the rule worked out in words by conftest.verdict_cells).
+    by_word = {"": TrialLabel.SUCCESS, "user": TrialLabel.USER, "decoder": TrialLabel.DECODER}
+    by_word["undetermined"] = TrialLabel.UNDETERMINED
+    causal = SessionAttribution(trials=np.arange(1, 41), hindsight={}, causal=live.causal)
+    expected = [by_word[verdict_cells(causal, r.trial)[1]] for r in session.trials]
     np.testing.assert_array_equal(snapshot.labels, expected)
+    assert TrialLabel.UNDETERMINED in expected and TrialLabel.DECODER in expected  # the session has both
     assert snapshot.user_failures == expected.count(TrialLabel.USER)
     assert snapshot.decoder_failures == expected.count(TrialLabel.DECODER)
+    assert snapshot.undetermined_failures == expected.count(TrialLabel.UNDETERMINED)
     wins = sum(r.success for r in session.trials)
-    assert snapshot.decoder_success == wins / (wins + snapshot.decoder_failures)
+    not_user = snapshot.decoder_failures + snapshot.undetermined_failures
+    assert snapshot.decoder_success == wins / (wins + not_user)
     assert 0.0 <= snapshot.separability <= 1.0
 
 
@@ -125,10 +128,10 @@ def test_recorder_messages_cross_the_process_boundary_whole() -> None:
 def test_the_summary_tells_undetermined_verdicts_from_verdicts() -> None:
     session = run_session(get_scenario("lapses"), seed=0)
     attribution = attribute_session(session)
-    undetermined = [t for t, a in attribution.causal.items() if not a.determined]
-    assert undetermined  # the first failures: too few reference states yet
+    undetermined = [t for t in attribution.causal if verdict_cells(attribution, t)[1] == "undetermined"]
+    assert any(not attribution.causal[t].determined for t in undetermined)  # the first: too few reference states
     text = summary_markdown(session, attribution)
-    assert f"({len(undetermined)} of them undetermined: too few reference states yet)" in text
+    assert f"undetermined {len(undetermined)} (undetermined = too little data" in text
     rows = {int(line.split("|")[1]): line for line in text.splitlines() if line.startswith("| ") and "---" not in line
             and not line.startswith("| trial")}  # fmt: skip
     assert all(rows[t].split("|")[4].strip() == "undetermined" for t in undetermined)

@@ -6,7 +6,7 @@ import csv
 
 import numpy as np
 import pytest
-from conftest import write_eight_target_npz
+from conftest import verdict_cells, write_eight_target_npz
 from matplotlib import image
 from matplotlib.colors import to_hex
 
@@ -81,7 +81,7 @@ def test_figures_from_a_session_are_laid_out_like_the_papers(session_report) -> 
         states = sum(len(c.get_offsets()) for c in ax.collections if c.get_zorder() == 3)
         marked = sum(len(c.get_offsets()) for c in ax.collections if c.get_zorder() == 4)
         assert (states, marked) == (TRIAL - failed, failed)
-        assert len([t for t in ax.texts if t.get_text() in ("U", "D")]) == failed  # each failure's attribution
+        assert len([t for t in ax.texts if t.get_text() in ("U", "D", "?")]) == failed  # each failure's verdict
     assert f"trial {TRIAL}" in fig3.texts[0].get_text()
 
 
@@ -95,19 +95,24 @@ def test_the_summary_table_says_who_failed(session_report) -> None:
     session = run_session(SCENARIOS["lapses"], seed=0)
     attribution = attribute_session(session)
     wins = sum(r.success for r in session.trials)
-    (user, decoder), (user_causal, decoder_causal) = attribution.counts("hindsight"), attribution.counts("causal")
+    # Each form's words by the rule worked out in words (conftest.verdict_cells), counted here.
+    cells = [verdict_cells(attribution, r.trial) for r in session.trials]
+    hindsight, causal = [c[0] for c in cells], [c[1] for c in cells]
+    user, decoder, undetermined = (hindsight.count(w) for w in ("user", "decoder", "undetermined"))
     total = next(line for line in lines if line.strip().startswith("all")).split()
-    assert total[:7] == [
+    assert total[:9] == [
         "all",
         f"{wins}/100",
         str(sum(r.lapse for r in session.trials)),
         str(user),
         str(decoder),
-        str(user_causal),
-        str(decoder_causal),
+        str(undetermined),
+        *(str(causal.count(w)) for w in ("user", "decoder", "undetermined")),
     ]
-    assert total[8] == f"{wins / (wins + decoder):.2f}"  # decoder ok: success on the trials not blamed on the user
-    assert user + decoder == 100 - wins and 0 < user < 100 - wins
+    # decoder ok: success on the trials not blamed on the user (the decoder's and the undetermined)
+    assert total[10] == f"{wins / (wins + decoder + undetermined):.2f}"
+    assert user + decoder + undetermined == 100 - wins and 0 < user < 100 - wins
+    assert "undetermined = too little data to judge" in report.summary  # the rule, in the legend's words
     assert "against the ground-truth lapses: hindsight balanced accuracy" in report.summary
 
 
@@ -146,8 +151,9 @@ def test_a_table_with_attribution_columns_is_read_back(tmp_path) -> None:
     table = tmp_path / "with-attribution.csv"
     write_metrics(session, table)
     series = read_metrics(table)
-    assert series.attribution == tuple(attribution.labels("hindsight"))
-    assert series.attribution_causal == tuple(attribution.labels("causal"))
+    cells = [verdict_cells(attribution, r.trial) for r in session.trials]
+    assert series.attribution == tuple(c[0] for c in cells)
+    assert series.attribution_causal == tuple(c[1] for c in cells)
     assert "no attribution columns" not in summary_table(series)
 
 

@@ -11,15 +11,17 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pytest
-from conftest import write_eight_target_npz
+from conftest import verdict_cells, write_eight_target_npz
 
-from app.analysis.attribution import attribute_session
+from app.analysis.attribution import SessionAttribution, attribute_session
+from app.analysis.attribution.verdict import verdict
 from app.experiment.loop import run_session
 from app.experiment.metrics import metrics_columns, metrics_row, write_metrics, write_table
 from app.experiment.records import NO_GROUND_TRUTH, LapseKind, Session, TrialRecord
 from app.experiment.replay import replay_session
 from app.experiment.scenarios import get_scenario
 from app.experiment.table import COLUMNS, column_names
+from app.experiment.verdicts import form_pair
 from app.recordings import load_recording
 from app.study.results import trials_table
 from app.study.spec import RunKey
@@ -72,27 +74,24 @@ def _hand_records() -> list[TrialRecord]:
     ]
 
 
-class _Cells:
-    """The ``cells`` of an attribution, fixed by hand."""
-
-    def __init__(self, cells: dict[int, tuple[str, str]]) -> None:
-        self._cells = cells
-
-    def cells(self, trial: int) -> tuple[str, str]:
-        return self._cells.get(trial, ("", ""))
-
-
-HAND_CELLS = _Cells({1: ("decoder", "user"), 3: ("user", "")})
+HAND_CELLS = SessionAttribution(
+    trials=np.array([1, 2, 3]),
+    hindsight={1: verdict(1, 0, "hindsight", 0.2), 3: verdict(3, 0, "hindsight", 0.75)},
+    causal={1: verdict(1, 0, "causal", 0.3, enough_data=False)},  # too few states: undetermined, p_user the prior
+)
+"""An attribution fixed by hand: trial 1 the decoder's in hindsight and undetermined causally, trial 3 the user's
+in hindsight with no causal form."""
+PRIOR = repr(verdict(1, 0, "causal", 0.3, enough_data=False).p_user)
 
 HAND_TABLE = (
     'trial,target,action,reward,success,td_error,q_left hand,"q_say ""b""",kernel_size,n_centers,lapse,lapse_kind,'
-    "steps,attribution,attribution_causal,recorded_success\n"
-    '1,left hand,"say ""b""",-1.0,0,,0.30000000000000004,-0.0,,,,,1,decoder,user,1\n'
-    '2,"say ""b""","say ""b""",1.0,1,1e-300,0.10000000149011612,inf,0.5,7,1,wrong_target,2,,,\n'
-    '3,left hand,"say ""b""",-1.0,0,-2.5,1.0,2.0,,0,0,none,1,user,,0\n'
+    "steps,attribution,attribution_causal,p_user,p_user_causal,recorded_success\n"
+    f'1,left hand,"say ""b""",-1.0,0,,0.30000000000000004,-0.0,,,,,1,decoder,undetermined,0.2,{PRIOR},1\n'
+    '2,"say ""b""","say ""b""",1.0,1,1e-300,0.10000000149011612,inf,0.5,7,1,wrong_target,2,,,,,\n'
+    '3,left hand,"say ""b""",-1.0,0,-2.5,1.0,2.0,,0,0,none,1,user,,0.75,,0\n'
 )
 """The table of ``_hand_records``, worked by hand: floats as their exact repr, NaN and None as empty cells, booleans
-as 0/1, the lapse cell empty where the trial has no ground truth."""
+as 0/1, the lapse cell empty where the trial has no ground truth, the verdicts' words and posteriors."""
 
 
 def test_the_table_of_records_worked_by_hand(tmp_path) -> None:
@@ -102,12 +101,12 @@ def test_the_table_of_records_worked_by_hand(tmp_path) -> None:
     without = tmp_path / "without.csv"
     write_table(without, _hand_records(), NAMES, attribution=HAND_CELLS)
     assert without.read_text().splitlines() == [line.rsplit(",", 1)[0] for line in HAND_TABLE.splitlines()]
-    assert metrics_columns(NAMES)[-1] == "attribution_causal"
-    assert metrics_row(_hand_records()[1], NAMES, recorded=True)[-4:] == ["2", "", "", ""]
+    assert metrics_columns(NAMES)[-1] == "p_user_causal"
+    assert metrics_row(_hand_records()[1], NAMES, recorded=True)[-6:] == ["2", "", "", "", "", ""]
 
 
 def test_the_typed_rows_of_records_worked_by_hand() -> None:
-    first, second, third = (trial_row(r, NAMES, HAND_CELLS.cells(r.trial), recorded=True) for r in _hand_records())
+    first, second, third = (trial_row(r, NAMES, form_pair(HAND_CELLS, r.trial), recorded=True) for r in _hand_records())
     assert first == {
         "trial": 1,
         "target": "left hand",
@@ -123,7 +122,9 @@ def test_the_typed_rows_of_records_worked_by_hand() -> None:
         "lapse_kind": None,
         "steps": 1,
         "attribution": "decoder",
-        "attribution_causal": "user",
+        "attribution_causal": "undetermined",
+        "p_user": 0.2,
+        "p_user_causal": float(PRIOR),
         "recorded_success": True,
     }
     assert {k: second[k] for k in ("td_error", "q_left hand", 'q_say "b"', "n_centers", "lapse", "lapse_kind")} == {
@@ -135,16 +136,25 @@ def test_the_typed_rows_of_records_worked_by_hand() -> None:
         "lapse_kind": "wrong_target",
     }
     assert (second["attribution"], second["attribution_causal"], second["steps"]) == (None, None, 2)
+    assert (second["p_user"], second["p_user_causal"]) == (None, None)
     assert second["recorded_success"] is None and "recorded_success" not in trial_row(
-        _hand_records()[0], NAMES, ("", "")
+        _hand_records()[0], NAMES, (None, None)
     )
     assert (third["lapse"], third["n_centers"], third["recorded_success"]) == (False, 0, False)
+    assert (third["attribution"], third["attribution_causal"], third["p_user"], third["p_user_causal"]) == (
+        "user",
+        None,
+        0.75,
+        None,
+    )
     for row in (first, second, third):
         assert [type(row[k]) for k in ("trial", "reward", "success", "steps")] == [int, float, bool, int]
 
 
 def _old_metrics_row(record: TrialRecord, names, *, recorded: bool, attribution: tuple[str, str]) -> list[str]:
-    """The metrics row as ``app.experiment.metrics`` wrote it before the schema (kept here as the oracle)."""
+    """The metrics row as ``app.experiment.metrics`` wrote it before the schema (kept here as the oracle), with the
+    verdicts and posteriors the schema has since gained (``attribution``: the four cells, worked out by
+    ``conftest.verdict_cells``)."""
 
     def number(value: float) -> str:
         return "" if math.isnan(value) else repr(float(value))
@@ -177,7 +187,8 @@ def _old_table(session: Session, *, recorded: bool) -> bytes:
     writer = csv.writer(out, lineterminator="\n")
     writer.writerow(metrics_columns(names, recorded=recorded))
     for record in session.trials:
-        writer.writerow(_old_metrics_row(record, names, recorded=recorded, attribution=attribution.cells(record.trial)))
+        cells = verdict_cells(attribution, record.trial)
+        writer.writerow(_old_metrics_row(record, names, recorded=recorded, attribution=cells))
     return out.getvalue().encode()
 
 
@@ -226,8 +237,9 @@ def test_the_table_of_sessions_is_the_old_writer_s_bytes_and_reads_back(tmp_path
         else:
             assert series.lapse is None
         attribution = attribute_session(session)
-        assert series.attribution == tuple(attribution.labels("hindsight"))
-        assert series.attribution_causal == tuple(attribution.labels("causal"))
+        cells = [verdict_cells(attribution, r.trial) for r in session.trials]
+        assert series.attribution == tuple(c[0] for c in cells)
+        assert series.attribution_causal == tuple(c[1] for c in cells)
 
 
 def test_the_typed_rows_are_the_table_s_cells(tmp_path) -> None:
@@ -259,7 +271,7 @@ def test_the_typed_rows_are_the_table_s_cells(tmp_path) -> None:
         ("q_left hand", "x", r"row 2, column 'q_left hand': 'x' is not a number"),
         ("target", "up", r"row 2: target 'up' is none of the actions"),
         ("lapse", "2", r"column 'lapse' must hold 0, 1 or nothing"),
-        ("attribution", "me", r"column 'attribution' holds \['me'\]; expected user, decoder or ''"),
+        ("attribution", "me", r"column 'attribution' holds \['me'\]; expected user, decoder, undetermined or ''"),
     ],
 )
 def test_a_bad_cell_is_one_line_naming_it(tmp_path, column: str, cell: str, message: str) -> None:
@@ -292,14 +304,14 @@ def test_trials_parquet_types_the_union_of_the_runs_columns(tmp_path) -> None:
         ("source", text), ("condition", text), ("seed", i64), ("trial", i64), ("target", text), ("action", text),
         ("reward", f64), ("success", flag), ("td_error", f64), *((f"q_{a}", f64) for a in q), ("kernel_size", f64),
         ("n_centers", i64), ("lapse", flag), ("lapse_kind", text), ("steps", i64), ("attribution", text),
-        ("attribution_causal", text), ("recorded_success", flag),
+        ("attribution_causal", text), ("p_user", f64), ("p_user_causal", f64), ("recorded_success", flag),
     ]  # fmt: skip
     assert [(f.name, f.type) for f in table.schema] == expected
     recorded = table.column("recorded_success").to_pylist()
     assert recorded[:41] == [None] * 41 and recorded[41:] == [t.recorded_success for t in sessions[name].trials]
     assert table.column("q_left hand").to_pylist()[:25] == [None] * 25
     assert table.column("q_left").to_pylist()[25:41] == [None] * 16
-    assert trials_table(results[:2]).column_names[-1] == "attribution_causal"  # no recorded outcomes: no column
+    assert trials_table(results[:2]).column_names[-1] == "p_user_causal"  # no recorded outcomes: no column
 
 
 def test_the_readme_lists_the_schema_s_columns() -> None:

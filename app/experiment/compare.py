@@ -24,6 +24,7 @@ import numpy as np
 from app.analysis.attribution import SessionAttribution
 from app.analysis.projection import AnalysisFrame
 from app.experiment.records import Session
+from app.experiment.verdicts import count_verdicts
 from decoder import DECODERS
 
 __all__ = [
@@ -91,6 +92,8 @@ class SummaryRow:
     """Failed trials attributed to the user (hindsight)."""
     decoder_failures: int
     """Failed trials attributed to the decoder (hindsight)."""
+    undetermined_failures: int
+    """Failed trials whose hindsight verdict is undetermined (``app.experiment.verdicts``)."""
     trials_to_80: int | None
     """``trials_to_success`` of the session (None: never reached)."""
 
@@ -119,15 +122,16 @@ class DecoderRun:
 
     def summary(self) -> SummaryRow:
         records = self.session.trials
-        user, decoder = self.attribution.counts("hindsight")
+        counts = count_verdicts(self.attribution.hindsight)
         return SummaryRow(
             decoder=self.name,
             label=self.label,
             reinforcement=self.reinforcement,
             n_trials=len(records),
             successes=sum(r.success for r in records),
-            user_failures=user,
-            decoder_failures=decoder,
+            user_failures=counts.user,
+            decoder_failures=counts.decoder,
+            undetermined_failures=counts.undetermined,
             trials_to_80=trials_to_success([r.success for r in records]),
         )
 
@@ -150,13 +154,15 @@ class Comparison:
 
     def table(self) -> str:
         """The summary as fixed-width text (the CLI prints it)."""
-        header = f"{'decoder':<26} {'success':>12} {'user fail':>9} {'dec. fail':>9} {'trials to 80%':>13}"
+        header = (
+            f"{'decoder':<26} {'success':>12} {'user fail':>9} {'dec. fail':>9} {'undet.':>6} {'trials to 80%':>13}"
+        )
         lines = [header]
         for row in self.rows():
             reach = "-" if row.trials_to_80 is None else str(row.trials_to_80)
             lines.append(
                 f"{row.label:<26} {f'{row.successes}/{row.n_trials} {row.success_rate:.0%}':>12} "
-                f"{row.user_failures:>9} {row.decoder_failures:>9} {reach:>13}"
+                f"{row.user_failures:>9} {row.decoder_failures:>9} {row.undetermined_failures:>6} {reach:>13}"
             )
         return "\n".join(lines)
 

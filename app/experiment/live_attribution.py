@@ -10,14 +10,15 @@ import math
 import numpy as np
 
 from app.analysis.attribution import (
-    USER,
     CausalAttributor,
     SessionAttribution,
+    TrialAttribution,
     attribute_failures,
     separability,
     session_arrays,
 )
 from app.experiment.records import NO_GROUND_TRUTH, AttributionSnapshot, Session, TrialLabel, TrialRecord
+from app.experiment.verdicts import UNDETERMINED_RULE, Verdict, count_verdicts, label_of, verdict_of
 
 __all__ = ["SEPARABILITY_WINDOW_TRIALS", "LiveAttribution", "summary_markdown"]
 
@@ -31,16 +32,16 @@ class LiveAttribution:
 
     def __init__(self) -> None:
         self._attributor = CausalAttributor()
-        self.causal: dict[int, object] = {}
+        self.causal: dict[int, TrialAttribution] = {}
         self._labels: list[TrialLabel] = []
-        self._confidence: list[float] = []  # per trial: the attribution's confidence (1 on success)
+        self._confidence: list[float] = []  # per trial: the verdict's confidence (1 on success, 0 undetermined)
         self._states: list[np.ndarray] = []
         self._targets: list[int] = []
         self._successes = 0
         self._separability = math.nan
 
-    def observe(self, record: TrialRecord) -> str | None:
-        """The trial's causal label ("user" / "decoder"), or None when it succeeded."""
+    def observe(self, record: TrialRecord) -> TrialAttribution | None:
+        """The trial's causal attribution, or None when it succeeded."""
         result = self._attributor.observe(
             record.state, target=record.target, success=record.success, trial=record.trial
         )
@@ -52,9 +53,10 @@ class LiveAttribution:
             self._confidence.append(1.0)
             return None
         self.causal[record.trial] = result
-        self._labels.append(TrialLabel.USER if result.attribution == USER else TrialLabel.DECODER)
-        self._confidence.append(result.confidence if result.determined else 0.0)
-        return result.attribution
+        self._labels.append(label_of(result))
+        confidence = verdict_of(result).confidence
+        self._confidence.append(0.0 if math.isnan(confidence) else confidence)
+        return result
 
     def live(self, *, with_separability: bool) -> AttributionSnapshot:
         """What the recording shows at this trial: labels of every trial so far and the series' values."""
@@ -62,8 +64,11 @@ class LiveAttribution:
             window = slice(-SEPARABILITY_WINDOW_TRIALS, None)
             self._separability = separability(np.stack(self._states[window]), np.asarray(self._targets[window]))
         labels = np.asarray(self._labels, dtype=np.int8)
-        user, decoder = int(np.sum(labels == TrialLabel.USER)), int(np.sum(labels == TrialLabel.DECODER))
-        judged = self._successes + decoder
+        counts = np.bincount(labels, minlength=len(TrialLabel))
+        user, decoder, undetermined = (
+            int(counts[k]) for k in (TrialLabel.USER, TrialLabel.DECODER, TrialLabel.UNDETERMINED)
+        )
+        judged = self._successes + decoder + undetermined  # the trials not blamed on the user
         return AttributionSnapshot(
             labels=labels,
             confidence=np.asarray(self._confidence, dtype=np.float64),
@@ -71,6 +76,7 @@ class LiveAttribution:
             decoder_failures=decoder,
             decoder_success=self._successes / judged if judged else math.nan,
             separability=self._separability,
+            undetermined_failures=undetermined,
         )
 
     def session_attribution(self, session: Session) -> SessionAttribution:
@@ -85,6 +91,14 @@ class LiveAttribution:
         return SessionAttribution(trials=numbers, hindsight={}, causal=dict(self.causal))
 
 
+def _verdict_cell(found: TrialAttribution | None) -> str:
+    """A summary cell: the trial's verdict (``app.experiment.verdicts``) and its confidence, "" when not judged."""
+    verdict = verdict_of(found)
+    if verdict.word in (Verdict.SUCCESS, Verdict.UNDETERMINED):
+        return str(verdict.word)
+    return f"{verdict.word} ({verdict.confidence:.2f})"
+
+
 def summary_markdown(session: Session, attribution: SessionAttribution) -> str:
     """The recording's closing text: outcome, and who failed (hindsight and causal, and the ground truth)."""
     n = len(session.trials)
@@ -93,33 +107,19 @@ def summary_markdown(session: Session, attribution: SessionAttribution) -> str:
     for record in session.trials:
         if record.success:
             continue
-        cells = []
-        for form in (attribution.hindsight, attribution.causal):
-            judged = form.get(record.trial)
-            if judged is None:
-                cells.append("")
-            elif not judged.determined:  # too few reference states: no verdict (the table says decoder)
-                cells.append("undetermined")
-            else:
-                cells.append(f"{judged.attribution} ({judged.confidence:.2f})")
+        cells = [_verdict_cell(form.get(record.trial)) for form in (attribution.hindsight, attribution.causal)]
         truth = "" if record.lapse_kind == NO_GROUND_TRUTH else ("lapse" if record.lapse else "engaged")
         rows.append(f"| {record.trial} | {session.target_labels[record.target]} | {cells[0]} | {cells[1]} | {truth} |")
-    (user_h, decoder_h), (user_c, decoder_c) = attribution.counts("hindsight"), attribution.counts("causal")
-    undetermined = {
-        form: sum(not a.determined for a in attribution.of(form).values()) for form in ("hindsight", "causal")
-    }
-
-    def undecided(form: str) -> str:
-        n_und = undetermined[form]
-        return f" ({n_und} of them undetermined: too few reference states yet)" if n_und else ""
+    hindsight, causal = count_verdicts(attribution.hindsight), count_verdicts(attribution.causal)
 
     return "\n".join(
         [
             f"# Summary: {session.scenario.name}, seed {session.seed}",
             "",
             f"- **Success**: {wins}/{n} ({wins / n:.0%}); {n - wins} failed trials.",
-            f"- **Who failed** (hindsight): the user {user_h}, the decoder {decoder_h}{undecided('hindsight')}; "
-            f"causal (live): the user {user_c}, the decoder {decoder_c}{undecided('causal')}.",
+            f"- **Who failed** (hindsight): the user {hindsight.user}, the decoder {hindsight.decoder}, "
+            f"undetermined {hindsight.undetermined}; causal (live): the user {causal.user}, the decoder "
+            f"{causal.decoder}, undetermined {causal.undetermined} ({UNDETERMINED_RULE}).",
             f"- **Decoder**: {session.decoder.status()}.",
             "",
             "| trial | target | hindsight (confidence) | causal (confidence) | ground truth |",

@@ -14,6 +14,7 @@ from app.analysis.attribution import attribute_session
 from app.experiment import table
 from app.experiment.outputs import atomic_text
 from app.experiment.records import Session, TrialRecord
+from app.experiment.verdicts import form_pair
 
 
 # ---------------------------------------------------------------- metrics
@@ -28,10 +29,11 @@ def metrics_row(
     action_names: tuple[str, ...],
     *,
     recorded: bool = False,
-    attribution: tuple[str, str] = ("", ""),
+    attribution: table.Attributions = table.NO_ATTRIBUTION,
 ) -> list[str]:
-    """One row's cells (``app.experiment.table.text_row``); ``attribution`` = (hindsight, causal) labels of a failed
-    trial (``app.analysis.attribution``), else empty."""
+    """One row's cells (``app.experiment.table.text_row``); ``attribution`` = (hindsight, causal)
+    ``TrialAttribution`` of a failed trial (``app.analysis.attribution``; None: a success, or a form not computed),
+    whose verdict and p_user the row's attribution cells hold (``app.experiment.verdicts``)."""
     return table.text_row(record, action_names, recorded=recorded, attribution=attribution)
 
 
@@ -61,6 +63,6 @@ def write_table(
         writer = csv.writer(handle, lineterminator="\n")
         writer.writerow(metrics_columns(action_names, recorded=recorded))
         writer.writerows(
-            metrics_row(record, action_names, recorded=recorded, attribution=attribution.cells(record.trial))
+            metrics_row(record, action_names, recorded=recorded, attribution=form_pair(attribution, record.trial))
             for record in records
         )

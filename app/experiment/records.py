@@ -35,14 +35,17 @@ NO_GROUND_TRUTH = LapseKind.NO_GROUND_TRUTH
 
 
 class TrialLabel(IntEnum):
-    """Who failed a trial, as a small integer per trial (the recording's rings): 0 success, 1 user, 2 decoder."""
+    """Who failed a trial, as a small integer per trial (the recording's rings): 0 success, 1 user, 2 decoder,
+    3 undetermined (``app.experiment.verdicts.label_of``: the table's word of the trial)."""
 
     SUCCESS = 0
     """The trial succeeded: nobody to blame."""
     USER = 1
     """Failed, called the user's (``app.analysis.attribution.USER``)."""
     DECODER = 2
-    """Failed, called the decoder's (``app.analysis.attribution.DECODER``), undetermined ones included."""
+    """Failed, called the decoder's (``app.analysis.attribution.DECODER``)."""
+    UNDETERMINED = 3
+    """Failed, and too little data or a posterior too near 0.5 to say whose (``app.experiment.verdicts``)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -52,13 +55,17 @@ class AttributionSnapshot:
     labels: np.ndarray
     """(trials so far,) int8 ``TrialLabel`` of every trial of the session up to this one."""
     confidence: np.ndarray
-    """(trials so far,) float64 confidence of each trial's attribution (1 on a success, 0 when undetermined)."""
+    """(trials so far,) float64 confidence of each trial's verdict (``TrialVerdict.confidence``; 1 on a success,
+    0 when undetermined)."""
     user_failures: int
     """Failed trials called the user's so far."""
     decoder_failures: int
     """Failed trials called the decoder's so far."""
+    undetermined_failures: int
+    """Failed trials whose verdict is undetermined so far."""
     decoder_success: float
-    """Successes / (successes + decoder failures): the decoder's own performance (NaN before any)."""
+    """Successes / (successes + failures not blamed on the user): the decoder's own performance (NaN before any)."""
+
     separability: float
     """Cross-validated separability of the states by target (NaN until computed)."""
 

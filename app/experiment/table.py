@@ -20,7 +20,9 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from app.analysis.attribution import TrialAttribution
 from app.experiment.records import NO_GROUND_TRUTH, TrialRecord
+from app.experiment.verdicts import verdict_of
 
 ACTION = "{action}"
 """The placeholder of a per-action column's name (``q_{action}``)."""
@@ -102,9 +104,14 @@ TEXT = Kind(
     empty="",
 )
 
-Reader = Callable[[TrialRecord, Sequence[str], tuple[str, str]], Any]
-"""How a column's value is read: (record, action names, (hindsight, causal) attribution cells) -> value (a
-per-action column: one value per action)."""
+Attributions = tuple[TrialAttribution | None, TrialAttribution | None]
+"""A trial's (hindsight, causal) attribution; None for a success or a form that was not computed."""
+NO_ATTRIBUTION: Attributions = (None, None)
+
+Reader = Callable[[TrialRecord, Sequence[str], Attributions], Any]
+"""How a column's value is read: (record, action names, (hindsight, causal) attribution) -> value (a per-action
+column: one value per action). The attribution columns read it through ``app.experiment.verdicts.verdict_of``, the
+one verdict the recording, the report and compare also print."""
 
 
 @dataclass(frozen=True)
@@ -172,8 +179,30 @@ COLUMNS: tuple[Column, ...] = (
     Column("lapse", FLAG, lambda r, n, c: r.lapse if _known(r) else None, "ground truth (empty: none known)"),
     Column("lapse_kind", TEXT, lambda r, n, c: r.lapse_kind, "none, wrong_target or baseline (empty: none known)"),
     Column("steps", INT, lambda r, n, c: r.steps, "steps the trial took", empty=False),
-    Column("attribution", TEXT, lambda r, n, c: c[0], "who failed, in hindsight: user or decoder (empty: success)"),
-    Column("attribution_causal", TEXT, lambda r, n, c: c[1], "who failed, as known at the trial (empty: success)"),
+    Column(
+        "attribution",
+        TEXT,
+        lambda r, n, c: verdict_of(c[0]).word,
+        "who failed, in hindsight: user, decoder or undetermined (empty: success)",
+    ),
+    Column(
+        "attribution_causal",
+        TEXT,
+        lambda r, n, c: verdict_of(c[1]).word,
+        "who failed, as known at the trial: user, decoder or undetermined (empty: success)",
+    ),
+    Column(
+        "p_user",
+        FLOAT,
+        lambda r, n, c: verdict_of(c[0]).p_user,
+        "posterior that the failure is the user's, in hindsight (empty: success, or not computed)",
+    ),
+    Column(
+        "p_user_causal",
+        FLOAT,
+        lambda r, n, c: verdict_of(c[1]).p_user,
+        "the same posterior, as known at the trial (empty: success, or not computed)",
+    ),
     Column(
         "recorded_success",
         FLAG,
@@ -206,7 +235,7 @@ def text_row(
     action_names: Sequence[str],
     *,
     recorded: bool = False,
-    attribution: tuple[str, str] = ("", ""),
+    attribution: Attributions = NO_ATTRIBUTION,
 ) -> list[str]:
     """A trial's CSV cells, in the header's order."""
     row: list[str] = []
@@ -224,7 +253,7 @@ def typed_row(
     action_names: Sequence[str],
     *,
     recorded: bool = False,
-    attribution: tuple[str, str] = ("", ""),
+    attribution: Attributions = NO_ATTRIBUTION,
 ) -> dict[str, Any]:
     """A trial's typed cells by column name (numbers as numbers, flags as booleans, empty cells as None)."""
     row: dict[str, Any] = {}

@@ -41,6 +41,8 @@ from app.experiment.epochs import (
 from app.experiment.metrics import metrics_columns, metrics_row
 from app.experiment.outputs import LeftoverGuard, OutputError, atomic_text, commit, discard, make_temp
 from app.experiment.replay import replay_scenario
+from app.experiment.table import NO_ATTRIBUTION, Attributions
+from app.experiment.verdicts import form_pair
 from app.runs.describe import describe_epochs
 from app.runs.observers import FrameObserver, ProgressObserver
 from app.runs.options import RunOptions
@@ -89,14 +91,15 @@ def _number(value: float) -> str:
 
 
 class EpochTable:
-    """The metrics table of a multi-epoch replay; with ``attribute``, each run's last epoch is buffered and its
-    rows written with who failed (that epoch's training trials judged as one session)."""
+    """The metrics table of a multi-epoch replay. ``attribute`` (``EpochPlan.attribution``) says which epochs'
+    training trials are buffered and written with who failed (each epoch's training trials judged as one session):
+    "last-epoch" each run's last, "every-epoch" every one, "none" none."""
 
     def __init__(
-        self, path: Path, action_names: tuple[str, ...], *, recorded: bool, attribute: bool, guard: LeftoverGuard
+        self, path: Path, action_names: tuple[str, ...], *, recorded: bool, attribute: str, guard: LeftoverGuard
     ) -> None:
         self.path, self.names, self.recorded, self.attribute = path, action_names, recorded, attribute
-        self.last_epoch: list[EpochTrial] = []
+        self.last_epoch: list[EpochTrial] = []  # the training trials of the epoch to attribute, until it ends
         self.guard = guard
         with hold_signals():  # a Ctrl-C between making the file and listing it would leave it behind
             self.temp = make_temp(path)
@@ -105,21 +108,24 @@ class EpochTable:
         self._writer = csv.writer(self._file, lineterminator="\n")
         self._writer.writerow([*EPOCH_COLUMNS, *metrics_columns(action_names, recorded=recorded)])
 
-    def _write(self, record: EpochTrial, attribution: tuple[str, str] = ("", "")) -> None:
+    def _write(self, record: EpochTrial, attribution: Attributions = NO_ATTRIBUTION) -> None:
         cells = metrics_row(record, self.names, recorded=self.recorded, attribution=attribution)
         self._writer.writerow([str(record.run), str(record.epoch), record.split, str(record.file_trial), *cells])
 
+    def _attributed(self, *, last_epoch: bool) -> bool:
+        return self.attribute == "every-epoch" or (self.attribute == "last-epoch" and last_epoch)
+
     def observe(self, item: EpochTrial, *, last_epoch: bool) -> None:
-        if self.attribute and last_epoch:
+        if self._attributed(last_epoch=last_epoch):
             self.last_epoch.append(item)
         else:
             self._write(item)
 
     def epoch_end(self, end: EpochEnd) -> None:
-        if end.last and self.last_epoch:
+        if self._attributed(last_epoch=end.last) and self.last_epoch:
             who = _attribute_epoch(self.last_epoch)
             for record in self.last_epoch:
-                self._write(record, who.cells(record.trial))
+                self._write(record, form_pair(who, record.trial))
             self.last_epoch.clear()
         for record in end.test_trials:
             self._write(record)
@@ -283,10 +289,9 @@ def run_epochs(
     try:
         if options.metrics is not None:
             recorded = recording.outcomes is not None
-            attribute = plan.attribution == "last-epoch"
             assert guard is not None
             table = EpochTable(
-                options.metrics, recording.action_names, recorded=recorded, attribute=attribute, guard=guard
+                options.metrics, recording.action_names, recorded=recorded, attribute=plan.attribution, guard=guard
             )
         with StopOnSignal() as stop:
             for item in loop:

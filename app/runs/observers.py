@@ -35,7 +35,7 @@ from app.runs.options import RunOptions
 from app.runs.plan import LIGHT_MOTION_STRIDE, OutputPlan, commit_recording
 
 if TYPE_CHECKING:
-    from app.analysis.attribution import SessionAttribution
+    from app.analysis.attribution import SessionAttribution, TrialAttribution
     from app.analysis.projection import AnalysisFrame, ProjectionTracker
     from app.viz.recorder import RecorderProcess
     from decoder import Decoder
@@ -96,15 +96,15 @@ class Observer:
 class AttributionObserver(Observer):
     """Who failed, as the session goes (``LiveAttribution``: the causal form of each failed trial), then both forms.
 
-    ``causal`` is the current trial's causal label ("user" / "decoder", "" on a success), for a table that is
-    written as the session goes."""
+    ``causal`` is the current trial's causal attribution (None on a success), for a table that is written as the
+    session goes."""
 
     def __init__(self) -> None:
         self.who = LiveAttribution()
-        self.causal = ""
+        self.causal: TrialAttribution | None = None
 
     def observe(self, step: Step) -> None:
-        self.causal = self.who.observe(step.record) or ""
+        self.causal = self.who.observe(step.record)
 
     def snapshot(self, *, with_separability: bool) -> Any:
         """What the recording shows of who failed at this trial (``AttributionSnapshot``)."""
@@ -279,7 +279,7 @@ class GrowingTableObserver(Observer):
 
     def observe(self, step: Step) -> None:
         self.records.append(step.record)
-        self._writer.writerow(metrics_row(step.record, self.action_names, attribution=("", self.attribution.causal)))
+        self._writer.writerow(metrics_row(step.record, self.action_names, attribution=(None, self.attribution.causal)))
         self._file.flush()
 
     def finish(self, ending: Ending) -> str | None:

@@ -23,7 +23,8 @@ import torch
 from app.analysis.attribution import SessionAttribution, attribute_session, score_attributions
 from app.experiment.loop import SessionCache
 from app.experiment.records import NO_GROUND_TRUTH, Session, TrialRecord
-from app.experiment.table import typed_row
+from app.experiment.table import Attributions, typed_row
+from app.experiment.verdicts import form_pair
 from app.recordings import NWBOptions, ReadOptions, RecordedSession, load_recording
 from app.runs.pipeline import drive
 from app.runs.sources import ReplaySource, ScenarioSource, Source
@@ -55,10 +56,11 @@ def _count(value: int | None) -> int | None:
 
 
 def trial_row(
-    record: TrialRecord, action_names: Sequence[str], cells: tuple[str, str], *, recorded: bool = False
+    record: TrialRecord, action_names: Sequence[str], cells: Attributions, *, recorded: bool = False
 ) -> dict[str, Any]:
     """The metrics table's row of a trial (``app.experiment.table.typed_row``): numbers as numbers, 0/1 as
-    booleans, empty cells as None; ``recorded`` adds ``recorded_success``."""
+    booleans, empty cells as None; ``cells``: its (hindsight, causal) attribution; ``recorded`` adds
+    ``recorded_success``."""
     return typed_row(record, action_names, recorded=recorded, attribution=cells)
 
 
@@ -69,7 +71,9 @@ def session_rows(
     pipeline's, computed here when not given)."""
     attribution = attribute_session(session) if attribution is None else attribution
     recorded = any(r.recorded_success is not None for r in session.trials)
-    trials = [trial_row(r, session.action_names, attribution.cells(r.trial), recorded=recorded) for r in session.trials]
+    trials = [
+        trial_row(r, session.action_names, form_pair(attribution, r.trial), recorded=recorded) for r in session.trials
+    ]
     n = len(trials)
     successes = sum(row["success"] for row in trials)
     known = all(r.lapse_kind != NO_GROUND_TRUTH for r in session.trials)

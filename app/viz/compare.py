@@ -33,6 +33,7 @@ from matplotlib.figure import Figure
 from app.analysis.projection import AnalysisFrame, Marker
 from app.experiment.compare import SUCCESS_WINDOW_TRIALS, Comparison, DecoderRun
 from app.experiment.outputs import atomic_text
+from app.experiment.verdicts import UNDETERMINED_RULE
 from app.viz import styles
 from app.viz.paths import TRIAL, part
 from app.viz.recorder import Stream
@@ -94,7 +95,7 @@ def summary_markdown(comparison: Comparison) -> str:
         rows.append(
             f"| {row.label} | {'yes' if row.reinforcement else '**no** (told the true targets)'} | "
             f"{row.successes}/{row.n_trials} ({row.success_rate:.0%}) | {row.user_failures} | "
-            f"{row.decoder_failures} | {reach} |"
+            f"{row.decoder_failures} | {row.undetermined_failures} | {reach} |"
         )
     return "\n".join(
         [
@@ -102,12 +103,13 @@ def summary_markdown(comparison: Comparison) -> str:
             "",
             f"How: {comparison.handling()}.",
             "",
-            "| decoder | reinforcement learner | success | failures: user | failures: decoder | "
+            "| decoder | reinforcement learner | success | failures: user | failures: decoder | undetermined | "
             f"trials to 80% (last {SUCCESS_WINDOW_TRIALS}) |",
-            "|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|",
             *rows,
             "",
-            "Failures are attributed in hindsight (app.analysis.attribution). One pass over the trials.",
+            f"Failures are attributed in hindsight (app.analysis.attribution); {UNDETERMINED_RULE}. One pass over the "
+            "trials.",
         ]
     )
 
@@ -295,6 +297,7 @@ def write_figures(comparison: Comparison, out_dir: Path) -> list[Path]:
                 "successes",
                 "user_failures",
                 "decoder_failures",
+                "undetermined_failures",
                 "trials_to_80",
             ]
         )
@@ -308,6 +311,7 @@ def write_figures(comparison: Comparison, out_dir: Path) -> list[Path]:
                     row.successes,
                     row.user_failures,
                     row.decoder_failures,
+                    row.undetermined_failures,
                     "" if row.trials_to_80 is None else row.trials_to_80,
                 ]
             )

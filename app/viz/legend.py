@@ -16,6 +16,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from app.analysis.projection import AXIS_NAMES
+from app.experiment.verdicts import UNDETERMINED_RULE
 from app.viz import styles
 
 COLUMN = 12.0
@@ -135,7 +136,7 @@ def _marker_rows() -> list[LegendRow]:
     halos = LegendRow(
         "markers",
         ((1, 2), (1, 3), (1, 4)),
-        ("failed: the user (causal)", "failed: the decoder", "failed: uncertain who"),
+        ("failed: the user (causal)", "failed: the decoder", "failed: undetermined"),
         (("markers/halos", lambda at: rr.Points2D(at, radii=[-styles.ATTRIBUTION.size_points], colors=halo_colors)),),
     )
     lapse = LegendRow(
@@ -236,9 +237,9 @@ def reading_guide(target_labels: Sequence[str], action_names: Sequence[str], pro
 - **Policy** (Fig. 3): argmax over actions, each region in its action's colour.
 - **Markers** on every plane: outlined discs are the states of successful trials, by target; {missed}.
   A **halo** behind a failure says whom the causal attribution (data up to that trial) blames: orange = the
-  user (the subject was not separable), blue = the decoder; grey = uncertain (confidence below
-  {styles.CONFIDENT:.1f}, or too few states to judge). A **black centre dot** marks a ground-truth lapse of the
-  simulated subject. The **black-and-white ring** is the selected trial.
+  user (the subject was not separable), blue = the decoder; grey = {UNDETERMINED_RULE}.
+  A **black centre dot** marks a ground-truth lapse of the simulated subject. The **black-and-white ring** is the
+  selected trial.
 - Until three states exist the planes show why they are empty.
 - **Series** (Fig. 2): success index (+1 reached / -1 missed, dots), running success rate (line), TD error, Q
   values of the decoded state by action; lapses (ground truth) as asterisks; session events (a reorganization)

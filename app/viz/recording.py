@@ -38,10 +38,11 @@ import numpy as np
 import rerun as rr
 import rerun.urdf as rru
 
-from app.analysis.attribution import DECODER, USER, separability
+from app.analysis.attribution import separability
 from app.analysis.projection import AXIS_NAMES, AnalysisFrame
 from app.experiment.records import ArmScene, AttributionSnapshot, TrialLabel, TrialRecord
 from app.experiment.scenarios import Scenario
+from app.experiment.verdicts import word_of
 from app.viz import styles
 from app.viz.legend import left_aligned, log_legend, reading_guide
 from app.viz.paths import TIME, TRIAL, part
@@ -576,13 +577,12 @@ class SessionRecorder:
         )
 
     def _log_attribution_halos(self, attribution: AttributionSnapshot, pixels: np.ndarray) -> None:
-        """A halo behind each failure in the colour of whom its causal attribution blames, by its confidence."""
+        """A halo behind each failure in the colour of its causal verdict (``app.experiment.verdicts``)."""
         labels = np.asarray(attribution.labels)
-        confidence = np.asarray(attribution.confidence, dtype=np.float64)
         chosen = np.flatnonzero(labels != TrialLabel.SUCCESS)
         colors = [
             styles.with_alpha(
-                styles.attribution_color(USER if labels[i] == TrialLabel.USER else DECODER, float(confidence[i])),
+                styles.verdict_color(word_of(labels[i])),
                 styles.HALO_ALPHA,
             )
             for i in chosen

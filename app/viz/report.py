@@ -39,9 +39,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
 from app.analysis.attribution import (
-    DECODER,
     FORMS,
-    USER,
     PerformanceSeries,
     SessionAttribution,
     TrialAttribution,
@@ -53,6 +51,7 @@ from app.analysis.projection import AXIS_NAMES, TARGET_A, TARGET_B, AnalysisFram
 from app.experiment.outputs import atomic_path
 from app.experiment.records import NO_GROUND_TRUTH
 from app.experiment.table import ACTION, COLUMN, CellError, actions_of
+from app.experiment.verdicts import GLYPHS, UNDETERMINED_RULE, Verdict, verdict_of, verdict_words
 from app.viz import styles
 
 __all__ = [
@@ -66,7 +65,8 @@ __all__ = [
     "summary_table",
 ]
 
-_ATTRIBUTION_COLORS = {USER: styles.hex_color(styles.USER), DECODER: styles.hex_color(styles.DECODER)}
+_VERDICT_COLORS = {word: styles.hex_color(styles.verdict_color(word)) for word in GLYPHS}
+_FAILED = tuple(GLYPHS)  # the verdicts of a failure: user, decoder, undetermined
 _OUTLINE = [patheffects.withStroke(linewidth=2.0, foreground="white")]  # labels stay legible on any Q colour
 _PROJECTION_NAMES = {"pca": "PCA", "kernel_pca": "kernel PCA", "lda": "LDA"}
 FIGURE3_NEEDS_SESSION = (
@@ -102,9 +102,10 @@ class TrialSeries:
     lapse: np.ndarray | None = None
     """(n,) ground-truth lapse, when known."""
     attribution: tuple[str, ...] | None = None
-    """Per trial hindsight attribution ("user", "decoder", "" on success), when known."""
+    """Per trial hindsight verdict ("user", "decoder", "undetermined", "" on success: ``app.experiment.verdicts``),
+    when known."""
     attribution_causal: tuple[str, ...] | None = None
-    """Per trial causal attribution, when known."""
+    """Per trial causal verdict, when known."""
 
     @property
     def n_trials(self) -> int:
@@ -129,8 +130,8 @@ def series_from_session(session: Any, attribution: SessionAttribution | None = N
         lapse=None
         if any(r.lapse_kind == NO_GROUND_TRUTH for r in records)
         else np.array([r.lapse for r in records], dtype=bool),
-        attribution=tuple(attribution.labels("hindsight")),
-        attribution_causal=tuple(attribution.labels("causal")),
+        attribution=verdict_words(attribution.hindsight, (r.trial for r in records)),
+        attribution_causal=verdict_words(attribution.causal, (r.trial for r in records)),
     )
 
 
@@ -220,9 +221,11 @@ def read_metrics(path: str | Path) -> TrialSeries:
         if column not in columns:
             return None
         values = tuple(row[column] for row in rows)
-        bad = sorted({v for v in values if v not in ("", USER, DECODER)})
+        bad = sorted({v for v in values if v not in {w.value for w in Verdict}})
         if bad:
-            raise ValueError(f"metrics table {path}: column {column!r} holds {bad}; expected user, decoder or ''")
+            raise ValueError(
+                f"metrics table {path}: column {column!r} holds {bad}; expected user, decoder, undetermined or ''"
+            )
         return values
 
     return TrialSeries(
@@ -249,7 +252,7 @@ def _title_and_legend(ax: Any, title: str) -> None:
 def figure2(series: TrialSeries, *, title: str | None = None) -> Figure:
     """The paper's Figure 2: success index (+1/-1), TD error and Q values per trial, stacked, one trial axis.
 
-    Failures in the top panel are coloured by their hindsight attribution when known (user / decoder).
+    Failures in the top panel are coloured by their hindsight verdict when known (user / decoder / undetermined).
     """
     fig = Figure(figsize=(7.5, 6.5), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
@@ -266,11 +269,11 @@ def figure2(series: TrialSeries, *, title: str | None = None) -> Figure:
     ax_success.plot(t, rate, color=styles.hex_color(styles.SUCCESS_RATE), linewidth=1.4, label="running success rate")
     failed = ~series.success
     if series.attribution is not None:
-        for label in (USER, DECODER):
-            chosen = failed & (np.asarray(series.attribution) == label)
+        for word in _FAILED:
+            chosen = failed & (np.asarray(series.attribution) == word)
             if chosen.any():
                 ax_success.scatter(
-                    t[chosen], index[chosen], s=26, color=_ATTRIBUTION_COLORS[label], zorder=3, label=f"failed: {label}"
+                    t[chosen], index[chosen], s=26, color=_VERDICT_COLORS[word], zorder=3, label=f"failed: {word}"
                 )
     else:
         ax_success.scatter(t[failed], index[failed], s=22, color="#c00000", zorder=3, label="failed")
@@ -335,12 +338,12 @@ def _draw_states(
             ax.scatter(points[chosen, 0], points[chosen, 1], edgecolors="black", linewidths=0.6, zorder=4, **style)
     if attribution:
         for i in np.flatnonzero(failed):
-            found = attribution.get(first_trial + int(i))
-            if found is not None:
+            word = verdict_of(attribution.get(first_trial + int(i))).word
+            if word in GLYPHS:
                 ax.annotate(
-                    "U" if found.is_user else "D", points[i], xytext=(4, 4), textcoords="offset points",
-                    fontsize=7, fontweight="bold", color=_ATTRIBUTION_COLORS[found.attribution], zorder=5,
-                    path_effects=_OUTLINE,
+                    GLYPHS[word], points[i], xytext=(4, 4), textcoords="offset points", fontsize=7,
+                    fontweight="bold", color=_VERDICT_COLORS[word], zorder=5, path_effects=_OUTLINE,
+                    gid=f"verdict-trial-{first_trial + int(i)}",
                 )  # fmt: skip
 
 
@@ -444,9 +447,11 @@ def figure3(
         or f"Fig. 3 at trial {frame.trial} ({_PROJECTION_NAMES[frame.projection]}): {frame.n_states} states, "
         + (f"{frame.n_centers} centres, h = {frame.kernel_size:.3g}, " if frame.n_centers is not None else "")
         + f"plane holds {variance:.0%} of the {kind}variance{separates}"
-        + ("; U/D = failure attributed to the user/decoder" if attribution else ""),
+        + ("; U / D / ? = failure attributed to the user / the decoder / undetermined" if attribution else ""),
         fontsize=10,
     )
+    if attribution:
+        fig.supxlabel(f"U / D / ? (hindsight): {UNDETERMINED_RULE}", fontsize=7)
     return fig
 
 
@@ -476,8 +481,8 @@ def summary_table(
     hindsight = np.asarray(series.attribution) if series.attribution is not None else None
     causal = np.asarray(series.attribution_causal) if series.attribution_causal is not None else None
     header = (
-        f"{'trials':>9} {'success':>9} {'lapses':>6} {'user':>5} {'dec':>4} {'user c':>6} {'dec c':>5} "
-        f"{'separable':>9} {'decoder ok':>10}"
+        f"{'trials':>9} {'success':>9} {'lapses':>6} {'user':>5} {'dec':>4} {'und':>4} {'user c':>6} {'dec c':>5} "
+        f"{'und c':>5} {'separable':>9} {'decoder ok':>10}"
     )
     lines = [f"{series.source}: {n} trials", header]
 
@@ -493,12 +498,13 @@ def summary_table(
             separable = "-" if math.isnan(value) else f"{value:.2f}"
         decoder_ok = "-"
         if hindsight is not None:
-            counted = ok | (hindsight[rows] == DECODER)
+            counted = ok | np.isin(hindsight[rows], (Verdict.DECODER, Verdict.UNDETERMINED))
             decoder_ok = f"{ok.sum() / counted.sum():.2f}" if counted.any() else "-"
         return (
-            f"{name:>9} {f'{int(ok.sum())}/{ok.size}':>9} {lapses:>6} {cell(hindsight, rows, USER):>5} "
-            f"{cell(hindsight, rows, DECODER):>4} {cell(causal, rows, USER):>6} {cell(causal, rows, DECODER):>5} "
-            f"{separable:>9} {decoder_ok:>10}"
+            f"{name:>9} {f'{int(ok.sum())}/{ok.size}':>9} {lapses:>6} {cell(hindsight, rows, Verdict.USER):>5} "
+            f"{cell(hindsight, rows, Verdict.DECODER):>4} {cell(hindsight, rows, Verdict.UNDETERMINED):>4} "
+            f"{cell(causal, rows, Verdict.USER):>6} {cell(causal, rows, Verdict.DECODER):>5} "
+            f"{cell(causal, rows, Verdict.UNDETERMINED):>5} {separable:>9} {decoder_ok:>10}"
         )
 
     for start in range(0, n, block_trials):
@@ -506,9 +512,9 @@ def summary_table(
         lines.append(row(f"{series.trial[start]}-{series.trial[stop - 1]}", slice(start, stop)))
     lines.append(row("all", slice(0, n)))
     lines.append(
-        "user/dec: failures attributed to the user/decoder in hindsight; 'c': causally (data up to the trial); "
-        "separable: cross-validated accuracy of the states so far against their targets; decoder ok: success "
-        "on the trials not blamed on the user"
+        "user/dec/und: failures attributed to the user / the decoder / undetermined in hindsight; 'c': causally "
+        "(data up to the trial); separable: cross-validated accuracy of the states so far against their targets; "
+        f"decoder ok: success on the trials not blamed on the user; {UNDETERMINED_RULE}"
     )
     if attribution is not None and series.lapse is not None:
         lapse = {int(t): bool(v) for t, v in zip(series.trial, series.lapse, strict=True)}

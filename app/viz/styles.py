@@ -10,7 +10,7 @@ of middle lightness so that it reads on the viewer's dark and light themes alike
 Marker styles follow the paper's Fig. 3 (red stars = missed A trials, green dots = missed B trials) and extend it:
 states of successful trials are outlined discs in their target's colour; with more than two targets every miss is
 a cross in its target's colour; a halo behind a failure says whom its causal attribution blames (orange = the
-user, blue = the decoder, grey = uncertain); a black centre dot marks a ground-truth lapse; the current trial is
+user, blue = the decoder, grey = undetermined); a black centre dot marks a ground-truth lapse; the current trial is
 a black-and-white ring.
 """
 
@@ -50,9 +50,7 @@ USER: RGB = (255, 140, 0)
 DECODER: RGB = (60, 130, 255)
 """A failure the attribution blames on the decoder (blue)."""
 UNCERTAIN: RGB = (150, 150, 150)
-"""A failure whose attribution is uncertain (confidence below ``CONFIDENT``): grey."""
-CONFIDENT = 0.6
-"""An attribution with a confidence below this is shown as uncertain."""
+"""A failure whose verdict is undetermined (``app.experiment.verdicts.UNDETERMINED_RULE``): grey."""
 OUTLINE: RGB = (15, 15, 15)
 """Outline of the state discs and of the current-trial ring (reads on every target colour and on the images)."""
 STATE_OUTLINE: RGB = (235, 235, 235)
@@ -112,7 +110,7 @@ STATE = MarkerStyle("disc", 3.0, "a state of a successful trial, in its target's
 MISSED_A = MarkerStyle("star", 9.0, "a missed A trial (the paper's red star)", "*")
 MISSED_B = MarkerStyle("dot", 5.0, "a missed B trial (the paper's green dot)", "o")
 MISSED_OTHER = MarkerStyle("cross", 5.0, "a missed trial, in its target's colour (more than two targets)", "X")
-ATTRIBUTION = MarkerStyle("halo", 10.0, "who failed (causal): orange = user, blue = decoder, grey = uncertain", "o")
+ATTRIBUTION = MarkerStyle("halo", 10.0, "who failed (causal): orange = user, blue = decoder, grey = undetermined", "o")
 LAPSE = MarkerStyle("centre-dot", 1.6, "a ground-truth lapse of the simulated subject", ".")
 CURRENT = MarkerStyle("ring", 11.0, "the selected trial", "o")
 
@@ -193,11 +191,13 @@ def hex_color(color: RGB) -> str:
     return "#{:02x}{:02x}{:02x}".format(*color)
 
 
-def attribution_color(attribution: str, confidence: float) -> RGB:
-    """The halo colour of a failure: the user's, the decoder's, or grey when the confidence is below CONFIDENT."""
-    if confidence < CONFIDENT:
-        return UNCERTAIN
-    return USER if attribution == "user" else DECODER
+VERDICT_COLORS: dict[str, RGB] = {"user": USER, "decoder": DECODER, "undetermined": UNCERTAIN}
+"""The colour of each verdict (``app.experiment.verdicts.Verdict``'s words), in the recording and the PNGs."""
+
+
+def verdict_color(word: str) -> RGB:
+    """The colour of a failure's verdict: the user's, the decoder's, or grey when undetermined."""
+    return VERDICT_COLORS[str(word)]
 
 
 def color_name(color: RGB) -> str:
