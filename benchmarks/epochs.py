@@ -5,17 +5,22 @@ The dataset is ``synthetic_recording()``: 800 trials x 98 cosine-tuned units x 8
 1. one epoch over the 800 trials (target: under 2 s), ``rlbmi replay``'s epoch path end to end without imports
    (``app.runs.epochs.run_epochs``: the loop, the records, the per-trial table), beside the floor: the bare
    decoder steps (``q_of``, ``act``, ``update``) over the same trials in the same order;
-2. 10 runs x 20 epochs (target: under 5 minutes), beside the floor of one run's decoder steps times the runs.
+2. 10 runs x 20 epochs (target: under 5 minutes), beside the floor of one run's decoder steps times the runs;
+3. the attribution's cost: one epoch with the default ``--attribution last-epoch`` (its 800 training trials judged,
+   both forms) beside the same epoch with ``--attribution none``, in the same run.
 
-    python benchmarks/epochs.py [--runs 10] [--epochs 20] [--protocol paper|lab2022]
+    python benchmarks/epochs.py [--runs 10] [--epochs 20] [--protocol paper|lab2022] [--skip-attribution]
 
-No attribution is computed (the default of multi-epoch replays: ``app.experiment.epochs``). Figures are noisy on
-a shared machine: the load average is printed beside them.
+Figures 1 and 2 are without attribution (``--attribution none``), so that they measure the replay itself; figure 3
+says what the default adds per run (``app.experiment.epochs``). Figures are noisy on a shared machine: the load
+average is printed beside them.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
+import dataclasses
 import os
 import sys
 import tempfile
@@ -72,6 +77,7 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=10)
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--protocol", choices=tuple(PROTOCOLS), default="paper")
+    parser.add_argument("--skip-attribution", action="store_true", help="leave out figure 3 (minutes on this data)")
     args = parser.parse_args()
     protocol = PROTOCOLS[args.protocol]
     settings = dict(protocol.decoder)
@@ -83,7 +89,7 @@ def main() -> None:
     )
     with tempfile.TemporaryDirectory() as folder:
         table = Path(folder) / "epochs.csv"
-        one = EpochPlan(epochs=1, order="epoch", rewards=rewards)
+        one = EpochPlan(epochs=1, order="epoch", rewards=rewards, attribution="none")
         print(f"load average before: {os.getloadavg()[0]:.2f}")
         floor_one = decoder_floor(recording, one, settings, epochs=1)
         seconds_one, _ = timed_replay(recording, one, settings, table)
@@ -97,6 +103,7 @@ def main() -> None:
             order="epoch" if protocol.order == "auto" else protocol.order,
             epsilon_decay_epochs=protocol.epsilon_decay_epochs,
             rewards=rewards,
+            attribution="none",
         )
         floor_run = decoder_floor(recording, many, settings, epochs=args.epochs)
         seconds_many, outcome = timed_replay(recording, many, settings, table)
@@ -108,6 +115,19 @@ def main() -> None:
             f"x {args.runs} = {floor_run * args.runs:.1f} s; ratio {seconds_many / (floor_run * args.runs):.2f}; "
             f"last epoch train success mean {last.mean:.3f} (min {last.low:.3f}, max {last.high:.3f})"
         )
+        if not args.skip_attribution:
+            attributed = dataclasses.replace(one, attribution="last-epoch")
+            seconds_judged, _ = timed_replay(recording, attributed, settings, table)
+            seconds_plain, _ = timed_replay(recording, one, settings, table)
+            rows = [r for r in csv.DictReader(table.open(newline="")) if r["split"] == "train"]
+            failed = sum(r["success"] == "0" for r in rows)
+            added = seconds_judged - seconds_plain
+            print(
+                f"1 epoch with the default attribution (last-epoch: {failed} failures of {len(rows)} judged, both "
+                f"forms): {seconds_judged:.1f} s; with --attribution none {seconds_plain:.2f} s; the attribution "
+                f"adds {added:.1f} s per run ({added / max(failed, 1) * 1e3:.0f} ms per failure); every-epoch would "
+                "add it per epoch"
+            )
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

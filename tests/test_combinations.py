@@ -144,6 +144,17 @@ COMMANDS = (
         _epochs,
         attribution="last-epoch",
     ),
+    # --attribution's other choices: one source is enough (the formats are the row above's)
+    *(
+        Command(
+            f"replay-epochs-{choice}",
+            ("npz",),
+            frozenset({"--save", "--metrics", "--summary"}),
+            lambda s, p, d, choice=choice: [*_epochs(s, p, d), "--attribution", choice],
+            attribution=choice,
+        )
+        for choice in ("every-epoch", "none")
+    ),
     Command("compare", ("scenario", *FORMATS), frozenset({"--save", "--out"}), _compare),
     Command("report", ("scenario", *FORMATS), frozenset({"--out"}), _report),
     Command(

@@ -16,7 +16,9 @@ from conftest import rrd_verify
 from rerun.chunk import RrdReader
 
 from app.cli.main import main
+from app.cli.parser import EPOCH_ATTRIBUTION
 from app.experiment.epochs import (
+    ATTRIBUTION_CHOICES,
     TEST,
     TRAIN,
     EpochEnd,
@@ -234,22 +236,30 @@ def test_every_decoder_replays_over_epochs_runs_and_a_held_out_test(tmp_path: Pa
     assert "are Q-KTD's" in capsys.readouterr().err
 
 
-def test_attribution_is_computed_on_each_runs_last_epoch_only_when_asked(tmp_path: Path) -> None:
+def test_attribution_is_on_each_runs_last_epoch_by_default_on_every_epoch_or_none_when_asked(tmp_path: Path) -> None:
     source = _write_npz(tmp_path / "small.npz", _small(n_trials=24))
     table = tmp_path / "m.csv"
     args = ["replay", str(source), "--epochs", "2", "--runs", "2", "--headless", "--metrics", str(table)]
-    assert main([*args, "--attribution", "last-epoch"]) == 0
-    with open(table, newline="") as handle:
-        rows = list(csv.DictReader(handle))
-    assert len(rows) == 2 * 2 * 24
-    for row in rows:
-        judged = row["attribution"] != "" and row["attribution_causal"] != ""
-        failed_last = row["epoch"] == "2" and row["success"] == "0"
-        assert judged == failed_last, row
-    assert [int(r["trial"]) for r in rows if r["run"] == "1"] == list(range(1, 49))  # in order, run by run
-    assert main([*args]) == 0
-    with open(table, newline="") as handle:
-        assert {r["attribution"] for r in csv.DictReader(handle)} == {""}
+
+    def judged_rows(*flags: str) -> list[tuple[dict[str, str], bool]]:
+        assert main([*args, *flags]) == 0
+        with open(table, newline="") as handle:
+            rows = list(csv.DictReader(handle))
+        assert len(rows) == 2 * 2 * 24
+        cells = ("attribution", "attribution_causal", "p_user", "p_user_causal")
+        return [(row, all(row[c] != "" for c in cells)) for row in rows]
+
+    for row, judged in judged_rows():  # the default: each run's last epoch
+        assert judged == (row["epoch"] == "2" and row["success"] == "0"), row
+    rows = judged_rows("--attribution", "every-epoch")
+    assert [int(r["trial"]) for r, _ in rows if r["run"] == "1"] == list(range(1, 49))  # in order, run by run
+    for row, judged in rows:
+        assert judged == (row["success"] == "0"), row
+    assert {row["attribution"] for row, _ in judged_rows("--attribution", "none")} == {""}
+
+
+def test_the_flag_s_choices_are_the_plan_s() -> None:
+    assert EPOCH_ATTRIBUTION == ATTRIBUTION_CHOICES and EpochPlan().attribution == "last-epoch"
 
 
 def _vulkan_available() -> bool:

@@ -245,10 +245,16 @@ def add_epoch_args(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--attribution",
-        choices=("none", "last-epoch"),
-        default="none",
-        help="who failed, in a multi-epoch replay: not computed (default) or on each run's last epoch",
+        choices=EPOCH_ATTRIBUTION,
+        default="last-epoch",
+        help="who failed, in a multi-epoch replay: on each run's last epoch (default: the decoder the runs end "
+        "with; every epoch replays the same states, so only the decoder's failures change, at the cost of one "
+        "attribution per epoch), on every epoch, or none (the opt-out)",
     )
+
+
+EPOCH_ATTRIBUTION = ("none", "last-epoch", "every-epoch")
+"""``--attribution``'s choices: ``app.experiment.epochs.ATTRIBUTION_CHOICES`` (not imported: it loads torch)."""
 
 
 def add_study_parser(commands: argparse._SubParsersAction) -> None:

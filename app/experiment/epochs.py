@@ -30,12 +30,16 @@ curve (success per epoch, mean and spread over runs) is reported. Here:
 Per epoch and split, ``EpochScore`` is the success rate (successful / n). ``summarize`` gives mean, min and max
 over runs per epoch and split.
 
-What is not computed per epoch: the attribution of failures (``app.analysis.attribution``) costs about 11 ms per
-trial causally and 11 s for the hindsight of 800 trials (98 units, measured on this machine), against about
-0.1 ms per decoder step; it would be 99% of a 20-epoch run. The table's attribution columns of a multi-epoch
-replay are therefore empty unless ``attribution="last-epoch"`` asks for them on the last epoch of each run (the
-decoder the runs end with; that epoch's trials are then judged as one session, causal in their order and in
-hindsight).
+Who failed (``app.analysis.attribution``) is computed by default on each run's last epoch
+(``attribution="last-epoch"``): that epoch's training trials are judged as one session, causal in their order and
+in hindsight, with the decoder the runs end with. Not every epoch by default, for two reasons: every epoch
+replays the same recorded states, so a state's evidence for the user (is it typical of its assigned target?) is
+the same each epoch and only which trials the decoder fails changes, and the last epoch's are those of the
+decoder a lab compares; and each epoch's attribution costs about what the last one does, so every epoch would
+multiply it by the number of epochs (``benchmarks/epochs.py`` prints the cost: on the 800-trial, 98-unit,
+8-target synthetic replay, 95-160 s per epoch with the reference method against 0.5 s for the decoder's epoch,
+measured on the shared machine with the reference method). ``"every-epoch"`` judges each epoch's training trials
+(one session each), ``"none"`` skips it (the opt-out: the table's attribution columns stay empty).
 """
 
 from __future__ import annotations
@@ -77,7 +81,7 @@ TRAIN, TEST = "train", "test"
 SPLITS = (TRAIN, TEST)
 ORDERS = ("auto", "epoch", "run", "file")
 """Trial orders: auto = file for a single pass, else epoch (module docstring)."""
-ATTRIBUTION_CHOICES = ("none", "last-epoch")
+ATTRIBUTION_CHOICES = ("none", "last-epoch", "every-epoch")
 """What a multi-epoch replay attributes (module docstring)."""
 
 # Streams of one run, under SeedSequence([seed, _STREAM, run, k]).
@@ -108,8 +112,8 @@ class EpochPlan:
     it per trial with its own ``epsilon_decay_every``)."""
     rewards: tuple[float, float] = (1.0, -1.0)
     """(success, failure) rewards; the paper's (+1, -1)."""
-    attribution: str = "none"
-    """One of ``ATTRIBUTION_CHOICES``: what a multi-epoch replay attributes."""
+    attribution: str = "last-epoch"
+    """One of ``ATTRIBUTION_CHOICES``: which epochs' training trials a multi-epoch replay attributes."""
 
     def __post_init__(self) -> None:
         for name, low in (("epochs", 1), ("runs", 1), ("seed", 0), ("epsilon_decay_epochs", 0)):
