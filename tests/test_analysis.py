@@ -13,12 +13,14 @@ from sklearn.decomposition import PCA, KernelPCA
 
 from app.analysis.attribution import separability
 from app.analysis.projection import (
+    PREIMAGE_FLOOR,
     TARGET_A,
     TARGET_B,
-    BasisAligner,
     ExpandingExtent,
     Marker,
     ProjectionTracker,
+    anchor_sizes,
+    axis_ticks,
     failure_markers,
 )
 from app.analysis.qimage import contour_lines, gaussian_q_image, grid_points, policy_image, q_image, q_image_preimage
@@ -67,7 +69,7 @@ def assert_close_relative(actual: np.ndarray, expected: np.ndarray, rtol: float 
 @pytest.fixture(scope="module")
 def trained():
     states, targets = two_class_states(40, seed=1)
-    tracker = ProjectionTracker("pca", grid_size=(48, 40))
+    tracker = ProjectionTracker("pca", preimage="plain", grid_size=(48, 40))
     dec, frames = run_closed_loop(states, targets, tracker)
     return states, targets, dec, frames
 
@@ -152,30 +154,31 @@ def test_non_orthonormal_basis_is_refused(trained):
 
 def test_kernel_pca_q_images_equal_decoder_at_its_preimages():
     states, targets = two_class_states(30, seed=3)
-    tracker = ProjectionTracker("kernel_pca", grid_size=24)
+    tracker = ProjectionTracker("kernel_pca", preimage="plain", grid_size=24)
     dec, frames = run_closed_loop(states, targets, tracker)
-    assert frames[-1].ready and frames[-1].basis is None and frames[-1].q_images.shape == (2, 24, 24)
-    # An independent fit of the same kernel PCA (standardised states) gives the raw coordinates.
+    frame = frames[-1]
+    assert frame.ready and frame.basis is None and frame.q_images.shape == (2, 24, 24)
+    # An independent fit of the same kernel PCA (standardised states) gives the raw coordinates, up to each
+    # axis's sign: the frame shows raw * signs, and its pre-images must undo the signs.
     mean = states.mean(axis=0)
     scale = np.sqrt(np.mean(np.sum((states - mean) ** 2, axis=1)))
     kpca = KernelPCA(2, kernel="rbf", gamma=0.5, fit_inverse_transform=True, alpha=1e-3, eigen_solver="dense")
     raw = kpca.fit_transform((states - mean) / scale)
-    # Point the aligner's reference at raw @ S for a swap with one sign flip (S != S^T): the frame must then
-    # show the plane turned by S, and its pre-images must undo S by its transpose.
-    turn = np.array([[0.0, 1.0], [-1.0, 0.0]])
-    tracker._aligner._previous = raw @ turn
-    frame = tracker.frame(dec)
-    np.testing.assert_allclose(frame.projected_states, raw @ turn, atol=1e-9)
+    signs = np.sign(np.sum(raw * frame.projected_states, axis=0))
+    np.testing.assert_allclose(frame.projected_states, raw * signs, atol=1e-9)
     nodes = grid_points(frame.xs, frame.ys)
-    preimages = mean + scale * kpca.inverse_transform(nodes @ turn.T)
+    preimages = mean + scale * kpca.inverse_transform(nodes * signs)
     np.testing.assert_allclose(tracker.preimages(nodes), preimages, rtol=1e-9, atol=1e-9)
     expected = dec.q_values(preimages).T.reshape(2, 24, 24)
     assert np.abs(expected).max() > 0.1
     assert_close_relative(frame.q_images, expected)
-    # Orientation kept between frames: the common states' coordinates correlate positively, axis by axis.
-    for before, after in itertools.pairwise(f for f in frames if f.ready):  # the frames before the turn
-        dots = np.sum(before.projected_states * after.projected_states[: before.n_states], axis=0)
-        assert np.all(dots > 0.0)
+    # Orientation kept between frames: the common states' coordinates never correlate clearly negatively, axis by
+    # axis (a component that turned nearly orthogonal to its former self between two frames has no sign to keep).
+    for before, after in itertools.pairwise(f for f in frames if f.ready):
+        common = after.projected_states[: before.n_states]
+        dots = np.sum(before.projected_states * common, axis=0)
+        cosines = dots / (np.linalg.norm(before.projected_states, axis=0) * np.linalg.norm(common, axis=0))
+        assert np.all(cosines > -0.1)
 
 
 # ------------------------------------------------------------------ orientation and extent
@@ -186,15 +189,22 @@ def test_consecutive_bases_keep_their_orientation(trained):
         assert np.all(np.diag(before.basis.T @ after.basis) > 0.0)
 
 
-def test_aligner_undoes_sign_flips_and_swaps():
-    rng = np.random.default_rng(4)
-    basis, _ = np.linalg.qr(rng.normal(size=(D, 2)))
-    aligner = BasisAligner()
-    aligner.align(basis)
-    for flipped in (-basis, basis * [1.0, -1.0], basis[:, ::-1], -basis[:, ::-1]):
-        aligned, s = aligner.align(flipped)
-        np.testing.assert_array_equal(aligned, basis)
-        assert np.abs(np.linalg.det(s)) == 1.0
+@pytest.mark.parametrize("projection", ["pca", "lda", "kernel_pca"])
+def test_orientation_depends_on_the_states_only_not_on_which_frames_were_drawn(projection):
+    states, targets = two_class_states(36, seed=11)
+    dec = _trained_decoder(states, targets, 2)
+    every, last_only = ProjectionTracker(projection, grid_size=8), ProjectionTracker(projection, grid_size=8)
+    for x, target in zip(states, targets, strict=True):
+        every.step(x, target=int(target), success=True, decoder=dec)
+        last_only.observe(x, target=int(target), success=True)
+    a, b = every.frame(dec), last_only.frame(dec)
+    np.testing.assert_array_equal(a.projected_states, b.projected_states)
+    assert a.axis_labels == b.axis_labels
+    # The signs are chained through anchors at fixed numbers of states: a fit on the first n states alone gives
+    # the same axes up to sign (never swapped).
+    if projection == "pca":
+        np.testing.assert_allclose(np.abs(a.basis.T @ PCA(2).fit(states).components_.T), np.eye(2), atol=1e-9)
+    assert anchor_sizes(3, 100) == [*range(3, 65), 71, 79, 87, 96]
 
 
 def rotating_line(n: int, *, seed: int) -> np.ndarray:
@@ -221,9 +231,9 @@ def test_sklearn_sign_flip_is_undone():
         assert np.all(np.diag(before.basis.T @ after.basis) > 0.0)
 
 
-def test_swapped_components_are_matched_or_kept_in_order():
+def test_axis_names_follow_the_component_when_the_variances_cross():
     rng = np.random.default_rng(6)
-    # First the variance lies mostly along e0, then new states spread more along e1: PC1 changes axis.
+    # First the variance lies mostly along e0, then new states spread more along e1: PC 1 changes direction.
     early = rng.normal(size=(20, D)) * np.r_[3.0, 2.0, np.full(D - 2, 0.1)]
     late = rng.normal(size=(40, D)) * np.r_[1.0, 6.0, np.full(D - 2, 0.1)]
     states = np.vstack([early, late])
@@ -231,14 +241,53 @@ def test_swapped_components_are_matched_or_kept_in_order():
     last = PCA(2).fit(states).components_[0]
     assert abs(first[0]) > 0.9 and abs(last[1]) > 0.9  # scikit-learn's order swapped
     dec = QKTD(n_actions=2)
-    matched, ordered = ProjectionTracker("pca", grid_size=8), ProjectionTracker("pca", grid_size=8, reorder_axes=False)
-    for x in states:
-        f_matched = matched.step(x, target=0, success=True, decoder=dec)
-        f_ordered = ordered.step(x, target=0, success=True, decoder=dec)
-    assert abs(f_matched.basis[0, 0]) > 0.9 and f_matched.basis[0, 0] > 0.0  # x stays on e0
-    assert f_matched.explained_variance_ratio[0] < f_matched.explained_variance_ratio[1]
-    assert abs(f_ordered.basis[1, 0]) > 0.9  # x follows the first component
-    assert f_ordered.explained_variance_ratio[0] > f_ordered.explained_variance_ratio[1]
+    tracker = ProjectionTracker("pca", grid_size=8)
+    for t, x in enumerate(states, start=1):
+        frame = tracker.step(x, target=0, success=True, decoder=dec)
+        if t == 20:
+            assert abs(frame.basis[0, 0]) > 0.9  # x is PC 1 = e0 early
+            early_labels = frame.axis_labels
+    assert abs(frame.basis[1, 0]) > 0.9  # x is PC 1 = e1 late: the axis shows the first component, named so
+    ratio = PCA(2).fit(states).explained_variance_ratio_
+    assert frame.axis_labels == (f"PC 1 ({ratio[0]:.0%} var)", f"PC 2 ({ratio[1]:.0%} var)")
+    np.testing.assert_allclose(frame.axis_shares, ratio, rtol=1e-9)
+    np.testing.assert_allclose(np.var(frame.projected_states, axis=0) / np.var(states, axis=0).sum(), ratio)
+    assert early_labels[0].startswith("PC 1 (") and early_labels != frame.axis_labels
+
+
+def test_lda_axis_names_state_the_between_target_share():
+    states, targets = eight_target_states(96, seed=2)
+    tracker = ProjectionTracker("lda", grid_size=8)
+    for x, target in zip(states, targets, strict=True):
+        tracker.observe(x, target=int(target), success=True)
+    frame = tracker.frame(QKTD(n_actions=8))
+    centred = states - states.mean(axis=0)
+    means = np.stack([centred[targets == k].mean(axis=0) for k in range(8)])
+    counts = np.bincount(targets)
+    shares = [np.sum(counts * (means @ frame.basis[:, k]) ** 2) / np.sum(counts[:, None] * means**2) for k in (0, 1)]
+    np.testing.assert_allclose(frame.axis_shares, shares, rtol=1e-9)
+    assert frame.axis_labels == tuple(f"LD {k + 1} ({s:.0%} between-target var)" for k, s in enumerate(shares))
+
+
+def test_axis_ticks_are_nice_values_inside_the_range():
+    assert axis_ticks(-0.37, 1.2)[1] == ("0.0", "0.5", "1.0")
+    assert axis_ticks(-23.0, 47.0)[1] == ("-20", "0", "20", "40")
+    assert axis_ticks(-1234.5, -1000.2)[1] == ("-1200", "-1150", "-1100", "-1050")
+    for low, high in ((-0.37, 1.2), (0.0, 0.01), (-3e4, 2.5e4), (17.2, 17.9)):
+        values, labels = axis_ticks(low, high)
+        assert 2 <= values.size <= 7 and np.all((values >= low) & (values <= high))
+        steps = np.diff(values)
+        np.testing.assert_allclose(steps, steps[0])
+        mantissa = steps[0] / 10.0 ** np.floor(np.log10(steps[0]))
+        assert any(np.isclose(mantissa, m) for m in (1.0, 2.0, 2.5, 5.0))
+        np.testing.assert_allclose([float(label) for label in labels], values, atol=1e-9 * (high - low))
+        assert len(set(labels)) == len(labels)
+    frame_ticks = ProjectionTracker("pca", grid_size=8)
+    for x in two_class_states(5, seed=1)[0]:
+        frame_ticks.observe(x, target=0, success=True)
+    frame = frame_ticks.frame(QKTD(n_actions=2))
+    (_, xl), (_, yl) = frame.ticks()
+    assert (xl, yl) == (axis_ticks(*frame.extent[:2])[1], axis_ticks(*frame.extent[2:])[1])
 
 
 def test_extent_only_expands_and_covers_the_states(trained):
@@ -401,7 +450,7 @@ def _trained_decoder(states: np.ndarray, targets: np.ndarray, n_actions: int) ->
 def test_lda_preimages_follow_the_pseudo_inverse_and_the_q_image_is_the_decoders(n_targets, states_of):
     states, targets = states_of(48, seed=3)
     dec = _trained_decoder(states, targets, n_targets)
-    tracker = ProjectionTracker("lda", grid_size=(9, 7))
+    tracker = ProjectionTracker("lda", preimage="plain", grid_size=(9, 7))
     for x, target in zip(states, targets, strict=True):
         tracker.observe(x, target=int(target), success=True)
     frame = tracker.frame(dec, trial=48)
@@ -458,3 +507,94 @@ def test_lda_with_no_more_states_than_targets_is_a_plane_not_an_error():
         if t >= tracker.min_states:
             assert frame.ready, frame.status
             np.testing.assert_allclose(frame.basis.T @ frame.basis, np.eye(2), atol=1e-12)
+
+
+# ------------------------------------------------------------------ the conditional picture and its agreement
+def brute_force_agreement(tracker: ProjectionTracker, frame, dec: QKTD, states: np.ndarray) -> float:
+    """Per state, by loops: the grid node nearest its plane coordinates, the policy there from the frame's Q at
+    that node, and the decoder's greedy action at the state from the definition of Q (``direct_q``)."""
+    nodes = grid_points(frame.xs, frame.ys)
+    agree = 0
+    for i, y in enumerate(frame.projected_states):
+        node = int(np.argmin(np.sum((nodes - y) ** 2, axis=1)))
+        row, col = divmod(node, frame.xs.size)
+        region = int(np.argmax(frame.q_images[:, row, col]))
+        greedy = int(np.argmax(direct_q(dec, states[i : i + 1])[0]))
+        agree += region == greedy
+    return agree / len(states)
+
+
+def test_agreement_equals_a_brute_force_count():
+    states, targets = eight_target_states(64, seed=5, d=20)
+    dec = _trained_decoder(states, targets, 8)
+    agreement = {}
+    for preimage in ("plain", "conditional"):
+        tracker = ProjectionTracker("pca", preimage=preimage, grid_size=(33, 29))
+        for x, target in zip(states, targets, strict=True):
+            tracker.observe(x, target=int(target), success=True)
+        frame = tracker.frame(dec)
+        assert frame.agreement == pytest.approx(brute_force_agreement(tracker, frame, dec, states), abs=1e-12)
+        np.testing.assert_array_equal(frame.greedy_actions, np.argmax(direct_q(dec, states), axis=1))
+        agreement[preimage] = frame.agreement
+    # A PCA plane that folds 8 targets: the paper's pre-image misleads, the conditional Q less so.
+    assert agreement["plain"] < 0.85 and agreement["conditional"] > agreement["plain"] + 0.05
+
+
+def test_agreement_is_nan_while_not_ready():
+    frame = ProjectionTracker("pca", grid_size=8).step(np.ones(D), target=0, success=True, decoder=QKTD(n_actions=2))
+    assert not frame.ready and np.isnan(frame.agreement) and frame.greedy_actions.size == 0
+
+
+@pytest.mark.parametrize("projection", ["pca", "kernel_pca"])  # LDA's plane need not be the states' plane
+def test_conditional_equals_plain_when_the_states_lie_in_the_plane(projection):
+    rng = np.random.default_rng(12)
+    plane, _ = np.linalg.qr(rng.normal(size=(D, 2)))
+    if projection == "kernel_pca":
+        # Kernel PCA's learned pre-image is exact only on a 2-D manifold it reconstructs: the test's states are
+        # then the pre-images of their own coordinates under a first fit.
+        base = ProjectionTracker("kernel_pca", preimage="plain", grid_size=8)
+        seeds = 5.0 + rng.normal(size=(30, 2)) @ plane.T * 3.0
+        for x in seeds:
+            base.observe(x, target=0, success=True)
+        states = base.preimages(base.frame(QKTD(n_actions=2)).projected_states)
+    else:
+        states = 5.0 + rng.normal(size=(30, 2)) @ plane.T * 3.0
+    targets = np.arange(30) % 2
+    dec = _trained_decoder(states, targets, 2)
+    frames = {}
+    for preimage in ("plain", "conditional"):
+        tracker = ProjectionTracker(projection, preimage=preimage, grid_size=(17, 13))
+        for x, target in zip(states, targets, strict=True):
+            tracker.observe(x, target=int(target), success=True)
+        frames[preimage] = tracker.frame(dec)
+    plain, conditional = frames["plain"], frames["conditional"]
+    residual = np.abs(dec.q_values(states) - dec.q_values(tracker.preimages(conditional.projected_states))).max()
+    if projection == "pca":
+        assert residual < 1e-9
+    np.testing.assert_allclose(conditional.q_images, plain.q_images, atol=10 * residual + 1e-9)
+    assert np.all(np.isnan(plain.bandwidths)) and np.all(conditional.bandwidths > 0.0)
+
+
+def test_conditional_q_by_the_formula_at_a_node():
+    states, targets = eight_target_states(40, seed=6, d=16)
+    dec = _trained_decoder(states, targets, 8)
+    tracker = ProjectionTracker("lda", grid_size=(21, 19))
+    for x, target in zip(states, targets, strict=True):
+        tracker.observe(x, target=int(target), success=True)
+    frame = tracker.frame(dec)
+    y = frame.projected_states
+    residuals = dec.q_values(states) - dec.q_values(frame.mean + y @ frame.basis.T)
+    i, j = 11, 6
+    node = np.array([frame.xs[j], frame.ys[i]])
+    weights = [np.exp(-0.5 * np.sum(((node - y[k]) / frame.bandwidths[k]) ** 2)) for k in range(len(states))]
+    correction = sum(w * r for w, r in zip(weights, residuals, strict=True)) / (sum(weights) + PREIMAGE_FLOOR)
+    expected = dec.q_values((frame.mean + frame.basis @ node)[None, :])[0] + correction
+    np.testing.assert_allclose(frame.q_images[:, i, j], expected, rtol=1e-9, atol=1e-12)
+    # Each state's bandwidth is a third of its distance to the nearest other state (in units of the spread), within
+    # Scott's cap and the half-cell floor.
+    sigma = y.std(axis=0)
+    scaled = y / sigma
+    gaps = np.sort(np.sqrt(((scaled[:, None] - scaled[None]) ** 2).sum(-1)), axis=1)[:, 1]
+    reach = np.minimum(gaps / 3.0, len(states) ** (-1 / 6))
+    half_cell = 0.5 * np.array([frame.xs[1] - frame.xs[0], frame.ys[1] - frame.ys[0]])
+    np.testing.assert_allclose(frame.bandwidths, np.maximum(reach[:, None] * sigma, half_cell), rtol=1e-12)

@@ -26,12 +26,13 @@ from __future__ import annotations
 import enum
 import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from sklearn.decomposition import PCA, KernelPCA
 from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
 from sklearn.metrics.pairwise import rbf_kernel
@@ -89,6 +90,8 @@ class AnalysisFrame:
     """The trial this frame shows (the decoder after its update at this trial)."""
     projection: str
     """"pca", "kernel_pca" or "lda"."""
+    preimage: str
+    """"conditional" or "plain": how the grid's points were mapped back to the state space (``PREIMAGES``)."""
     ready: bool
     """False while the projection cannot be formed (too few states, zero variance)."""
     status: str
@@ -104,10 +107,20 @@ class AnalysisFrame:
     mean: np.ndarray
     """(d,) mean of the states seen (the plane's origin in state space)."""
     basis: np.ndarray | None
-    """(d, 2) orthonormal W of PCA or LDA, oriented like the previous frame's; None for kernel PCA (no linear
-    basis). The plane coordinates are y = W^T (x - mean) and the pre-images x_hat = mean + W y."""
+    """(d, 2) orthonormal W of PCA or LDA, column k the projection's own k-th component, signs set by
+    ``AxisSigns``; None for kernel PCA (no linear basis). The plane coordinates are y = W^T (x - mean) and the
+    plain pre-images x_hat = mean + W y."""
     explained_variance_ratio: np.ndarray
     """(2,) share of the states' variance along each plane axis (kernel PCA: of the centred kernel's trace)."""
+    axis_shares: np.ndarray
+    """(2,) the shares the axis names state: ``explained_variance_ratio`` for PCA and kernel PCA, the share of
+    the between-target scatter for LDA (0 while not ready)."""
+    axis_labels: tuple[str, str]
+    """The axis names with their shares, e.g. ("PC 1 (34% var)", "PC 2 (12% var)"), "LD 1 (61% between-target
+    var)"; the bare names while not ready. An axis is always its projection's own component, so the name is true."""
+    bandwidths: np.ndarray
+    """(t, 2) each state's kernel bandwidth on the plane in the conditional correction (``state_bandwidths``);
+    NaN for the plain pre-image."""
     xs: np.ndarray
     """(Gx,) grid node x coordinates, increasing: the image columns."""
     ys: np.ndarray
@@ -115,7 +128,9 @@ class AnalysisFrame:
     extent: tuple[float, float, float, float]
     """(x_min, x_max, y_min, y_max) of the grid's nodes."""
     q_images: np.ndarray
-    """(n_actions, Gy, Gx) float64, Q^(t)(x_hat(xs[j], ys[i]), a) at [a, i, j]."""
+    """(n_actions, Gy, Gx) float64 at [a, i, j], for the plane point y = (xs[j], ys[i]): Q^(t)(x_hat(y), a) at
+    the plain pre-image x_hat, plus (conditional) the off-plane part of the nearby states' Q
+    (``ConditionalCorrection``)."""
     policy: np.ndarray
     """(Gy, Gx) int64, argmax over actions of ``q_images`` (ties to the lowest action index)."""
     contours: tuple[tuple[ContourLine, ...], ...]
@@ -128,6 +143,20 @@ class AnalysisFrame:
     """(t,) bool, whether each trial reached its target."""
     markers: np.ndarray
     """(t,) int8 ``Marker`` codes."""
+    greedy_actions: np.ndarray
+    """(t,) int64 the decoder's own greedy action argmax_a Q^(t)(x(i), a) at each true state x(i)."""
+    regions: np.ndarray
+    """(t,) int64 the policy region each state is drawn in: ``policy`` at the grid node nearest its coordinates."""
+    agreement: float
+    """The share of the states drawn whose region is the decoder's greedy action there (``regions ==
+    greedy_actions``): how far the plane's partition tells what the decoder does; NaN while not ready."""
+
+    def ticks(
+        self, *, n_ticks: int = 5
+    ) -> tuple[tuple[np.ndarray, tuple[str, ...]], tuple[np.ndarray, tuple[str, ...]]]:
+        """((x positions, labels), (y positions, labels)) of nice ticks over the grid (``axis_ticks``)."""
+        x0, x1, y0, y1 = self.extent
+        return axis_ticks(x0, x1, n_ticks=n_ticks), axis_ticks(y0, y1, n_ticks=n_ticks)
 
 
 def failure_markers(targets: Any, success: Any) -> np.ndarray:
@@ -143,56 +172,74 @@ def failure_markers(targets: Any, success: Any) -> np.ndarray:
     return markers
 
 
-# --------------------------------------------------------------------------- frame-to-frame stability
-def _signed_permutation(overlap: np.ndarray, *, reorder: bool = True) -> np.ndarray:
-    """The 2x2 signed permutation S making new @ S agree with the previous axes, given overlap = prev^T new.
+# --------------------------------------------------------------------------- orientation
+ANCHOR_GROWTH = 1.1
+"""Past ``ANCHOR_DENSE`` states, the orientation's anchor fits are at about 10% more states each time."""
+ANCHOR_DENSE = 64
+"""Up to this many states the orientation has an anchor fit at every number of states (small fits are cheap)."""
 
-    Components are matched by |dot| (the pairing with the larger sum of |overlap| wins; with ``reorder`` False
-    they keep their order), then each matched column's sign is set so its dot with the previous axis is >= 0.
+
+def anchor_sizes(first: int, t: int, *, dense: int = ANCHOR_DENSE, growth: float = ANCHOR_GROWTH) -> list[int]:
+    """The numbers of states at which ``AxisSigns`` fits an anchor, up to t: every one from ``first`` to ``dense``,
+    then x ``growth`` each time."""
+    sizes, n = [], int(first)
+    while n <= t:
+        sizes.append(n)
+        n = n + 1 if n < dense else max(n + 1, math.ceil(n * growth))
+    return sizes
+
+
+def _cube_signs(reference: np.ndarray) -> np.ndarray:
+    """The first anchor's signs, from its own fit alone: each column's entries cubed sum to >= 0 (its largest
+    entries are positive; smoother than scikit-learn's single largest entry, which jumps when two trade places)."""
+    return np.where(np.sum(reference**3, axis=0) < 0.0, -1.0, 1.0)
+
+
+class AxisSigns:
+    """The signs of the plane's two axes, from anchor fits at fixed numbers of states (stateful, frame-independent).
+
+    An axis is always its projection's own component (x = the first principal or discriminant component, never
+    swapped), so its name and its share of variance stay true; only its sign is chosen here. A sign matched to
+    the previous frame drawn would make the orientation depend on which trials got frames (the report's one frame
+    and the recording's every k-th would disagree); a rule on one fit alone flips whenever its statistic crosses
+    zero. So the signs follow a chain of anchors: fits on the first n_0, n_1, ... states (``anchor_sizes``: every
+    number of states up to 64, then about 10% more each time), each anchor's signs matched to the previous
+    anchor's by the sign of their overlap, the first by ``_cube_signs``; a frame of t states is matched to the last
+    anchor at or before t. The anchors depend on the states only, so a session's frame at trial t has one
+    orientation whichever other frames were drawn, for about 60 + log(t / 64) / log(1.1) extra fits per session
+    (88 for 800 trials, most of them on few states).
+
+    The arrays compared (``reference``) are the basis W (d, 2) for PCA and LDA (overlap W_anchor^T W) or the
+    projected states (n, 2) for kernel PCA (overlap on the states both share: the anchor's rows).
     """
-    a = np.abs(overlap)
-    keep = not reorder or a[0, 0] + a[1, 1] >= a[0, 1] + a[1, 0]
-    perm = np.eye(2) if keep else np.array([[0.0, 1.0], [1.0, 0.0]])
-    matched = overlap @ perm
-    signs = np.where(np.diag(matched) < 0.0, -1.0, 1.0)
-    return perm * signs[None, :]
 
-
-class BasisAligner:
-    """Keeps a 2-D orientation stable from frame to frame: no sign flips, no swapped axes (stateful).
-
-    ``align(new)`` returns ``new @ S`` for the signed permutation S that best matches the previous aligned
-    result, and remembers it. For PCA, ``new`` is the basis W (d, 2) and the match is W_prev^T W_new; for
-    kernel PCA it is the projected coordinates of the states (t, 2), matched on the states both frames share
-    (the previous frame's rows). Once matched to the previous frame, an axis keeps its identity even if its
-    variance falls below the other's: stability is what scrubbing needs. ``reorder=False`` keeps the
-    components in their variance order (first on x) and fixes the signs only.
-    """
-
-    def __init__(self, *, reorder: bool = True) -> None:
-        self.reorder = reorder
-        self._previous: np.ndarray | None = None
+    def __init__(self, first: int) -> None:
+        self.first = int(first)
+        self._anchors: list[tuple[int, np.ndarray]] = []
+        self._tried = 0
 
     def reset(self) -> None:
-        self._previous = None
+        self._anchors.clear()
+        self._tried = 0
 
-    @property
-    def previous(self) -> np.ndarray | None:
-        return self._previous
+    def signs(self, t: int, reference: np.ndarray, fit_prefix: Callable[[int], np.ndarray | None]) -> np.ndarray:
+        """Signs (2,) of a frame of t states whose unsigned ``reference`` is given; ``fit_prefix(n)`` is the
+        unsigned reference of the fit on the first n states (None where that fit is degenerate: no anchor)."""
+        sizes = anchor_sizes(self.first, t)
+        for n in sizes[self._tried :]:
+            raw = reference if n == t else fit_prefix(n)
+            if raw is not None:
+                self._anchors.append((n, raw * self._match(raw, n)))
+        self._tried = max(self._tried, len(sizes))
+        return self._match(reference, t)
 
-    def transform(self, new: np.ndarray) -> np.ndarray:
-        """The signed permutation S (2, 2) for ``new`` against the previous result (identity at first)."""
-        if self._previous is None:
-            return np.eye(2)
-        common = min(self._previous.shape[0], new.shape[0])
-        return _signed_permutation(self._previous[:common].T @ new[:common], reorder=self.reorder)
-
-    def align(self, new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(new @ S, S); the aligned array becomes the reference of the next call."""
-        s = self.transform(new)
-        aligned = new @ s
-        self._previous = aligned.copy()
-        return aligned, s
+    def _match(self, raw: np.ndarray, t: int) -> np.ndarray:
+        earlier = [anchor for n, anchor in self._anchors if n <= t]
+        if not earlier:
+            return _cube_signs(raw)
+        anchor = earlier[-1]
+        common = min(anchor.shape[0], raw.shape[0])
+        return np.where(np.sum(anchor[:common] * raw[:common], axis=0) < 0.0, -1.0, 1.0)
 
 
 class ExpandingExtent:
@@ -235,19 +282,152 @@ def grid_axes(extent: tuple[float, float, float, float], grid_size: int | tuple[
     return np.linspace(extent[0], extent[1], int(gx)), np.linspace(extent[2], extent[3], int(gy))
 
 
+# --------------------------------------------------------------------------- pre-images
+PREIMAGES = ("conditional", "plain")
+"""How Q is read off the plane (``ProjectionTracker``'s ``preimage``): "conditional" (the default: Q at the plain
+pre-image corrected by the off-plane part of the states drawn near the point, ``ConditionalCorrection``) or
+"plain" (Section III: Q at the pre-image alone, x_hat = mean + W y)."""
+
+PREIMAGE_FLOOR = math.exp(-4.5)
+"""The conditional correction's zero pseudo-state weight, and the most weight a state's kernel gives its nearest
+neighbour (exp(-3^2 / 2): a state's bandwidth is a third of its distance to the nearest other state)."""
+
+
+def state_bandwidths(coords: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """Each state's kernel bandwidth (t, 2) on the plane, a sample-point (adaptive) bandwidth (Silverman 1986, 5.3).
+
+    In the plane coordinates scaled by their spread (sigma_k), h_i is a third of the distance from y_i to its
+    nearest other state, capped by Scott's rule for the whole cloud (sigma_k n^(-1/6), Scott 1992, eq. 6.42) so an
+    isolated state does not reach far, and at least ``floor`` (the tracker gives half a grid cell, so that the grid
+    node nearest a state gives it a weight of at least exp(-1)): at y_i every other state's weight is then at most
+    ``PREIMAGE_FLOOR``, each state owns its neighbourhood. States closer than the floor share it. A flat axis
+    borrows the other's spread."""
+    n = coords.shape[0]
+    sigma = coords.std(axis=0) if n > 1 else np.zeros(2)
+    sigma = np.where(sigma > 0.0, sigma, float(sigma.max()) if sigma.max() > 0.0 else 1.0)
+    scaled = coords / sigma
+    nearest = cKDTree(scaled).query(scaled, k=2)[0][:, 1] if n > 1 else np.ones(1)
+    reach = np.minimum(nearest / 3.0, n ** (-1.0 / 6.0))
+    return np.maximum(reach[:, None] * sigma[None, :], np.asarray(floor, dtype=np.float64)[None, :])
+
+
+class ConditionalCorrection:
+    """The off-plane part of Q at the states near a plane point: a kernel estimate of E[Q(x, a) - Q(x_hat(y), a) | y]
+    from the states drawn.
+
+    With the states' plane coordinates y_i, their Q at the true state Q(x_i, a) and at their plain pre-image
+    Q(x_hat(y_i), a) (x_hat: mean + W y for PCA and LDA, the learned inverse transform for kernel PCA), the
+    conditional Q of a plane point is
+
+        Q_c(y, a) = Q(x_hat(y), a) + sum_i K_i(y) [Q(x_i, a) - Q(x_hat(y_i), a)] / (sum_i K_i(y) + k_0),
+
+    K_i(y) = exp(-((y_1 - y_i1)/h_i1)^2/2 - ((y_2 - y_i2)/h_i2)^2/2): the kernel regression of Nadaraya (1964) and
+    Watson (1964) of the states' off-plane residual of Q, with sample-point bandwidths h_i (``state_bandwidths``).
+    At a drawn state Q_c is the Q the decoder gives at that state (its neighbours weigh at most k_0), so the
+    policy argmax_a Q_c shows what the decoder does at each state drawn; the pseudo-state of weight k_0
+    (``PREIMAGE_FLOOR``) with a zero residual makes the correction fall smoothly to 0 away from the states, where
+    Q_c is the paper's plain Q image. With the states in the plane (x_i = x_hat(y_i)) every residual is 0 and Q_c
+    is the plain Q. Why this form and not a smoother one (Q at the kernel mean of the nearby states, or a Scott
+    bandwidth) is measured in docs/picture.md.
+    """
+
+    def __init__(self, coords: np.ndarray, residuals: np.ndarray, bandwidths: np.ndarray) -> None:
+        self.coords = np.asarray(coords, dtype=np.float64)
+        self.residuals = np.asarray(residuals, dtype=np.float64)
+        """(t, A) Q(x_i, a) - Q(x_hat(y_i), a)."""
+        self.bandwidths = np.asarray(bandwidths, dtype=np.float64)
+        """(t, 2) h_i."""
+
+    def weights(self, points: np.ndarray) -> np.ndarray:
+        """K_i(y) at plane points (k, 2): (k, t)."""
+        points = np.asarray(points, dtype=np.float64)
+        u = (points[:, None, :] - self.coords[None, :, :]) / self.bandwidths[None, :, :]
+        return np.exp(-0.5 * np.sum(u * u, axis=2))
+
+    def at(self, points: np.ndarray) -> np.ndarray:
+        """The correction at plane points (k, 2): (k, A)."""
+        weights = self.weights(points)
+        return (weights @ self.residuals) / (weights.sum(axis=1, keepdims=True) + PREIMAGE_FLOOR)
+
+    def on_grid(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        """The correction on the grid (ys x xs): (A, Gy, Gx), by the kernel's separability (two small GEMMs per
+        action: sum_i K_y[i, r] w_i K_x[i, c] = (K_y^T diag(w) K_x)[r, c])."""
+        kx = np.exp(-0.5 * ((xs[None, :] - self.coords[:, :1]) / self.bandwidths[:, :1]) ** 2)  # (t, Gx)
+        ky = np.exp(-0.5 * ((ys[None, :] - self.coords[:, 1:]) / self.bandwidths[:, 1:]) ** 2)  # (t, Gy)
+        total = ky.T @ kx + PREIMAGE_FLOOR
+        return np.stack([(ky.T @ (kx * self.residuals[:, a, None])) / total for a in range(self.residuals.shape[1])])
+
+
+# --------------------------------------------------------------------------- agreement
+def state_regions(policy: np.ndarray, xs: np.ndarray, ys: np.ndarray, coords: np.ndarray) -> np.ndarray:
+    """The policy region each plane point falls in (k,): the label of its grid cell (the nearest grid node)."""
+    cols = np.clip(np.rint((coords[:, 0] - xs[0]) / (xs[1] - xs[0])), 0, xs.size - 1).astype(np.int64)
+    rows = np.clip(np.rint((coords[:, 1] - ys[0]) / (ys[1] - ys[0])), 0, ys.size - 1).astype(np.int64)
+    return policy[rows, cols].astype(np.int64)
+
+
+# --------------------------------------------------------------------------- axis names and ticks
+SHARE_WORDS = {"pca": "var", "kernel_pca": "kernel var", "lda": "between-target var"}
+"""What an axis's share in its name is a share of, under each projection (``axis_labels``)."""
+
+
+def axis_labels(projection: str, shares: Any) -> tuple[str, str]:
+    """The plane's axis names with their shares, e.g. ("PC 1 (34% var)", "PC 2 (12% var)")."""
+
+    def percent(share: float) -> str:
+        return "<1%" if 0.0 < share < 0.005 else f"{share:.0%}"
+
+    names, word = AXIS_NAMES[projection], SHARE_WORDS[projection]
+    return (f"{names[0]} ({percent(float(shares[0]))} {word})", f"{names[1]} ({percent(float(shares[1]))} {word})")
+
+
+def axis_ticks(low: float, high: float, *, n_ticks: int = 5) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Nice tick positions within [low, high] (matplotlib's MaxNLocator: steps 1, 2, 2.5, 5) and their labels.
+
+    One helper for the viewer and the report: both draw a plane's ticks at the same values with the same text."""
+    from matplotlib.ticker import MaxNLocator  # only where ticks are drawn
+
+    if not high > low:
+        return np.array([float(low)]), (f"{low:g}",)
+    values = MaxNLocator(nbins=n_ticks, steps=[1, 2, 2.5, 5, 10]).tick_values(low, high)
+    slack = 1e-9 * (high - low)
+    values = values[(values >= low - slack) & (values <= high + slack)]
+    step = float(values[1] - values[0]) if values.size > 1 else abs(float(values[0])) or 1.0
+    decimals = 0
+    while decimals < 12 and abs(step * 10**decimals - round(step * 10**decimals)) > 1e-6 * step * 10**decimals:
+        decimals += 1
+    labels = tuple(f"{0.0 if abs(v) < slack else v:.{decimals}f}" for v in values)
+    return values, labels
+
+
 # --------------------------------------------------------------------------- the tracker
+@dataclass(frozen=True, eq=False)
+class _Plane:
+    """One fit of the projection on the states so far, oriented (``AxisSigns``)."""
+
+    mean: np.ndarray
+    basis: np.ndarray | None
+    ratio: np.ndarray
+    shares: np.ndarray
+    coords: np.ndarray
+    base_preimage: Callable[[np.ndarray], np.ndarray]
+
+
 class ProjectionTracker:
     """Section III at every trial: fed one trial at a time, it returns that trial's ``AnalysisFrame``.
 
     Use ``step(state, target=..., success=..., decoder=...)`` after the decoder's update at that trial, or
     ``observe`` then ``frame``. The projection is refitted on all states seen so far at every frame (the
-    paper's X up to time t); a ``BasisAligner`` keeps its orientation and an ``ExpandingExtent`` its grid.
+    paper's X up to time t); ``AxisSigns`` fixes its axes' signs (never their order) from the states alone, and
+    an ``ExpandingExtent`` keeps its grid.
 
     Hyperparameters (keyword-only):
 
     projection:     "pca" (Section III), "kernel_pca" (the conclusion: scikit-learn's KernelPCA, RBF kernel,
                     with its learned inverse transform giving the pre-images) or "lda" (the discriminant plane of
                     scikit-learn's LinearDiscriminantAnalysis, see ``_fit_lda``).
+    preimage:       "conditional" (default: the projection's pre-image plus the off-plane part of the states
+                    near each point, ``ConditionalOffsets``) or "plain" (Section III's pre-image alone).
     grid_size:      G, or (Gx, Gy): grid nodes per axis.
     margin:         padding of the grid around the states, as a share of their bounding box's larger side.
     contour_levels: a count of evenly spaced levels per action and frame, or fixed levels (e.g. the reward
@@ -258,9 +438,6 @@ class ProjectionTracker:
                     uses the same gamma for the inverse transform's kernel on the projected plane.
     kernel_alpha:   ridge of kernel PCA's learned inverse transform.
     dtype, device:  of the fast PCA image (float64 by default; CUDA when present unless a device is given).
-    reorder_axes:   match each frame's components to the previous frame's axes by |dot| (no swapped axes;
-                    an axis may then end up with less variance than the other). False keeps the first
-                    component on x and aligns signs only, at the price of a swap when two variances cross.
     random_state:   seed of kernel PCA's eigensolver when it draws (arpack).
     """
 
@@ -268,6 +445,7 @@ class ProjectionTracker:
         self,
         projection: str = "pca",
         *,
+        preimage: str = "conditional",
         grid_size: int | tuple[int, int] = 256,
         margin: float = 0.15,
         contour_levels: int | Sequence[float] = 5,
@@ -276,11 +454,12 @@ class ProjectionTracker:
         kernel_alpha: float = 1e-3,
         dtype: torch.dtype = torch.float64,
         device: str | torch.device | None = None,
-        reorder_axes: bool = True,
         random_state: int = 0,
     ) -> None:
         if projection not in PROJECTIONS:
             raise ValueError(f"projection must be one of {PROJECTIONS}, got {projection!r}")
+        if preimage not in PREIMAGES:
+            raise ValueError(f"preimage must be one of {PREIMAGES}, got {preimage!r}")
         sizes = (grid_size, grid_size) if isinstance(grid_size, int | np.integer) else tuple(grid_size)
         if len(sizes) != 2 or min(sizes) < 2:
             raise ValueError(f"grid_size must be >= 2 per axis, got {grid_size!r}")
@@ -289,6 +468,7 @@ class ProjectionTracker:
         if not kernel_gamma > 0.0 or not kernel_alpha > 0.0:
             raise ValueError("kernel_gamma and kernel_alpha must be > 0")
         self.projection = projection
+        self.preimage = preimage
         self.grid_size = (int(sizes[0]), int(sizes[1]))
         self.margin = float(margin)
         self.contour_levels = contour_levels
@@ -297,9 +477,8 @@ class ProjectionTracker:
         self.kernel_alpha = float(kernel_alpha)
         self.dtype = dtype
         self.device = device
-        self.reorder_axes = bool(reorder_axes)
         self.random_state = random_state
-        self._aligner = BasisAligner(reorder=self.reorder_axes)
+        self._signs = AxisSigns(self.min_states)
         self._preimage_of: Any = None
         self._extent = ExpandingExtent(margin=self.margin)
         self._states: list[np.ndarray] = []
@@ -308,7 +487,7 @@ class ProjectionTracker:
 
     def reset(self) -> None:
         """Forget every state and the orientation and extent kept so far."""
-        self._aligner.reset()
+        self._signs.reset()
         self._extent.reset()
         self._preimage_of = None
         self._states.clear()
@@ -349,67 +528,106 @@ class ProjectionTracker:
             return self._not_ready(decoder, trial, f"states have dimension {x.shape[1]} < 2")
         if not np.any(x != x[0]):
             return self._not_ready(decoder, trial, "states have zero variance")
-        mean = x.mean(axis=0)
-        if self.projection in ("pca", "lda"):
-            fit = self._fit_pca if self.projection == "pca" else self._fit_lda
-            mean, basis, ratio, coords = fit(x)
-            extent = self._extent.update(coords)
-            xs, ys = grid_axes(extent, self.grid_size)
-            images = q_image(decoder, mean, basis, xs, ys, dtype=self.dtype, device=self.device)
-            self._preimage_of = lambda points: mean + np.asarray(points, dtype=np.float64) @ basis.T
+        plane = self._fit(x)
+        extent = self._extent.update(plane.coords)
+        xs, ys = grid_axes(extent, self.grid_size)
+        self._preimage_of = plane.base_preimage
+        if plane.basis is not None:
+            images = q_image(decoder, plane.mean, plane.basis, xs, ys, dtype=self.dtype, device=self.device)
         else:
-            basis = None
-            ratio, coords, self._preimage_of = self._fit_kernel_pca(x, mean)
-            extent = self._extent.update(coords)
-            xs, ys = grid_axes(extent, self.grid_size)
-            images = q_image_at_preimages(decoder, self._preimage_of(grid_points(xs, ys)), (ys.size, xs.size))
+            images = q_image_at_preimages(decoder, plane.base_preimage(grid_points(xs, ys)), (ys.size, xs.size))
+        q_states = _as_numpy(decoder.q_values(x)).reshape(t, n_actions)
+        bandwidths = np.full((t, 2), math.nan)
+        if self.preimage == "conditional":
+            bandwidths = state_bandwidths(plane.coords, 0.5 * np.array([xs[1] - xs[0], ys[1] - ys[0]]))
+            q_base = _as_numpy(decoder.q_values(plane.base_preimage(plane.coords))).reshape(t, n_actions)
+            images = images + ConditionalCorrection(plane.coords, q_states - q_base, bandwidths).on_grid(xs, ys)
+        policy = policy_image(images)
+        greedy = np.argmax(q_states, axis=1).astype(np.int64)  # the decoder's own greedy action at each state
+        regions = state_regions(policy, xs, ys, plane.coords)
         targets = np.asarray(self._targets, dtype=np.int64)
         success = np.asarray(self._success, dtype=bool)
         contours = tuple(contour_lines(images[a], xs, ys, levels=self.contour_levels) for a in range(n_actions))
         return AnalysisFrame(
             trial=trial,
             projection=self.projection,
+            preimage=self.preimage,
             ready=True,
             status="ok",
             n_states=t,
             n_actions=n_actions,
             n_centers=n_centers_of(decoder),
             kernel_size=_kernel_size_of(decoder),
-            mean=_frozen(mean),
-            basis=None if basis is None else _frozen(basis),
-            explained_variance_ratio=_frozen(ratio),
+            mean=_frozen(plane.mean),
+            basis=None if plane.basis is None else _frozen(plane.basis),
+            explained_variance_ratio=_frozen(plane.ratio),
+            axis_shares=_frozen(plane.shares),
+            axis_labels=axis_labels(self.projection, plane.shares),
+            bandwidths=_frozen(bandwidths),
             xs=_frozen(xs),
             ys=_frozen(ys),
             extent=extent,
             q_images=_frozen(images),
-            policy=_frozen(policy_image(images)),
+            policy=_frozen(policy),
             contours=contours,
-            projected_states=_frozen(coords),
+            projected_states=_frozen(plane.coords),
             targets=_frozen(targets),
             success=_frozen(success),
             markers=_frozen(failure_markers(targets, success)),
+            greedy_actions=_frozen(greedy),
+            regions=_frozen(regions),
+            agreement=float(np.mean(regions == greedy)),
         )
 
     def preimages(self, points: Any) -> np.ndarray:
-        """Pre-images in state space (k, d) of plane points (k, 2) under the last ready frame's projection.
+        """Plain pre-images in state space (k, d) of plane points (k, 2) under the last ready frame's projection.
 
-        PCA and LDA: mean + W y; kernel PCA: the learned inverse transform. Raises before the first ready frame.
+        PCA and LDA: mean + W y; kernel PCA: the learned inverse transform (the conditional Q image corrects Q at
+        these, ``ConditionalCorrection``). Raises before the first ready frame.
         """
         if self._preimage_of is None:
             raise ValueError("no ready frame yet: the projection is not formed")
         return self._preimage_of(np.atleast_2d(np.asarray(points, dtype=np.float64)))
 
     # ------------------------------------------------------------------ projections
-    def _fit_pca(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Section III's PCA of X: mean, basis W (d, 2) aligned to the previous frame, variance ratios, Y."""
-        pca = PCA(n_components=2, svd_solver="full").fit(x)
-        basis, s = self._aligner.align(pca.components_.T)
-        ratio = pca.explained_variance_ratio_ @ np.abs(s)
-        coords = (x - pca.mean_) @ basis
-        return pca.mean_, basis, ratio, coords
+    def _fit(self, x: np.ndarray) -> _Plane:
+        """The projection of X, its axes' signs set by ``AxisSigns`` (the same for every frame at this t)."""
+        t = x.shape[0]
+        if self.projection == "kernel_pca":
+            fit = self._fit_kernel_pca(x)
+            coords_of = lambda n: _degenerate_or(x[:n], lambda: self._fit_kernel_pca(x[:n]).coords)  # noqa: E731
+            signs = self._signs.signs(t, fit.coords, coords_of)
+            base = fit.base_preimage
+            return _Plane(
+                mean=fit.mean,
+                basis=None,
+                ratio=fit.ratio,
+                shares=fit.shares,
+                coords=fit.coords * signs,
+                base_preimage=lambda points: base(np.asarray(points, dtype=np.float64) * signs),
+            )
+        fit_basis = self._pca_basis if self.projection == "pca" else self._lda_basis
+        mean, basis, ratio, shares = fit_basis(x)
+        prefix = lambda n: _degenerate_or(x[:n], lambda: fit_basis(x[:n])[1])  # noqa: E731
+        basis = basis * self._signs.signs(t, basis, prefix)
+        return _Plane(
+            mean=mean,
+            basis=basis,
+            ratio=ratio,
+            shares=shares,
+            coords=(x - mean) @ basis,
+            base_preimage=lambda points: mean + np.asarray(points, dtype=np.float64) @ basis.T,
+        )
 
-    def _fit_lda(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The discriminant plane of X against the trials' targets: mean, W (d, 2), variance ratios, Y.
+    @staticmethod
+    def _pca_basis(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Section III's PCA of X: mean, basis W (d, 2) (x = PC 1), variance ratios (also the axes' shares)."""
+        pca = PCA(n_components=2, svd_solver="full").fit(x)
+        ratio = np.asarray(pca.explained_variance_ratio_, dtype=np.float64)
+        return pca.mean_, pca.components_.T, ratio, ratio
+
+    def _lda_basis(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The discriminant plane of X against the trials' targets: mean, W (d, 2), variance ratios, shares.
 
         scikit-learn's LinearDiscriminantAnalysis (SVD solver: no d x d covariance) gives min(2, targets - 1)
         discriminant directions (its ``scalings_``); with two targets (one direction), while one target only
@@ -417,14 +635,15 @@ class ProjectionTracker:
         an 8-target session), the plane is completed by the leading principal components of the states with the
         discriminant part removed. The plane's directions are orthonormalised (QR, LD 1 first), so that
         W^T W = I: the projection is y = W^T (x - mean) and its pseudo-inverse is W itself, giving the pre-images
-        x_hat = mean + W y of Section III and the factorised Q image. Oriented frame to frame like PCA's.
+        x_hat = mean + W y of Section III and the factorised Q image. The axes' shares are of the between-target
+        scatter sum_c n_c ||m_c - m||^2 (of the total variance while fewer than two targets are seen).
         """
         mean = x.mean(axis=0)
         centred = x - mean
-        targets = np.asarray(self._targets, dtype=np.int64)
+        targets = np.asarray(self._targets[: x.shape[0]], dtype=np.int64)
         directions = np.empty((x.shape[1], 0))
-        n_classes = np.unique(targets).size
-        if 2 <= n_classes < len(targets):
+        labels, inverse = np.unique(targets, return_inverse=True)
+        if 2 <= labels.size < len(targets):
             with warnings.catch_warnings():  # few states: collinear variables are expected, and handled
                 warnings.simplefilter("ignore")
                 lda = LinearDiscriminantAnalysis(solver="svd").fit(x, targets)
@@ -436,20 +655,26 @@ class ProjectionTracker:
             residual = centred - (centred @ directions) @ directions.T
             _, _, vt = np.linalg.svd(residual, full_matrices=False)
             directions = np.column_stack([directions, vt[: 2 - directions.shape[1]].T])
-        q, r = np.linalg.qr(directions)
-        basis, _ = self._aligner.align(q * np.where(np.diag(r) < 0.0, -1.0, 1.0))  # keep LD 1's own direction
+        basis, _ = np.linalg.qr(directions)
         coords = centred @ basis
         total = float(np.sum(centred * centred))
         ratio = np.sum(coords * coords, axis=0) / total if total > 0.0 else np.zeros(2)
-        return mean, basis, ratio, coords
+        counts = np.bincount(inverse)
+        class_means = np.stack([centred[inverse == k].mean(axis=0) for k in range(labels.size)])
+        between = float(np.sum(counts[:, None] * class_means**2))
+        shares = ratio
+        if labels.size >= 2 and between > 0.0:
+            shares = np.sum(counts[:, None] * (class_means @ basis) ** 2, axis=0) / between
+        return mean, basis, ratio, shares
 
-    def _fit_kernel_pca(self, x: np.ndarray, mean: np.ndarray):
+    def _fit_kernel_pca(self, x: np.ndarray) -> _Plane:
         """Kernel PCA (RBF) of the standardised states, with its learned inverse transform for the pre-images.
 
         The states are centred and divided by their RMS distance to the mean first: scikit-learn's inverse
         transform reuses the forward kernel's gamma on the projected plane, and a unit scale lets one gamma fit
-        both. Far from the states the learned pre-image then decays to the mean, not to the origin.
+        both. Far from the states the learned pre-image then decays to the mean, not to the origin. Unsigned.
         """
+        mean = x.mean(axis=0)
         scale = math.sqrt(float(np.mean(np.sum((x - mean) ** 2, axis=1))))
         z = (x - mean) / scale
         kpca = KernelPCA(
@@ -461,17 +686,15 @@ class ProjectionTracker:
             eigen_solver="dense",
             random_state=self.random_state,
         )
-        raw = kpca.fit_transform(z)
-        coords, s = self._aligner.align(raw)
+        coords = kpca.fit_transform(z)
         kernel = rbf_kernel(z, gamma=self.kernel_gamma)
         trace = float(np.trace(kernel) - kernel.sum() / kernel.shape[0])  # trace(H K H), H the centring
-        ratio = (kpca.eigenvalues_ / trace if trace > 0.0 else np.zeros(2)) @ np.abs(s)
+        ratio = kpca.eigenvalues_ / trace if trace > 0.0 else np.zeros(2)
 
         def preimage_of(points: np.ndarray) -> np.ndarray:
-            # aligned = raw @ S with S orthogonal, so a plane point y is raw y @ S^T.
-            return mean + scale * kpca.inverse_transform(np.asarray(points, dtype=np.float64) @ s.T)
+            return mean + scale * kpca.inverse_transform(np.asarray(points, dtype=np.float64))
 
-        return ratio, coords, preimage_of
+        return _Plane(mean=mean, basis=None, ratio=ratio, shares=ratio, coords=coords, base_preimage=preimage_of)
 
     def _not_ready(self, decoder: QDecoder, trial: int, status: str) -> AnalysisFrame:
         n_actions = int(decoder.n_actions)
@@ -479,6 +702,7 @@ class ProjectionTracker:
         return AnalysisFrame(
             trial=trial,
             projection=self.projection,
+            preimage=self.preimage,
             ready=False,
             status=status,
             n_states=len(self._states),
@@ -488,6 +712,9 @@ class ProjectionTracker:
             mean=_frozen(mean),
             basis=None,
             explained_variance_ratio=_frozen(np.zeros(2)),
+            axis_shares=_frozen(np.zeros(2)),
+            axis_labels=AXIS_NAMES[self.projection],
+            bandwidths=_frozen(np.empty((0, 2))),
             xs=_frozen(np.empty(0)),
             ys=_frozen(np.empty(0)),
             extent=(0.0, 0.0, 0.0, 0.0),
@@ -498,4 +725,14 @@ class ProjectionTracker:
             targets=_frozen(np.empty(0, dtype=np.int64)),
             success=_frozen(np.empty(0, dtype=bool)),
             markers=_frozen(np.empty(0, dtype=np.int8)),
+            greedy_actions=_frozen(np.empty(0, dtype=np.int64)),
+            regions=_frozen(np.empty(0, dtype=np.int64)),
+            agreement=math.nan,
         )
+
+
+def _degenerate_or(x: np.ndarray, fit: Callable[[], np.ndarray]) -> np.ndarray | None:
+    """``fit()`` unless the states x are too few or all equal (no projection: no orientation anchor)."""
+    if x.shape[0] < 3 or not np.any(x != x[0]):
+        return None
+    return fit()
