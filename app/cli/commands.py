@@ -151,6 +151,7 @@ def _run_options(args: argparse.Namespace) -> RunOptions:
         connect=args.connect,
         headless=args.headless,
         projection=args.projection.replace("-", "_"),
+        preimage=args.preimage,
         grid_size=args.grid_size,
         frame_every=args.frame_every,
         metrics=getattr(args, "metrics", None),
@@ -335,6 +336,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             seed=args.seed,
             frames=plan.recording or args.out is not None,
             projection=args.projection.replace("-", "_"),
+            preimage=args.preimage,
             grid_size=args.grid_size,
             frame_every=args.frame_every or 1,
         )
@@ -390,6 +392,7 @@ def _report_comparison(args: argparse.Namespace) -> int:
         scenario=scenario,
         seed=0 if args.seed is None else args.seed,
         projection=args.projection.replace("-", "_"),
+        preimage=args.preimage,
         grid_size=args.grid_size,
         frame_every=scenario.n_trials,  # only the last trial's frame is drawn
     )
@@ -544,6 +547,7 @@ def cmd_report(args: argparse.Namespace) -> int:
             replay=recording,
             trial=args.trial,
             projection=args.projection.replace("-", "_"),
+            preimage=args.preimage,
             grid_size=args.grid_size,
         )
     except ValueError as error:

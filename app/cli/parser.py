@@ -186,8 +186,7 @@ def _report_parser(commands: argparse._SubParsersAction) -> None:
     add_read_args(report)
     report.add_argument("--trial", type=positive_int, help="the trial Fig. 3 shows (default: the last)")
     report.add_argument("--out", type=Path, default=Path("reports"), help="folder of the PNG files (default reports)")
-    report.add_argument("--projection", choices=("pca", "kernel-pca", "lda"), default="pca", help="the plane of Fig. 3")
-    report.add_argument("--grid-size", type=grid_size_arg, default=128, help="Q image grid nodes per axis (128)")
+    add_plane_args(report)
     report.add_argument(
         "--decoders", help="compare these decoders instead (e.g. qktd,mlp): Fig. 2 overlaid, Fig. 3 per decoder"
     )
@@ -273,6 +272,24 @@ def add_study_parser(commands: argparse._SubParsersAction) -> None:
     query.add_argument("sql", metavar="SQL")
 
 
+PREIMAGE_CHOICES = ("conditional", "plain")
+"""``--preimage``: ``app.analysis.projection.PREIMAGES`` (written here so that ``--help`` loads no scikit-learn)."""
+
+
+def add_plane_args(parser: Any) -> None:
+    """The plane of Fig. 3, declared once for every command that draws it: projection, pre-image, grid."""
+    parser.add_argument("--projection", choices=("pca", "kernel-pca", "lda"), default="pca", help="the plane of Fig. 3")
+    parser.add_argument(
+        "--preimage",
+        choices=PREIMAGE_CHOICES,
+        default="conditional",
+        help="how Q is read off the plane: conditional (default: corrected by the off-plane part of the states "
+        "drawn near each point, so each state sits in the region of the decoder's own action) or plain (the "
+        "paper's pre-image mean + W y alone)",
+    )
+    parser.add_argument("--grid-size", type=grid_size_arg, default=128, help="Q image grid nodes per axis (128)")
+
+
 def add_recording_args(parser: argparse.ArgumentParser) -> None:
     """Rerun's standard flags, plus the analysis options of the recorded views."""
     group = parser.add_argument_group("recording (Rerun)")
@@ -294,8 +311,7 @@ def add_recording_args(parser: argparse.ArgumentParser) -> None:
         "gives up when none answers within 10 s",
     )
     group.add_argument("--headless", action="store_true", help="open no viewer; record only with --save")
-    group.add_argument("--projection", choices=("pca", "kernel-pca", "lda"), default="pca", help="the plane of Fig. 3")
-    group.add_argument("--grid-size", type=grid_size_arg, default=128, help="Q image grid nodes per axis (128)")
+    add_plane_args(group)
     group.add_argument(
         "--frame-every", type=positive_int, help="log the heavy frames (Q images) every K trials (default: 1)"
     )

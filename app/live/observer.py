@@ -127,7 +127,7 @@ def _observers(plan: OutputPlan, options: RunOptions, description: str, names: t
     who = AttributionObserver()
     observers: list[Observer] = [who]
     if plan.recording:
-        frames = FrameObserver(options.projection, options.grid_size)
+        frames = FrameObserver(options.projection, options.grid_size, preimage=options.preimage)
         observers += [
             frames,
             RecorderObserver(plan, options=options, description=description, frames=frames, attribution=who, arm=False),

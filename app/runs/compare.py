@@ -31,6 +31,7 @@ def run_comparison(
     decoder_settings: Mapping[str, Mapping[str, Any]] | None = None,
     frames: bool = True,
     projection: str = "pca",
+    preimage: str = "conditional",
     grid_size: int = 64,
     frame_every: int = 1,
 ) -> Comparison:
@@ -54,7 +55,7 @@ def run_comparison(
         else:
             assert scenario is not None
             source = ScenarioSource(scenario.with_overrides(decoder=own), seed)
-        observers = [FrameObserver(projection, grid_size, keep=True)] if frames else []
+        observers = [FrameObserver(projection, grid_size, preimage=preimage, keep=True)] if frames else []
         result = drive(source.steps(frame_every), observers)
         computed = observers[0].frames if observers else {}
         runs.append(DecoderRun(name=name, session=result.session, attribution=result.attribution, frames=computed))

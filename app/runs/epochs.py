@@ -177,7 +177,7 @@ class EpochDrawing:
         self.plan, self.recorder, self.draw_all = plan, recorder, draw_runs == "all"
         self.temp = plan.save_temp
         """The recording's temporary file (listed with the replay's ``LeftoverGuard``)."""
-        self.frames = FrameObserver(options.projection, options.grid_size)
+        self.frames = FrameObserver(options.projection, options.grid_size, preimage=options.preimage)
         self.pending: EpochTrial | None = None  # the drawn trial not logged yet: the epoch's last gets Fig. 3
         self.offset = 0  # trial offset of the run drawn now (every run drawn: one continuous trial timeline)
 

@@ -131,14 +131,15 @@ class FrameObserver(Observer):
         projection: str,
         grid_size: int,
         *,
+        preimage: str = "conditional",
         keep: bool = False,
         due: Callable[[Step], bool] | None = None,
         last_trial: int | None = None,
     ) -> None:
         from app.analysis.projection import ProjectionTracker  # scikit-learn: only where something is drawn
 
-        self.projection, self.grid_size = projection, grid_size
-        self.tracker: ProjectionTracker = ProjectionTracker(projection, grid_size=grid_size)
+        self.projection, self.grid_size, self.preimage = projection, grid_size, preimage
+        self.tracker: ProjectionTracker = ProjectionTracker(projection, preimage=preimage, grid_size=grid_size)
         self.keep, self.due, self.last_trial = keep, due, last_trial
         self.frame: AnalysisFrame | None = None
         self.frames: dict[int, AnalysisFrame] = {}
@@ -165,7 +166,7 @@ class FrameObserver(Observer):
         """Forget the states observed (a new epoch's Fig. 3 shows that epoch's states)."""
         from app.analysis.projection import ProjectionTracker
 
-        self.tracker = ProjectionTracker(self.projection, grid_size=self.grid_size)
+        self.tracker = ProjectionTracker(self.projection, preimage=self.preimage, grid_size=self.grid_size)
         self.frame = None
 
 

@@ -20,6 +20,8 @@ class RunOptions:
     """Open no viewer."""
     projection: str = "pca"
     """"pca", "kernel_pca" or "lda": the plane of Fig. 3."""
+    preimage: str = "conditional"
+    """"conditional" or "plain": how Q is read off the plane (``app.analysis.projection.PREIMAGES``)."""
     grid_size: int = 128
     """Q image grid nodes per axis."""
     frame_every: int | None = None

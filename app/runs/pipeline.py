@@ -85,7 +85,7 @@ def standard_observers(
     observers: list[Observer] = [who]
     recorder = None
     if plan.recording:
-        frames = FrameObserver(options.projection, options.grid_size)
+        frames = FrameObserver(options.projection, options.grid_size, preimage=options.preimage)
         recorder = RecorderObserver(
             plan,
             options=options,

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from app.analysis.attribution import session_performance
-from app.analysis.projection import PROJECTIONS
+from app.analysis.projection import PREIMAGES, PROJECTIONS
 from app.experiment.scenarios import Scenario
 from app.runs.observers import FrameObserver
 from app.runs.pipeline import drive
@@ -51,12 +51,16 @@ class Report:
     """Notes for the user (e.g. why Figure 3 was not drawn)."""
 
 
-def _check_request(out: Path, *, sources: int, projection: str, grid_size: Any, seed: Any, session: bool) -> None:
+def _check_request(
+    out: Path, *, sources: int, projection: str, preimage: str, grid_size: Any, seed: Any, session: bool
+) -> None:
     """Bad input (no source or two, a bad projection, grid or seed, an unwritable folder): a ValueError first."""
     if sources != 1:
         raise ValueError("give one source: a scenario (with a seed), a recording to replay, or a metrics table")
     if projection not in PROJECTIONS:
         raise ValueError(f"projection must be one of {PROJECTIONS}, got {projection!r}")
+    if preimage not in PREIMAGES:
+        raise ValueError(f"preimage must be one of {PREIMAGES}, got {preimage!r}")
     if not isinstance(grid_size, int) or grid_size < 8:
         raise ValueError(f"grid_size must be an integer >= 8, got {grid_size!r}")
     if out.exists() and not out.is_dir():
@@ -69,7 +73,7 @@ def _check_request(out: Path, *, sources: int, projection: str, grid_size: Any, 
 
 
 def _session_figures(
-    source: Source, *, trial: int | None, projection: str, grid_size: int, block_trials: int
+    source: Source, *, trial: int | None, projection: str, preimage: str, grid_size: int, block_trials: int
 ) -> tuple[Any, str, dict[str, Figure], int]:
     """Run ``source``; Figure 3 of ``trial`` (default the last) with the decoder as it was right after it."""
     n_trials = source.n_trials
@@ -78,7 +82,9 @@ def _session_figures(
         raise ValueError(
             f"trial must be a trial number in [3, {n_trials}] (Figure 3 projects at least 3 states), got {trial!r}"
         )
-    frames = FrameObserver(projection, grid_size, keep=True, due=lambda s: s.record.trial == trial, last_trial=trial)
+    frames = FrameObserver(
+        projection, grid_size, preimage=preimage, keep=True, due=lambda s: s.record.trial == trial, last_trial=trial
+    )
     result = drive(source.steps(), [frames])
     session, attribution = result.session, result.attribution
     series = series_from_session(session, attribution)
@@ -104,6 +110,7 @@ def write_report(
     replay: RecordedSession | None = None,
     trial: int | None = None,
     projection: str = "pca",
+    preimage: str = "conditional",
     grid_size: int = 128,
     block_trials: int = 10,
 ) -> Report:
@@ -116,7 +123,15 @@ def write_report(
     """
     out = Path(out_dir)
     sources = (scenario is not None and replay is None) + (metrics is not None) + (replay is not None)
-    _check_request(out, sources=sources, projection=projection, grid_size=grid_size, seed=seed, session=metrics is None)
+    _check_request(
+        out,
+        sources=sources,
+        projection=projection,
+        preimage=preimage,
+        grid_size=grid_size,
+        seed=seed,
+        session=metrics is None,
+    )
     figures: dict[str, Figure] = {}
     messages: list[str] = []
     if metrics is not None:
@@ -135,7 +150,12 @@ def write_report(
             source = ScenarioSource(scenario, seed)
             stem = f"{scenario.name}-seed{seed}"
         series, summary, figures, trial = _session_figures(
-            source, trial=trial, projection=projection, grid_size=grid_size, block_trials=block_trials
+            source,
+            trial=trial,
+            projection=projection,
+            preimage=preimage,
+            grid_size=grid_size,
+            block_trials=block_trials,
         )
     figures["figure2"] = figure2(series)
     out.mkdir(parents=True, exist_ok=True)
