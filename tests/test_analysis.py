@@ -598,3 +598,24 @@ def test_conditional_q_by_the_formula_at_a_node():
     reach = np.minimum(gaps / 3.0, len(states) ** (-1 / 6))
     half_cell = 0.5 * np.array([frame.xs[1] - frame.xs[0], frame.ys[1] - frame.ys[0]])
     np.testing.assert_allclose(frame.bandwidths, np.maximum(reach[:, None] * sigma, half_cell), rtol=1e-12)
+
+
+# ------------------------------------------------------------------ one orientation for the viewer and the report
+@pytest.mark.parametrize("projection", ["pca", "lda"])
+def test_the_reports_frame_and_the_recordings_frame_have_one_orientation(projection):
+    from app.experiment.scenarios import get_scenario
+    from app.runs.observers import FrameObserver
+    from app.runs.pipeline import drive
+    from app.runs.sources import ScenarioSource
+
+    scenario = get_scenario("lapses").with_overrides(n_trials=40)  # seed 2: the case of issue 23
+    recording = FrameObserver(projection, 16, keep=True)  # the recording's frames: every 6th trial and the last
+    drive(ScenarioSource(scenario, 2).steps(6), [recording])
+    for trial in (24, 40):  # a trial both drew, and the last
+        report = FrameObserver(projection, 16, keep=True, due=lambda s, t=trial: s.record.trial == t, last_trial=trial)
+        drive(ScenarioSource(scenario, 2).steps(), [report])
+        assert list(report.frames) == [trial] and len(recording.frames) == 7
+        ours, theirs = report.frames[trial], recording.frames[trial]
+        np.testing.assert_array_equal(ours.basis, theirs.basis)
+        np.testing.assert_array_equal(ours.projected_states, theirs.projected_states)
+        assert ours.axis_labels == theirs.axis_labels

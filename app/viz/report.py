@@ -49,7 +49,7 @@ from app.analysis.attribution import (
     score_attributions,
     separability,
 )
-from app.analysis.projection import AXIS_NAMES, TARGET_A, TARGET_B, AnalysisFrame
+from app.analysis.projection import TARGET_A, TARGET_B, AnalysisFrame
 from app.experiment.outputs import atomic_path
 from app.experiment.records import NO_GROUND_TRUTH
 from app.experiment.table import ACTION, COLUMN, CellError, actions_of
@@ -426,13 +426,19 @@ def figure3(
     ax_policy.pcolormesh(
         xs, ys, frame.policy, cmap=ListedColormap(colors), vmin=-0.5, vmax=frame.n_actions - 0.5, shading="nearest"
     )
-    ax_policy.set_title(f"({letters[frame.n_actions]}) policy argmax_a Q", fontsize=10)
+    ax_policy.set_title(
+        f"({letters[frame.n_actions]}) policy argmax_a Q, agreement {frame.agreement:.0%} ({frame.preimage})",
+        fontsize=10,
+    )
+    (x_ticks, x_labels), (y_ticks, y_labels) = frame.ticks()  # the viewer's ticks too
     for ax in axes:
         _draw_states(ax, frame, target_labels, target_colors, attribution, first_trial)
         ax.set_xlim(frame.extent[0], frame.extent[1])
         ax.set_ylim(frame.extent[2], frame.extent[3])
-        ax.set_xlabel(AXIS_NAMES[frame.projection][0])
-        ax.set_ylabel(AXIS_NAMES[frame.projection][1])
+        ax.set_xticks(x_ticks, x_labels)
+        ax.set_yticks(y_ticks, y_labels)
+        ax.set_xlabel(frame.axis_labels[0])
+        ax.set_ylabel(frame.axis_labels[1])
     handles = _figure3_legend(names, target_labels, target_colors, colors)
     ax_policy.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7, frameon=False)
     variance = float(np.sum(frame.explained_variance_ratio))
