@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from matplotlib import image
 from matplotlib.colors import to_hex
 
 from app.analysis.attribution import attribute_session
-from app.analysis.projection import ProjectionTracker
+from app.analysis.projection import ProjectionTracker, axis_ticks
 from app.cli.main import main
 from app.experiment.loop import run_session
 from app.experiment.metrics import write_metrics
@@ -74,7 +75,13 @@ def test_figures_from_a_session_are_laid_out_like_the_papers(session_report) -> 
     # Figure 3: one Q contour panel per action, then the policy, each with the states and the failures marked.
     fig3 = report.figures["figure3"]
     titles = titled_axes(fig3)
-    assert titles == ["(a) Q(x, a = left)", "(b) Q(x, a = right)", "(c) policy argmax_a Q"]
+    assert titles[:2] == ["(a) Q(x, a = left)", "(b) Q(x, a = right)"]
+    assert re.fullmatch(r"\(c\) policy argmax_a Q, agreement \d+% \(conditional\)", titles[2]), titles[2]
+    for ax in (a for a in fig3.axes if a.get_title()):  # the axes name their component and its share, with ticks
+        assert re.fullmatch(r"PC 1 \(\d+% var\)", ax.get_xlabel()) and re.fullmatch(
+            r"PC 2 \(\d+% var\)", ax.get_ylabel()
+        )
+        assert [t.get_text() for t in ax.get_xticklabels()] == list(axis_ticks(*ax.get_xlim())[1])
     session = run_session(SCENARIOS["lapses"], seed=0)
     failed = sum(not r.success for r in session.trials[:TRIAL])
     for ax in (a for a in fig3.axes if a.get_title()):
@@ -227,7 +234,7 @@ def test_figure3_of_eight_targets_marks_misses_with_crosses_in_the_target_colour
     report = write_report(out_dir=tmp_path, replay=recording, grid_size=12)
     fig3 = report.figures["figure3"]
     titles = titled_axes(fig3)
-    assert titles[0] == "(a) Q(x, a = T0)" and titles[-1] == "(i) policy argmax_a Q" and len(titles) == 9
+    assert titles[0] == "(a) Q(x, a = T0)" and titles[-1].startswith("(i) policy argmax_a Q") and len(titles) == 9
     colors = [styles.hex_color(c) for c in styles.target_colors(recording.action_names)]
     policy = next(a for a in fig3.axes if a.get_title().startswith("(i)"))
     crosses = [c for c in policy.collections if c.get_zorder() == 4]
