@@ -72,7 +72,7 @@ class Covariance:
 
     @property
     def rank(self) -> int:
-        return self.basis.shape[1]
+        return len(self.shrink)
 
     def mahalanobis(self, residuals: np.ndarray) -> np.ndarray:
         """r' Sigma^-1 r of each row of ``residuals`` (..., d): O(d q) per row (Woodbury)."""
@@ -139,10 +139,20 @@ def _spectrum(scatter: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarra
     return variance, values[::-1], vectors[:, ::-1]
 
 
-def _structured(spectrum: tuple[np.ndarray, np.ndarray, np.ndarray], rank: int) -> Covariance:
+def _structured(
+    spectrum: tuple[np.ndarray, np.ndarray, np.ndarray], rank: int, *, vectors_needed: bool = True
+) -> Covariance:
+    """The rank-``rank`` covariance of a spectrum; without ``vectors_needed`` its basis is left empty (d, 0) and
+    ``rank`` is the length of ``shrink`` (what ``select_rank``'s scores need)."""
     variance, values, vectors = spectrum
-    rank = min(rank, len(variance) - 1)
-    return _covariance(variance, values[:rank], vectors[:, :rank], float(values.sum()))
+    d = len(variance)
+    rank = min(rank, d - 1)
+    if vectors_needed:
+        return _covariance(variance, values[:rank], vectors[:, :rank], float(values.sum()))
+    noise = max(float(values[rank:].mean()), 1e-6)
+    top = np.maximum(values[:rank], noise)
+    logdet = float(np.log(variance).sum()) + float(np.log(top).sum()) + (d - rank) * math.log(noise)
+    return Covariance(np.sqrt(variance), np.zeros((d, 0)), 1.0 - noise / top, noise, logdet)
 
 
 def candidate_ranks(d: int) -> list[int]:
@@ -199,15 +209,16 @@ def select_rank(scatter: Scatter) -> int:
     d = scatter.scatter.shape[1]
     if scatter.weight.min() < 4.0:
         return 0
-    spectra = [_spectrum(scatter.scatter[f], float(scatter.weight[f])) for f in (0, 1)]
-    best, best_score = 0, -math.inf
-    for rank in candidate_ranks(d):
-        score = 0.0
-        for f in (0, 1):
-            fit = _structured(spectra[1 - f], rank)
-            score -= 0.5 * (scatter.weight[f] * fit.logdet + fit.trace_with(scatter.scatter[f]))
-        if score > best_score:
-            best, best_score = rank, score
+    scores = np.zeros(len(candidate_ranks(d)))
+    for f in (0, 1):
+        variance, values, vectors = _spectrum(scatter.scatter[1 - f], float(scatter.weight[1 - f]))
+        z = scatter.scatter[f] / np.outer(np.sqrt(variance), np.sqrt(variance))
+        projected = ((z @ vectors) * vectors).sum(axis=0)  # u_i' Z u_i for every eigenvector: each rank's trace
+        for i, rank in enumerate(candidate_ranks(d)):
+            fit = _structured((variance, values, vectors[:, :0]), rank, vectors_needed=False)
+            trace = (np.trace(z) - projected[: fit.rank] @ fit.shrink) / fit.noise
+            scores[i] -= 0.5 * (scatter.weight[f] * fit.logdet + trace)
+    best = candidate_ranks(d)[int(scores.argmax())]
     return best
 
 
