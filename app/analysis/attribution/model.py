@@ -100,15 +100,19 @@ def fit_covariance(scatter: np.ndarray, weight: float, rank: int, *, start: np.n
     if rank == 0:
         trace = float(np.sum(np.diagonal(scatter) / weight / variance))
         return _covariance(variance, np.zeros(0), np.zeros((d, 0)), trace)
-    correlation = scatter / weight / np.outer(scale, scale)
+    trace = float(np.sum(np.diagonal(scatter) / weight / variance))
     if start is None or start.shape != (d, rank) or rank > d // 4:
-        values, vectors = np.linalg.eigh(correlation)
-        return _covariance(variance, values[::-1][:rank], vectors[:, ::-1][:, :rank], float(values.sum()))
+        values, vectors = np.linalg.eigh(scatter / weight / np.outer(scale, scale))
+        return _covariance(variance, values[::-1][:rank], vectors[:, ::-1][:, :rank], trace)
+
+    def correlation_times(basis: np.ndarray) -> np.ndarray:  # C B without forming the d x d correlation C
+        return scatter @ (basis / scale[:, None]) / (weight * scale[:, None])
+
     basis = start
     for _ in range(SUBSPACE_ITERATIONS):
-        basis = np.linalg.qr(correlation @ basis)[0]
-    values, rotation = np.linalg.eigh(basis.T @ correlation @ basis)
-    return _covariance(variance, values[::-1], basis @ rotation[:, ::-1], float(np.trace(correlation)))
+        basis = np.linalg.qr(correlation_times(basis))[0]
+    values, rotation = np.linalg.eigh(basis.T @ correlation_times(basis))
+    return _covariance(variance, values[::-1], basis @ rotation[:, ::-1], trace)
 
 
 SUBSPACE_ITERATIONS = 2
