@@ -56,7 +56,9 @@ def main() -> None:
     parser.add_argument("--method", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--figures", type=Path, default=None, help="folder for the reliability diagrams (PNG)")
     parser.add_argument("--compare", action="store_true", help="also score the batch form (the reference)")
-    parser.add_argument("--changes", action="store_true", help="only the table of verdicts the mixture changes")
+    parser.add_argument(
+        "--changes", "--compare-methods", action="store_true", help="only the table of verdicts the mixture changes"
+    )
     args = parser.parse_args()
     apply_thread_policy(n_units=1, n_centers=1)
     if args.changes:
