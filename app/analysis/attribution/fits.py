@@ -28,10 +28,11 @@ block's own judged failures (a lag shorter than the block). The covariance is up
 (block power iterations, O(d^2 q)), its rank re-chosen at trials 16, 32, 64, ...: O(K d + d^2) per trial.
 
 p_user, reported: the posterior with the log-likelihoods divided by a temperature T (the fit itself uses T = 1),
-the T among ``TEMPERATURES`` whose predictive log-score of the assigned targets is best (``label_scores``): over
-the whole session in hindsight, over the trials before t in the causal form (prequential). The labels are mostly
-right, so a model whose likelihood ratios are overconfident (few early states, cortex-like units it does not
-follow exactly) predicts them badly at T = 1; no lapse's ground truth enters. On sessions drawn from the model
+the T among ``TEMPERATURES`` whose predictive log-score of the successes' assigned targets is best
+(``label_scores``): over the whole session in hindsight, over the trials before t in the causal form (prequential).
+A success's label is its class but for eps(success) <= 0.2, so a model whose likelihood ratios are overconfident
+(few early states, cortex-like units it does not follow exactly) predicts them badly at T = 1; no lapse's ground
+truth enters. On sessions drawn from the model
 itself T stays near 1 (tests).
 """
 
@@ -85,8 +86,8 @@ MIN_BLOCK_TRIALS = 1
 """Causal form: the fewest trials between two refits of the covariance (the block of ``causal_posteriors``)."""
 TEMPERATURES = np.array([1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0])
 """The temperatures p_user may be reported at (log-likelihoods divided by T; the fit itself uses T = 1): the one
-whose predictive log-score of the assigned targets (``label_scores``) is best, over the whole session (hindsight)
-or over the trials before t (causal, prequential)."""
+whose predictive log-score of the successes' assigned targets (``label_scores``) is best, over the whole session
+(hindsight) or over the trials before t (causal, prequential)."""
 CAUSAL_BOUND = 0.1
 """Tested bound on |p_user(online) - p_user(batch EM of the trials before t)| (most failures; the verdicts agree)."""
 
@@ -267,7 +268,8 @@ def hindsight_posteriors(
             break
     labels = np.bincount(targets, minlength=k)
     enough = (labels[targets] - 1 >= min_states) & ((labels >= min_states).sum() - (labels[targets] >= min_states) >= 1)
-    scores = label_scores(log_likelihood[enough], targets[enough], success[enough], rates).sum(axis=0)
+    scored = enough & success  # the labels the reward vouches for
+    scores = label_scores(log_likelihood[scored], targets[scored], success[scored], rates).sum(axis=0)
     return Posterior(post, log_likelihood, log_prior, targets, enough, temperature=TEMPERATURES[scores.argmax()])
 
 
@@ -377,8 +379,9 @@ class CausalMixture:
             robust = np.concatenate([robust_k, robust_none], axis=1)
             learnt = np.where(judged[:, None], post * robust, onehot)  # (a success is its target's: docstring)
         scores = np.zeros((b, len(TEMPERATURES)))
-        if enough.any():
-            scores[enough] = label_scores(log_likelihood[enough], targets[enough], success[enough], self._rates())
+        scored = enough & success  # the labels the reward vouches for
+        if scored.any():
+            scores[scored] = label_scores(log_likelihood[scored], targets[scored], success[scored], self._rates())
         earlier = self.label_scores + np.cumsum(scores, axis=0) - scores
         temperature = TEMPERATURES[earlier.argmax(axis=1)]
         self.label_scores += scores.sum(axis=0)
