@@ -301,6 +301,7 @@ class CausalMixture:
         self.n_targets = n_targets
         self.n = 0
         self.d: int | None = None
+        self._lowers: dict[int, np.ndarray] = {}
 
     def _start(self, d: int) -> None:
         self.d = d
@@ -359,8 +360,7 @@ class CausalMixture:
             (before > 0) & (labels[rows, targets] >= self.min_states) & ((labels >= self.min_states).sum(axis=1) >= 2)
         )
         grand = (self.grand_sum + np.cumsum(x, axis=0) - x) / np.maximum(before, 1)[:, None]
-        lags = rows[:, None] - 1 - rows[None, :]
-        lower = np.where(lags >= 0, self.decay ** np.maximum(lags, 0), 0.0)  # decay^(i - 1 - s), s < i
+        lower = self._lower(b)
         judged = ~success & enough
         learnt = np.where(judged[:, None], 0.0, onehot)  # the block's judged failures: not yet in its means
         post, log_likelihood, log_prior = onehot.copy(), np.zeros((b, k + 2)), np.zeros((b, k + 2))
@@ -370,18 +370,21 @@ class CausalMixture:
                 self._refit()
             none_mean = (self.none_sum + MEAN_PRIOR_STATES * grand) / (self.none_weight + MEAN_PRIOR_STATES)
             lam = _lambda(self.none_maha, self.wide_weight, self.d)
-            log_likelihood[:, :k], robust_k = component_logpdf(self.covariance, residuals, inflation, DOF)
-            log_likelihood[:, k:], robust_none = component_logpdf(
-                self.covariance, (x - none_mean)[:, None, :], np.array([1.0, lam]), DOF
+            away = (x - none_mean)[:, None, :]
+            log_likelihood, robust = component_logpdf(
+                self.covariance,
+                np.concatenate([residuals, away, away], axis=1),
+                np.concatenate([inflation, np.broadcast_to([1.0, lam], (b, 2))], axis=1),
+                DOF,
             )
-            log_prior = _log_prior(targets, success, k, self._rates())
+            rates = self._rates()
+            log_prior = _log_prior(targets, success, k, rates)
             post = np.where(enough[:, None], _normalize(log_likelihood + log_prior), onehot)
-            robust = np.concatenate([robust_k, robust_none], axis=1)
             learnt = np.where(judged[:, None], post * robust, onehot)  # (a success is its target's: docstring)
         scores = np.zeros((b, len(TEMPERATURES)))
         scored = enough & success  # the labels the reward vouches for
         if scored.any():
-            scores[scored] = label_scores(log_likelihood[scored], targets[scored], success[scored], self._rates())
+            scores[scored] = label_scores(log_likelihood[scored], targets[scored], success[scored], rates)
         earlier = self.label_scores + np.cumsum(scores, axis=0) - scores
         temperature = TEMPERATURES[earlier.argmax(axis=1)]
         self.label_scores += scores.sum(axis=0)
@@ -391,6 +394,13 @@ class CausalMixture:
         self._add_residuals(residuals / np.sqrt(inflation)[:, :, None], learnt[:, :k], before)
         self._learn(x, targets, success, post, learnt)
         return post, log_likelihood, log_prior, enough, temperature
+
+    def _lower(self, b: int) -> np.ndarray:
+        """(b, b): decay^(i - 1 - s) for s < i, else 0 (the weights of a block's earlier states in a state's sums)."""
+        if b not in self._lowers:
+            lags = np.arange(b)[:, None] - 1 - np.arange(b)[None, :]
+            self._lowers[b] = np.where(lags >= 0, self.decay ** np.maximum(lags, 0), 0.0)
+        return self._lowers[b]
 
     def _residuals(
         self, x: np.ndarray, weights: np.ndarray, grand: np.ndarray, lower: np.ndarray
