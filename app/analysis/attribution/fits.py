@@ -434,9 +434,9 @@ class CausalMixture:
 
     def _refit(self) -> None:
         if self.reselect or self.covariance is None:
-            self.rank, self.reselect, warm = select_rank(self.scatter), False, None
-        else:
-            warm = self.covariance.basis
+            self.rank, self.reselect = select_rank(self.scatter), False
+        # the last basis starts the update when it has the rank (fit_covariance checks its shape)
+        warm = None if self.covariance is None else self.covariance.basis
         if self.scatter.weight.sum() > 0.0:
             self.covariance = self.scatter.fit(self.rank, start=warm)
         else:  # no residual yet: unit variances
