@@ -28,10 +28,11 @@ block's own judged failures (a lag shorter than the block). The covariance is up
 (block power iterations, O(d^2 q)), its rank re-chosen at trials 16, 32, 64, ...: O(K d + d^2) per trial.
 
 p_user, reported: the posterior with the log-likelihoods divided by a temperature T (the fit itself uses T = 1),
-the T among ``TEMPERATURES`` whose predictive log-score of the assigned targets is best (``label_scores``): over
-the whole session in hindsight, over the trials before t in the causal form (prequential). The labels are mostly
-right, so a model whose likelihood ratios are overconfident (few early states, cortex-like units it does not
-follow exactly) predicts them badly at T = 1; no lapse's ground truth enters. On sessions drawn from the model
+the T among ``TEMPERATURES`` whose predictive log-score of the successes' assigned targets is best
+(``label_scores``): over the whole session in hindsight, over the trials before t in the causal form (prequential).
+A success's label is its class but for eps(success) <= 0.2, so a model whose likelihood ratios are overconfident
+(few early states, cortex-like units it does not follow exactly) predicts them badly at T = 1; no lapse's ground
+truth enters. On sessions drawn from the model
 itself T stays near 1 (tests).
 """
 
@@ -85,8 +86,8 @@ MIN_BLOCK_TRIALS = 1
 """Causal form: the fewest trials between two refits of the covariance (the block of ``causal_posteriors``)."""
 TEMPERATURES = np.array([1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0])
 """The temperatures p_user may be reported at (log-likelihoods divided by T; the fit itself uses T = 1): the one
-whose predictive log-score of the assigned targets (``label_scores``) is best, over the whole session (hindsight)
-or over the trials before t (causal, prequential)."""
+whose predictive log-score of the successes' assigned targets (``label_scores``) is best, over the whole session
+(hindsight) or over the trials before t (causal, prequential)."""
 CAUSAL_BOUND = 0.1
 """Tested bound on |p_user(online) - p_user(batch EM of the trials before t)| (most failures; the verdicts agree)."""
 
@@ -267,7 +268,8 @@ def hindsight_posteriors(
             break
     labels = np.bincount(targets, minlength=k)
     enough = (labels[targets] - 1 >= min_states) & ((labels >= min_states).sum() - (labels[targets] >= min_states) >= 1)
-    scores = label_scores(log_likelihood[enough], targets[enough], success[enough], rates).sum(axis=0)
+    scored = enough & success  # the labels the reward vouches for
+    scores = label_scores(log_likelihood[scored], targets[scored], success[scored], rates).sum(axis=0)
     return Posterior(post, log_likelihood, log_prior, targets, enough, temperature=TEMPERATURES[scores.argmax()])
 
 
@@ -299,6 +301,7 @@ class CausalMixture:
         self.n_targets = n_targets
         self.n = 0
         self.d: int | None = None
+        self._lowers: dict[int, np.ndarray] = {}
 
     def _start(self, d: int) -> None:
         self.d = d
@@ -357,8 +360,7 @@ class CausalMixture:
             (before > 0) & (labels[rows, targets] >= self.min_states) & ((labels >= self.min_states).sum(axis=1) >= 2)
         )
         grand = (self.grand_sum + np.cumsum(x, axis=0) - x) / np.maximum(before, 1)[:, None]
-        lags = rows[:, None] - 1 - rows[None, :]
-        lower = np.where(lags >= 0, self.decay ** np.maximum(lags, 0), 0.0)  # decay^(i - 1 - s), s < i
+        lower = self._lower(b)
         judged = ~success & enough
         learnt = np.where(judged[:, None], 0.0, onehot)  # the block's judged failures: not yet in its means
         post, log_likelihood, log_prior = onehot.copy(), np.zeros((b, k + 2)), np.zeros((b, k + 2))
@@ -368,17 +370,21 @@ class CausalMixture:
                 self._refit()
             none_mean = (self.none_sum + MEAN_PRIOR_STATES * grand) / (self.none_weight + MEAN_PRIOR_STATES)
             lam = _lambda(self.none_maha, self.wide_weight, self.d)
-            log_likelihood[:, :k], robust_k = component_logpdf(self.covariance, residuals, inflation, DOF)
-            log_likelihood[:, k:], robust_none = component_logpdf(
-                self.covariance, (x - none_mean)[:, None, :], np.array([1.0, lam]), DOF
+            away = (x - none_mean)[:, None, :]
+            log_likelihood, robust = component_logpdf(
+                self.covariance,
+                np.concatenate([residuals, away, away], axis=1),
+                np.concatenate([inflation, np.broadcast_to([1.0, lam], (b, 2))], axis=1),
+                DOF,
             )
-            log_prior = _log_prior(targets, success, k, self._rates())
+            rates = self._rates()
+            log_prior = _log_prior(targets, success, k, rates)
             post = np.where(enough[:, None], _normalize(log_likelihood + log_prior), onehot)
-            robust = np.concatenate([robust_k, robust_none], axis=1)
             learnt = np.where(judged[:, None], post * robust, onehot)  # (a success is its target's: docstring)
         scores = np.zeros((b, len(TEMPERATURES)))
-        if enough.any():
-            scores[enough] = label_scores(log_likelihood[enough], targets[enough], success[enough], self._rates())
+        scored = enough & success  # the labels the reward vouches for
+        if scored.any():
+            scores[scored] = label_scores(log_likelihood[scored], targets[scored], success[scored], rates)
         earlier = self.label_scores + np.cumsum(scores, axis=0) - scores
         temperature = TEMPERATURES[earlier.argmax(axis=1)]
         self.label_scores += scores.sum(axis=0)
@@ -388,6 +394,13 @@ class CausalMixture:
         self._add_residuals(residuals / np.sqrt(inflation)[:, :, None], learnt[:, :k], before)
         self._learn(x, targets, success, post, learnt)
         return post, log_likelihood, log_prior, enough, temperature
+
+    def _lower(self, b: int) -> np.ndarray:
+        """(b, b): decay^(i - 1 - s) for s < i, else 0 (the weights of a block's earlier states in a state's sums)."""
+        if b not in self._lowers:
+            lags = np.arange(b)[:, None] - 1 - np.arange(b)[None, :]
+            self._lowers[b] = np.where(lags >= 0, self.decay ** np.maximum(lags, 0), 0.0)
+        return self._lowers[b]
 
     def _residuals(
         self, x: np.ndarray, weights: np.ndarray, grand: np.ndarray, lower: np.ndarray
@@ -421,9 +434,9 @@ class CausalMixture:
 
     def _refit(self) -> None:
         if self.reselect or self.covariance is None:
-            self.rank, self.reselect, warm = select_rank(self.scatter), False, None
-        else:
-            warm = self.covariance.basis
+            self.rank, self.reselect = select_rank(self.scatter), False
+        # the last basis starts the update when it has the rank (fit_covariance checks its shape)
+        warm = None if self.covariance is None else self.covariance.basis
         if self.scatter.weight.sum() > 0.0:
             self.covariance = self.scatter.fit(self.rank, start=warm)
         else:  # no residual yet: unit variances

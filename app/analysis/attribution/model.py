@@ -72,7 +72,7 @@ class Covariance:
 
     @property
     def rank(self) -> int:
-        return self.basis.shape[1]
+        return len(self.shrink)
 
     def mahalanobis(self, residuals: np.ndarray) -> np.ndarray:
         """r' Sigma^-1 r of each row of ``residuals`` (..., d): O(d q) per row (Woodbury)."""
@@ -100,15 +100,19 @@ def fit_covariance(scatter: np.ndarray, weight: float, rank: int, *, start: np.n
     if rank == 0:
         trace = float(np.sum(np.diagonal(scatter) / weight / variance))
         return _covariance(variance, np.zeros(0), np.zeros((d, 0)), trace)
-    correlation = scatter / weight / np.outer(scale, scale)
+    trace = float(np.sum(np.diagonal(scatter) / weight / variance))
     if start is None or start.shape != (d, rank) or rank > d // 4:
-        values, vectors = np.linalg.eigh(correlation)
-        return _covariance(variance, values[::-1][:rank], vectors[:, ::-1][:, :rank], float(values.sum()))
+        values, vectors = np.linalg.eigh(scatter / weight / np.outer(scale, scale))
+        return _covariance(variance, values[::-1][:rank], vectors[:, ::-1][:, :rank], trace)
+
+    def correlation_times(basis: np.ndarray) -> np.ndarray:  # C B without forming the d x d correlation C
+        return scatter @ (basis / scale[:, None]) / (weight * scale[:, None])
+
     basis = start
     for _ in range(SUBSPACE_ITERATIONS):
-        basis = np.linalg.qr(correlation @ basis)[0]
-    values, rotation = np.linalg.eigh(basis.T @ correlation @ basis)
-    return _covariance(variance, values[::-1], basis @ rotation[:, ::-1], float(np.trace(correlation)))
+        basis = np.linalg.qr(correlation_times(basis))[0]
+    values, rotation = np.linalg.eigh(basis.T @ correlation_times(basis))
+    return _covariance(variance, values[::-1], basis @ rotation[:, ::-1], trace)
 
 
 SUBSPACE_ITERATIONS = 2
@@ -139,10 +143,20 @@ def _spectrum(scatter: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarra
     return variance, values[::-1], vectors[:, ::-1]
 
 
-def _structured(spectrum: tuple[np.ndarray, np.ndarray, np.ndarray], rank: int) -> Covariance:
+def _structured(
+    spectrum: tuple[np.ndarray, np.ndarray, np.ndarray], rank: int, *, vectors_needed: bool = True
+) -> Covariance:
+    """The rank-``rank`` covariance of a spectrum; without ``vectors_needed`` its basis is left empty (d, 0) and
+    ``rank`` is the length of ``shrink`` (what ``select_rank``'s scores need)."""
     variance, values, vectors = spectrum
-    rank = min(rank, len(variance) - 1)
-    return _covariance(variance, values[:rank], vectors[:, :rank], float(values.sum()))
+    d = len(variance)
+    rank = min(rank, d - 1)
+    if vectors_needed:
+        return _covariance(variance, values[:rank], vectors[:, :rank], float(values.sum()))
+    noise = max(float(values[rank:].mean()), 1e-6)
+    top = np.maximum(values[:rank], noise)
+    logdet = float(np.log(variance).sum()) + float(np.log(top).sum()) + (d - rank) * math.log(noise)
+    return Covariance(np.sqrt(variance), np.zeros((d, 0)), 1.0 - noise / top, noise, logdet)
 
 
 def candidate_ranks(d: int) -> list[int]:
@@ -199,15 +213,16 @@ def select_rank(scatter: Scatter) -> int:
     d = scatter.scatter.shape[1]
     if scatter.weight.min() < 4.0:
         return 0
-    spectra = [_spectrum(scatter.scatter[f], float(scatter.weight[f])) for f in (0, 1)]
-    best, best_score = 0, -math.inf
-    for rank in candidate_ranks(d):
-        score = 0.0
-        for f in (0, 1):
-            fit = _structured(spectra[1 - f], rank)
-            score -= 0.5 * (scatter.weight[f] * fit.logdet + fit.trace_with(scatter.scatter[f]))
-        if score > best_score:
-            best, best_score = rank, score
+    scores = np.zeros(len(candidate_ranks(d)))
+    for f in (0, 1):
+        variance, values, vectors = _spectrum(scatter.scatter[1 - f], float(scatter.weight[1 - f]))
+        z = scatter.scatter[f] / np.outer(np.sqrt(variance), np.sqrt(variance))
+        projected = ((z @ vectors) * vectors).sum(axis=0)  # u_i' Z u_i for every eigenvector: each rank's trace
+        for i, rank in enumerate(candidate_ranks(d)):
+            fit = _structured((variance, values, vectors[:, :0]), rank, vectors_needed=False)
+            trace = (np.trace(z) - projected[: fit.rank] @ fit.shrink) / fit.noise
+            scores[i] -= 0.5 * (scatter.weight[f] * fit.logdet + trace)
+    best = candidate_ranks(d)[int(scores.argmax())]
     return best
 
 
