@@ -82,7 +82,8 @@ def test_the_rule_is_one_text_in_the_legend_and_the_report() -> None:
 
 # ------------------------------------------------------------------ the four outputs on one seeded session
 SCENARIO, SEED = "paper-exp2", 0
-"""Where the viewer's grey halos said "uncertain" and the table "decoder" (issue 23, Why 2: trials 1, 2, 10)."""
+"""A session whose first failures are undetermined causally (too few states) and the decoder's in hindsight, with
+failures of the user's too (issue 23, Why 2: the viewer and the table disagreed on trials 1, 2 and 10 here)."""
 
 _WORD_OF_COLOR = {styles.verdict_color(word): word for word in GLYPHS}
 _WORD_OF_GLYPH = {glyph: str(word) for word, glyph in GLYPHS.items()}
@@ -143,8 +144,9 @@ def test_the_table_the_recording_the_report_and_compare_agree_trial_by_trial(out
     for trial, words in halos.items():
         assert words == [causal[t] for t in failed if t <= trial], trial
     # The "who failed" series count the same words.
-    users = rrd_series(rrd, "/attribution/failures/user")
-    assert users[len(rows)] == [[float(list(causal.values()).count("user"))]]
+    for word in ("user", "decoder"):
+        counted = rrd_series(rrd, f"/attribution/failures/{word}")
+        assert counted[len(rows)] == [[float(list(causal.values()).count(word))]], word
 
     # The report's Figure 3 of the last trial: its glyphs are the table's hindsight words.
     report = write_report(out_dir=folder / "report", scenario=get_scenario(SCENARIO), seed=SEED, grid_size=16)

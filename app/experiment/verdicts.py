@@ -2,9 +2,8 @@
 
 Every output that says who failed a trial takes its word from ``verdict_of``: the per-trial table's
 ``attribution`` / ``attribution_causal`` cells, the recording's halos (through the ``TrialLabel`` of
-``label_of``), the report's U / D / ? glyphs and its counts, and ``rlbmi compare``'s summary and PNGs. So the four
-cannot disagree on a trial (issue 23, Why 2: the viewer drew grey "uncertain" halos by a confidence threshold of its
-own where the table said "decoder").
+``label_of``), the report's U / D / ? glyphs and its counts, and ``rlbmi compare``'s summary and PNGs, so that
+the four cannot disagree on a trial.
 
 The rule is the attribution's own (``app.analysis.attribution.verdict.is_undetermined``): a failure is
 *undetermined* when the model had too little data to judge it (``TrialAttribution.determined`` False) or its
