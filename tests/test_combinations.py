@@ -321,6 +321,39 @@ def test_study_refuses_an_output_flag_it_does_not_take(
     assert_refused(code, err, flag, tmp_path)
 
 
+# ------------------------------------------------------------------ the plane's settings
+def test_the_preimage_choices_are_the_analysis_ones() -> None:
+    from app.analysis.projection import PREIMAGES
+    from app.cli.parser import PREIMAGE_CHOICES
+
+    assert PREIMAGE_CHOICES == PREIMAGES
+
+
+@pytest.mark.parametrize("command", COMMANDS, ids=[c.name for c in COMMANDS])
+def test_every_command_that_draws_the_plane_takes_the_plain_preimage(
+    command: Command,
+    recordings: dict[str, Path],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capfd: pytest.CaptureFixture[str],
+) -> None:
+    """``--preimage plain`` (the paper's), with the output that draws Fig. 3: the recording or the figures."""
+    monkeypatch.chdir(tmp_path)
+    source = command.sources[0]
+    path = None if source == "scenario" else recordings[source]
+    flag = "--save" if "--save" in command.takes else "--out"
+    output = tmp_path / OUTPUT_NAMES[flag]
+    argv = [*command.argv(source, path, DEFAULT_DECODER), "--preimage", "plain", flag, str(output)]
+    code, _, err = invoke(argv, capfd)
+    assert code == 0 and "Traceback" not in err, err
+    assert_only(tmp_path, output.name)
+    if flag == "--save":
+        assert_rrd(output)
+    else:
+        comparison = command.name in ("compare", "report-decoders")
+        assert_figures(output, decoders=compared(DEFAULT_DECODER).split(",") if comparison else None)
+
+
 # ------------------------------------------------------------------ nonsense combinations
 NONSENSE = {  # id: (the command line, what its one line must name); {npz} is a recording
     "compare-recording-trials": ("compare --decoders qktd --recording {npz} --trials 5", "--trials"),
@@ -337,6 +370,8 @@ NONSENSE = {  # id: (the command line, what its one line must name); {npz} is a 
     "run-mlp-shrinkage": ("run --decoder mlp --shrinkage 0.2 --headless", "--shrinkage"),
     "run-factor-without-lab-rule": ("run --kernel-size-factor 0.3 --headless", "--kernel-size-factor"),
     "run-decay-without-epsilon": ("run --epsilon-decay 0.9 --headless", "--epsilon-decay"),
+    "run-preimage-unknown": ("run --preimage mean --headless", "--preimage"),
+    "report-preimage-unknown": (f"report --scenario {SCENARIO} --preimage none", "--preimage"),
     "stream-scenario-recording": (f"stream --scenario {SCENARIO} --recording {{npz}}", "--recording"),
     "study-hidden-sizes-for-qktd": (
         f"study run --scenario {SCENARIO} --grid decoder=qktd,mlp --grid hidden_sizes=16 --out s",
