@@ -11,13 +11,22 @@ the targets) the third: a 2-D PCA of many units can fold many reach directions o
 discriminant plane is the one that separates the targets best. Its pre-images follow the same rule,
 x_hat = mean + W y, with W the pseudo-inverse of the projection.
 
+The plain pre-image lies in the plane, far from the states in the d - 2 other dimensions: with many units and
+targets, argmax Q there is not what the decoder does at the states drawn on the plane (issue 23: 39% agreement on
+an 8-target, 98-unit LDA plane). By default (``preimage="conditional"``) Q is corrected by the off-plane part of
+the nearby states' Q (``ConditionalCorrection``), so each drawn state sits in the region of the decoder's own
+action there; every frame states that share, its ``agreement`` (docs/picture.md).
+
+An axis is always its projection's own component (x = PC 1 / LD 1), named with its share ("PC 1 (34% var)");
+``AxisSigns`` fixes the signs from the states alone, so a session's frame at trial t has one orientation in the
+viewer and in the report whichever other trials got frames. ``axis_ticks`` gives both the same tick values.
+
 This module is pure numpy / scikit-learn / torch (no Rerun). ``ProjectionTracker`` is fed one trial at a time
-and returns one ``AnalysisFrame`` per trial; it keeps the plane's orientation and the grid's extent from one
-frame to the next so that scrubbing through trials shows the decoder change, not the axes.
+and returns one ``AnalysisFrame`` per trial; an ``ExpandingExtent`` keeps the grid from jumping while scrubbing.
 
 Conventions: plane coordinates are (x, y) = (first, second component). Images are indexed [row, col] =
-[y index, x index]: ``q_images[a, i, j]`` is Q^(t)(mean + W (xs[j], ys[i]), a); row 0 is ys[0], the smallest y,
-so draw them with the origin at the bottom (matplotlib ``origin="lower"``) or flip the rows for a top-left
+[y index, x index]: ``q_images[a, i, j]`` is Q^(t) at the plane point (xs[j], ys[i]); row 0 is ys[0], the smallest
+y, so draw them with the origin at the bottom (matplotlib ``origin="lower"``) or flip the rows for a top-left
 image origin. ``extent`` is (x_min, x_max, y_min, y_max), the grid's first and last nodes.
 """
 
@@ -294,10 +303,10 @@ neighbour (exp(-3^2 / 2): a state's bandwidth is a third of its distance to the 
 
 
 def state_bandwidths(coords: np.ndarray, floor: np.ndarray) -> np.ndarray:
-    """Each state's kernel bandwidth (t, 2) on the plane, a sample-point (adaptive) bandwidth (Silverman 1986, 5.3).
+    """Each state's kernel bandwidth (t, 2) on the plane, a sample-point (adaptive) bandwidth ([Silverman1986] 5.3).
 
     In the plane coordinates scaled by their spread (sigma_k), h_i is a third of the distance from y_i to its
-    nearest other state, capped by Scott's rule for the whole cloud (sigma_k n^(-1/6), Scott 1992, eq. 6.42) so an
+    nearest other state, capped by Scott's rule for the whole cloud (sigma_k n^(-1/6) in 2-D, [Scott1992]) so an
     isolated state does not reach far, and at least ``floor`` (the tracker gives half a grid cell, so that the grid
     node nearest a state gives it a weight of at least exp(-1)): at y_i every other state's weight is then at most
     ``PREIMAGE_FLOOR``, each state owns its neighbourhood. States closer than the floor share it. A flat axis
@@ -321,9 +330,11 @@ class ConditionalCorrection:
 
         Q_c(y, a) = Q(x_hat(y), a) + sum_i K_i(y) [Q(x_i, a) - Q(x_hat(y_i), a)] / (sum_i K_i(y) + k_0),
 
-    K_i(y) = exp(-((y_1 - y_i1)/h_i1)^2/2 - ((y_2 - y_i2)/h_i2)^2/2): the kernel regression of Nadaraya (1964) and
-    Watson (1964) of the states' off-plane residual of Q, with sample-point bandwidths h_i (``state_bandwidths``).
-    At a drawn state Q_c is the Q the decoder gives at that state (its neighbours weigh at most k_0), so the
+    K_i(y) = exp(-((y_1 - y_i1)/h_i1)^2/2 - ((y_2 - y_i2)/h_i2)^2/2): the kernel regression of [Nadaraya1964] and
+    [Watson1964] of the states' off-plane residual of Q, with sample-point bandwidths h_i (``state_bandwidths``).
+    It reads Q off the plane as a conditional expectation given the plane point (the "M plot" of [Apley2020])
+    rather than at one point of the state space. At a drawn state Q_c is the Q the decoder gives at that state
+    (its neighbours weigh at most k_0), so the
     policy argmax_a Q_c shows what the decoder does at each state drawn; the pseudo-state of weight k_0
     (``PREIMAGE_FLOOR``) with a zero residual makes the correction fall smoothly to 0 away from the states, where
     Q_c is the paper's plain Q image. With the states in the plane (x_i = x_hat(y_i)) every residual is 0 and Q_c
