@@ -160,6 +160,14 @@ def test_the_recording_holds_the_views_and_the_metrics(recorded) -> None:
     assert sorted(rrd_series(rrd, "/summary")) == [n]
 
 
+def test_the_planes_agreement_is_a_series_on_the_trial_timeline(recorded) -> None:
+    rrd, rows = recorded
+    agreement = rrd_series(rrd, "/projection/agreement")  # one value per frame: the trials from the third on
+    assert sorted(agreement) == list(range(3, len(rows) + 1))
+    assert all(len(v) == 1 and 0.0 <= v[0][0] <= 1.0 for v in agreement.values())
+    assert agreement[len(rows)] == [[1.0]]  # paper-exp1: two targets, the conditional Q agrees at every state
+
+
 def test_rrd_verify_accepts_the_recording(recorded) -> None:
     rrd, _ = recorded
     result = rrd_verify(rrd)

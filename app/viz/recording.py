@@ -469,6 +469,7 @@ class SessionRecorder:
         """The trial's Fig. 3 planes: Q images, policy and every state's marks, in image pixel coordinates."""
         self._last_frame = frame
         plane = _Plane.of(frame)
+        self.rec.log("projection/agreement", rr.Scalars(frame.agreement))  # on the trial timeline (set above)
         if self._status_shown:
             self.rec.log("projection/status", rr.Clear(recursive=False))
             self._status_shown = False
