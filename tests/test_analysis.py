@@ -204,7 +204,7 @@ def test_orientation_depends_on_the_states_only_not_on_which_frames_were_drawn(p
     # the same axes up to sign (never swapped).
     if projection == "pca":
         np.testing.assert_allclose(np.abs(a.basis.T @ PCA(2).fit(states).components_.T), np.eye(2), atol=1e-9)
-    assert anchor_sizes(3, 100) == [*range(3, 65), 71, 79, 87, 96]
+    assert anchor_sizes(3, 100) == [*range(3, 33), 39, 47, 57, 69, 83, 100]
 
 
 def rotating_line(n: int, *, seed: int) -> np.ndarray:

@@ -182,9 +182,9 @@ def failure_markers(targets: Any, success: Any) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- orientation
-ANCHOR_GROWTH = 1.1
-"""Past ``ANCHOR_DENSE`` states, the orientation's anchor fits are at about 10% more states each time."""
-ANCHOR_DENSE = 64
+ANCHOR_GROWTH = 1.2
+"""Past ``ANCHOR_DENSE`` states, the orientation's anchor fits are at about 20% more states each time."""
+ANCHOR_DENSE = 32
 """Up to this many states the orientation has an anchor fit at every number of states (small fits are cheap)."""
 
 
@@ -212,11 +212,11 @@ class AxisSigns:
     the previous frame drawn would make the orientation depend on which trials got frames (the report's one frame
     and the recording's every k-th would disagree); a rule on one fit alone flips whenever its statistic crosses
     zero. So the signs follow a chain of anchors: fits on the first n_0, n_1, ... states (``anchor_sizes``: every
-    number of states up to 64, then about 10% more each time), each anchor's signs matched to the previous
+    number of states up to 32, then about 20% more each time), each anchor's signs matched to the previous
     anchor's by the sign of their overlap, the first by ``_cube_signs``; a frame of t states is matched to the last
     anchor at or before t. The anchors depend on the states only, so a session's frame at trial t has one
-    orientation whichever other frames were drawn, for about 60 + log(t / 64) / log(1.1) extra fits per session
-    (88 for 800 trials, most of them on few states).
+    orientation whichever other frames were drawn, for about 30 + log(t / 32) / log(1.2) fits per session (47 for
+    800 trials, most of them on few states; those at a frame's own number of states are the frame's fit).
 
     The arrays compared (``reference``) are the basis W (d, 2) for PCA and LDA (overlap W_anchor^T W) or the
     projected states (n, 2) for kernel PCA (overlap on the states both share: the anchor's rows).
@@ -361,12 +361,17 @@ class ConditionalCorrection:
         return (weights @ self.residuals) / (weights.sum(axis=1, keepdims=True) + PREIMAGE_FLOOR)
 
     def on_grid(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-        """The correction on the grid (ys x xs): (A, Gy, Gx), by the kernel's separability (two small GEMMs per
-        action: sum_i K_y[i, r] w_i K_x[i, c] = (K_y^T diag(w) K_x)[r, c])."""
+        """The correction on the grid (ys x xs): (A, Gy, Gx), by the kernel's separability (sum_i K_y[i, r] w_i
+        K_x[i, c] = (K_y^T diag(w) K_x)[r, c]: two GEMMs for all actions, the weights' and the sums')."""
         kx = np.exp(-0.5 * ((xs[None, :] - self.coords[:, :1]) / self.bandwidths[:, :1]) ** 2)  # (t, Gx)
         ky = np.exp(-0.5 * ((ys[None, :] - self.coords[:, 1:]) / self.bandwidths[:, 1:]) ** 2)  # (t, Gy)
         total = ky.T @ kx + PREIMAGE_FLOOR
-        return np.stack([(ky.T @ (kx * self.residuals[:, a, None])) / total for a in range(self.residuals.shape[1])])
+        t, n_actions = self.residuals.shape
+        weighted = (self.residuals[:, :, None] * kx[:, None, :]).reshape(
+            t, n_actions * xs.size
+        )  # every action, one GEMM
+        sums = (ky.T @ weighted).reshape(ys.size, n_actions, xs.size)
+        return np.ascontiguousarray(sums.transpose(1, 0, 2)) / total[None, :, :]
 
 
 # --------------------------------------------------------------------------- agreement
