@@ -250,7 +250,10 @@ def test_other_projections_are_recorded_too_and_the_summary_names_them(tmp_path,
     (summary,) = [text for _, text in rows_on(rrd, "/summary", "trial", "TextDocument:text")]
     assert f"Every plane view uses **{name}** ({axes} x " in summary[0]
     assert "Targets told apart from the plane's two coordinates alone" in summary[0]
-    assert next(labels for _, labels in rows_on(rrd, "/projection/axes", "trial", "Points2D:labels"))[0] == axes
+    names = [labels for _, labels in rows_on(rrd, "/projection/axes", "trial", "Points2D:labels")]
+    assert len(names) == 10 and all(n[0].startswith(f"{axes} (") and n[0].endswith("var)") for n in names)
+    ticks = [labels for _, labels in rows_on(rrd, "/projection/axes/ticks", "trial", "Points2D:labels")]
+    assert len(ticks) == 10 and all(len(t) >= 4 for t in ticks)  # at least two per axis, every frame
 
 
 # ------------------------------------------------------------------ the picture (issue 11)

@@ -475,6 +475,7 @@ class SessionRecorder:
             self._status_shown = False
         if not self._axes_logged:
             self._log_axes(plane.gx, plane.gy)
+        self._log_axis_names_and_ticks(frame, plane)
         lo, hi = _q_range(frame.q_images)
         for k, name in enumerate(self.action_names):
             self._log_q_image(f"projection/q/{part(name)}", frame, k, plane, lo=lo, hi=hi)
@@ -666,22 +667,41 @@ class SessionRecorder:
             ),
         )
 
-    def _log_axes(self, gx: int, gy: int) -> None:
-        """The plane's axis names beside the image and the colour scale's gradient (once: they carry forward)."""
-        rec = self.rec
-        self._axes_logged = True
-        u = max(gx, gy) / 128.0
-        axes = AXIS_NAMES.get(self.projection, AXIS_NAMES["pca"])
-        rec.log(
+    def _log_axis_names_and_ticks(self, frame: AnalysisFrame, plane: _Plane) -> None:
+        """Per frame: the axis names with their shares (``AnalysisFrame.axis_labels``) beside the image, and the
+        tick values along its bottom and left edges (``AnalysisFrame.ticks``, the report's Fig. 3 draws the same)."""
+        gx, gy, u = plane.gx, plane.gy, plane.u
+        self.rec.log(
             "projection/axes",
             rr.Points2D(
-                [[gx / 2.0, gy + 7.0 * u], [-10.0 * u, gy / 2.0]],
+                # x's name below the ticks; y's above the image's top left corner, clear of its tick labels
+                [[gx / 2.0, gy + 7.0 * u], [19.0 * u, -6.0 * u]],
                 radii=[0.0],
-                labels=list(axes),
+                labels=list(frame.axis_labels),
                 show_labels=True,
                 colors=[styles.HIGHLIGHT],
             ),
         )
+        (x_values, x_labels), (y_values, y_labels) = frame.ticks()
+        x0, _, y0, _ = frame.extent
+        below = plane.to_pixels(np.column_stack([x_values, np.full(x_values.size, y0)])) + np.array([0.0, 3.0 * u])
+        left = plane.to_pixels(np.column_stack([np.full(y_values.size, x0), y_values])) - np.array([4.0 * u, 0.0])
+        self.rec.log(
+            "projection/axes/ticks",
+            rr.Points2D(
+                np.vstack([below, left]),
+                radii=[0.0],
+                labels=[*x_labels, *y_labels],
+                show_labels=True,
+                colors=[styles.HIGHLIGHT],
+            ),
+        )
+
+    def _log_axes(self, gx: int, gy: int) -> None:
+        """The colour scale's gradient beside the image (once: it carries forward)."""
+        rec = self.rec
+        self._axes_logged = True
+        u = max(gx, gy) / 128.0
         # Depth 0 reads as "no depth": the gradient runs over (0, 1].
         gradient = np.linspace(1.0, 1.0 / _COLORBAR_STEPS, _COLORBAR_STEPS, dtype=np.float32)[:, None].repeat(2, 1)
         rec.log(
