@@ -70,13 +70,12 @@ def cell_majority(frame) -> float:
     return best / cells.size
 
 
-def held_out_agreement(tracker: ProjectionTracker, frame, decoder) -> float:
+def held_out_agreement(tracker: ProjectionTracker, frame, decoder, states: np.ndarray) -> float:
     """The conditional policy at each state with that state left out of the correction (leave-one-out): how far
     the plane and the other states tell the decoder's action at a state not drawn (the picture's in-sample
     agreement shows each drawn state's own action)."""
     coords = frame.projected_states
     q_base = np.asarray(decoder.q_values(tracker.preimages(coords)), dtype=np.float64)
-    states = np.stack(tracker._states)
     residuals = np.asarray(decoder.q_values(states), dtype=np.float64) - q_base
     correction = ConditionalCorrection(coords, residuals, frame.bandwidths)
     weights = correction.weights(coords)
@@ -93,11 +92,13 @@ class BothPreimages(Observer):
         self.at = at
         self.results: dict[str, tuple[float, int, float]] = {}
         self.ceiling = self.held_out = float("nan")
+        self.states: list[np.ndarray] = []
 
     def observe(self, step: Step) -> None:
         record = step.record
         if record.trial > self.at:
             return
+        self.states.append(np.asarray(record.state, dtype=np.float64).ravel())
         for tracker in self.trackers.values():
             tracker.observe(record.state, target=record.target, success=record.success)
         if record.trial == self.at:
@@ -109,7 +110,7 @@ class BothPreimages(Observer):
                 self.results[name] = (frame.agreement, int(np.unique(frame.policy).size), seconds)
                 self.ceiling = cell_majority(frame)
                 if name == "conditional":
-                    self.held_out = held_out_agreement(tracker, frame, step.decoder)
+                    self.held_out = held_out_agreement(tracker, frame, step.decoder, np.stack(self.states))
 
 
 def main() -> None:
