@@ -160,6 +160,14 @@ def test_the_recording_holds_the_views_and_the_metrics(recorded) -> None:
     assert sorted(rrd_series(rrd, "/summary")) == [n]
 
 
+def test_the_planes_agreement_is_a_series_on_the_trial_timeline(recorded) -> None:
+    rrd, rows = recorded
+    agreement = rrd_series(rrd, "/projection/agreement")  # one value per frame: the trials from the third on
+    assert sorted(agreement) == list(range(3, len(rows) + 1))
+    assert all(len(v) == 1 and 0.0 <= v[0][0] <= 1.0 for v in agreement.values())
+    assert agreement[len(rows)] == [[1.0]]  # paper-exp1: two targets, the conditional Q agrees at every state
+
+
 def test_rrd_verify_accepts_the_recording(recorded) -> None:
     rrd, _ = recorded
     result = rrd_verify(rrd)
@@ -242,7 +250,10 @@ def test_other_projections_are_recorded_too_and_the_summary_names_them(tmp_path,
     (summary,) = [text for _, text in rows_on(rrd, "/summary", "trial", "TextDocument:text")]
     assert f"Every plane view uses **{name}** ({axes} x " in summary[0]
     assert "Targets told apart from the plane's two coordinates alone" in summary[0]
-    assert next(labels for _, labels in rows_on(rrd, "/projection/axes", "trial", "Points2D:labels"))[0] == axes
+    names = [labels for _, labels in rows_on(rrd, "/projection/axes", "trial", "Points2D:labels")]
+    assert len(names) == 10 and all(n[0].startswith(f"{axes} (") and n[0].endswith("var)") for n in names)
+    ticks = [labels for _, labels in rows_on(rrd, "/projection/axes/ticks", "trial", "Points2D:labels")]
+    assert len(ticks) == 10 and all(len(t) >= 4 for t in ticks)  # at least two per axis, every frame
 
 
 # ------------------------------------------------------------------ the picture (issue 11)
