@@ -13,7 +13,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from app.cli.main import main
-from app.experiment.compare import parse_decoders, trials_to_success
+from app.experiment.compare import CRITERION, Criterion, parse_decoders, trials_to_success
 from app.experiment.scenarios import get_scenario
 from app.recordings import load_recording
 from app.runs.compare import run_comparison
@@ -33,14 +33,21 @@ def write_npz(path: Path, *, n: int = 16, seed: int = 0) -> Path:
     return path
 
 
-def test_trials_to_success_by_hand() -> None:
+def test_trials_to_criterion_by_hand() -> None:
     # Windows of 4: trials 1-4 -> 0.5, 2-5 -> 0.75, 3-6 -> 0.75, 4-7 -> 1.0: 0.8 is first reached at trial 7.
     assert trials_to_success([0, 1, 0, 1, 1, 1, 1], window=4) == 7
     assert trials_to_success([1, 1, 1, 1], window=4) == 4
     assert trials_to_success([1, 0, 1, 0, 1, 0], window=4) is None
-    assert trials_to_success([1, 1, 0], window=10) is None  # the whole session as the window: 2/3
-    assert trials_to_success([1, 1, 1, 1, 0], window=10) == 5  # 4/5 = 0.8 over all trials
+    assert trials_to_success([1, 1, 1, 1, 0], window=10) is None  # fewer trials than the window: not reached
     assert trials_to_success([]) is None
+    # The default criterion: 16 of the last 20. A decoder that learns late is told from one that learns early.
+    early = [True] * 30
+    late = [False] * 10 + [True] * 20
+    assert CRITERION.first_trial(early) == 20 and CRITERION.first_trial(late) == 10 + 16
+    rate = CRITERION.running_rate(late)
+    assert np.isnan(rate[:19]).all() and rate[19] == 10 / 20 and rate[-1] == 1.0
+    with pytest.raises(ValueError, match="window"):
+        Criterion(0.8, 0)
 
 
 def test_parse_decoders_refuses_unknown_repeated_or_no_names() -> None:
@@ -117,7 +124,11 @@ def test_compare_cli_records_every_decoder_side_by_side_and_writes_the_figures(t
             assert f"/series/{series}/{name}" in entities
     assert "/series/td_error/qktd" in entities and "/series/td_error/supervised" not in entities  # no TD error
     summary = _text(rrd, "/summary")
-    assert "supervised LDA (not RL)" in summary and "**no** (told the true targets)" in summary
+    assert "supervised LDA (not RL)" in summary and "| **no** |" in summary
+    # The summary is whole from the first trial on (static), one table row per decoder, the criterion stated.
+    assert all(not c.timeline_names for c in RrdReader(rrd).stream() if c.entity_path == "/summary")
+    assert sum(line.startswith("| ") for line in summary.splitlines()) == 1 + 3
+    assert "running success over the last 20 trials >= 0.8" in summary
     pngs = sorted(p.name for p in out.glob("*.png"))
     assert pngs == [
         "compare-session_npz-seed0-fig2.png",

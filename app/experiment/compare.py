@@ -27,20 +27,60 @@ from app.experiment.records import Session
 from decoder import DECODERS
 
 __all__ = [
-    "SUCCESS_LEVEL",
-    "SUCCESS_WINDOW_TRIALS",
+    "CRITERION",
     "Comparison",
+    "Criterion",
     "DecoderRun",
     "SummaryRow",
     "parse_decoders",
     "trials_to_success",
 ]
 
-SUCCESS_LEVEL = 0.8
-"""The running success a decoder must reach (the summary's "trials to 80%")."""
-SUCCESS_WINDOW_TRIALS = 10
-"""The running success of the summary is over the last this many trials (the cumulative rate of Fig. 2 would
-count one lucky first trial as 100%)."""
+
+@dataclass(frozen=True)
+class Criterion:
+    """When a decoder counts as having learned: its running success rate over the last ``window`` trials first
+    reaches ``level``.
+
+    A window of 20 trials and a level of 0.8 (16 of the last 20): over 10 trials an easy task put every decoder at
+    the window's minimum (trial 10), which told the decoders apart by nothing. The rate is over whole windows only,
+    so the earliest trial that can meet it is trial ``window``; a session shorter than the window never meets it
+    ("not reached"), rather than being judged on fewer trials. The same rate is drawn as the running success series
+    of the recording and of the PNG, and its first crossing is the table's "trials to criterion".
+    """
+
+    level: float = 0.8
+    """The success rate to reach (a share of trials, 0-1)."""
+    window: int = 20
+    """The rate is over the last this many trials."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.level <= 1.0:
+            raise ValueError(f"criterion level {self.level}: must be in (0, 1]")
+        if self.window < 1:
+            raise ValueError(f"criterion window {self.window}: must be at least 1 trial")
+
+    def describe(self) -> str:
+        """The criterion in words, for titles and tables: "running success over the last 20 trials >= 0.8"."""
+        return f"running success over the last {self.window} trials >= {self.level:g}"
+
+    def running_rate(self, success: Sequence[bool]) -> np.ndarray:
+        """Per trial t (index t - 1), the success rate over trials t - window + 1 .. t; NaN before trial
+        ``window`` (no whole window yet)."""
+        outcome = np.asarray(success, dtype=np.float64)
+        rate = np.full(outcome.size, np.nan)
+        if outcome.size >= self.window:
+            rate[self.window - 1 :] = np.convolve(outcome, np.ones(self.window), mode="valid") / self.window
+        return rate
+
+    def first_trial(self, success: Sequence[bool]) -> int | None:
+        """The first trial number (from 1) whose running rate is >= ``level``; None when never reached."""
+        reached = np.flatnonzero(self.running_rate(success) >= self.level - 1e-12)
+        return None if reached.size == 0 else int(reached[0] + 1)
+
+
+CRITERION = Criterion()
+"""The criterion of ``rlbmi compare`` (its summary, CSV, PNG and recording)."""
 
 
 def parse_decoders(text: str) -> tuple[str, ...]:
@@ -57,22 +97,10 @@ def parse_decoders(text: str) -> tuple[str, ...]:
     return names
 
 
-def trials_to_success(
-    success: Sequence[bool], *, level: float = SUCCESS_LEVEL, window: int = SUCCESS_WINDOW_TRIALS
-) -> int | None:
-    """The first trial number t (from 1) whose success rate over trials t - window + 1 .. t is >= level.
-
-    With fewer trials than ``window``, the window is the whole session (the rate over all trials at the end).
-    None when the level is never reached.
-    """
-    outcome = np.asarray(success, dtype=np.float64)
-    n = outcome.size
-    if n == 0:
-        return None
-    width = min(window, n)
-    rates = np.convolve(outcome, np.ones(width), mode="valid") / width  # rates[i]: trials i+1 .. i+width
-    reached = np.flatnonzero(rates >= level - 1e-12)
-    return None if reached.size == 0 else int(reached[0] + width)
+def trials_to_success(success: Sequence[bool], *, level: float = 0.8, window: int = 20) -> int | None:
+    """``Criterion(level, window).first_trial(success)``: the first trial whose running success rate over the last
+    ``window`` trials is >= ``level`` (None: never, or fewer trials than the window)."""
+    return Criterion(level, window).first_trial(success)
 
 
 @dataclass(frozen=True)
@@ -91,8 +119,8 @@ class SummaryRow:
     """Failed trials attributed to the user (hindsight)."""
     decoder_failures: int
     """Failed trials attributed to the decoder (hindsight)."""
-    trials_to_80: int | None
-    """``trials_to_success`` of the session (None: never reached)."""
+    trials_to_criterion: int | None
+    """``CRITERION.first_trial`` of the session (None: never reached)."""
 
     @property
     def success_rate(self) -> float:
@@ -117,6 +145,15 @@ class DecoderRun:
     def reinforcement(self) -> bool:
         return DECODERS[self.name].reinforcement
 
+    @property
+    def success(self) -> list[bool]:
+        """Each trial's outcome, in order."""
+        return [r.success for r in self.session.trials]
+
+    def running_success(self) -> np.ndarray:
+        """``CRITERION.running_rate`` of the session: the running success drawn by the recording and the PNG."""
+        return CRITERION.running_rate(self.success)
+
     def summary(self) -> SummaryRow:
         records = self.session.trials
         user, decoder = self.attribution.counts("hindsight")
@@ -128,7 +165,7 @@ class DecoderRun:
             successes=sum(r.success for r in records),
             user_failures=user,
             decoder_failures=decoder,
-            trials_to_80=trials_to_success([r.success for r in records]),
+            trials_to_criterion=CRITERION.first_trial(self.success),
         )
 
 
@@ -150,14 +187,15 @@ class Comparison:
 
     def table(self) -> str:
         """The summary as fixed-width text (the CLI prints it)."""
-        header = f"{'decoder':<26} {'success':>12} {'user fail':>9} {'dec. fail':>9} {'trials to 80%':>13}"
+        header = f"{'decoder':<26} {'success':>12} {'user fail':>9} {'dec. fail':>9} {'trials to criterion':>19}"
         lines = [header]
         for row in self.rows():
-            reach = "-" if row.trials_to_80 is None else str(row.trials_to_80)
+            reach = "not reached" if row.trials_to_criterion is None else str(row.trials_to_criterion)
             lines.append(
                 f"{row.label:<26} {f'{row.successes}/{row.n_trials} {row.success_rate:.0%}':>12} "
-                f"{row.user_failures:>9} {row.decoder_failures:>9} {reach:>13}"
+                f"{row.user_failures:>9} {row.decoder_failures:>9} {reach:>19}"
             )
+        lines.append(f"criterion: {CRITERION.describe()}")
         return "\n".join(lines)
 
     def handling(self) -> str:

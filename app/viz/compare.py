@@ -7,11 +7,13 @@ Entity paths of the recording:
   ``decoders/<decoder>/failures/missed_a|missed_b|missed_other`` (red stars, green dots, crosses),
   ``decoders/<decoder>/current``. On a replay every decoder's frame is on the same projection of the same
   states; on a simulated scenario on the projection of its own states (module ``app.experiment.compare``);
-- ``series/success/<decoder>`` (+1 / -1), ``series/running_success/<decoder>`` (over the last 10 trials),
-  ``series/td_error/<decoder>`` (none for the supervised reference), ``series/q/<action>/<decoder>``: Fig. 2,
-  overlaid per decoder;
-- ``summary``: the table (success, failures attributed to the user / the decoder, trials to 80% running
-  success) and how the decoders were put on the same trials; ``description``.
+- ``series/success/<decoder>`` (+1 / -1), ``series/running_success/<decoder>`` (the criterion's running rate,
+  ``app.experiment.compare.CRITERION``, from its window's last trial on), ``series/td_error/<decoder>`` (none for the
+  supervised reference), ``series/q/<action>/<decoder>``: Fig. 2, overlaid per decoder; one legend, on the running
+  success view (every series view uses the same decoder colours);
+- ``summary``: the table (success, failures attributed to the user / the decoder, trials to criterion), static: the
+  whole session's table at every trial; ``description``: how the decoders were put on the same trials, the
+  criterion and how to read the views.
 
 Decoder and action names are escaped as entity path parts and the missed-A star is drawn from
 ``app.viz.styles.STAR_OUTLINE``, as in the run's recording (``app.viz.recording.part``). The supervised reference is
@@ -31,7 +33,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from app.analysis.projection import AnalysisFrame, Marker
-from app.experiment.compare import SUCCESS_WINDOW_TRIALS, Comparison, DecoderRun
+from app.experiment.compare import CRITERION, Comparison, DecoderRun, SummaryRow
 from app.experiment.outputs import atomic_text
 from app.viz import styles
 from app.viz.paths import TRIAL, part
@@ -61,24 +63,18 @@ def build_compare_blueprint(comparison: Comparison) -> rrb.Blueprint:
             rrb.Spatial2DView(name=f"{run.label}: policy", origin=base, contents=[f"+ {base}/policy/**", *common])
         )
         columns.append(rrb.Vertical(*views))
-    series = rrb.Horizontal(
-        rrb.TimeSeriesView(name=f"Running success (last {SUCCESS_WINDOW_TRIALS})", origin="series/running_success"),
-        rrb.TimeSeriesView(name="Success (+1 / -1)", origin="series/success"),
-        rrb.TimeSeriesView(name="TD error", origin="series/td_error"),
-        *(
-            rrb.TimeSeriesView(name=f"Q {action}", origin=f"series/q/{part(action)}")
-            for action in comparison.action_names
-        ),
-    )
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(*columns),
-            series,
-            rrb.Tabs(
-                rrb.TextDocumentView(name="Summary", origin="summary"),
-                rrb.TextDocumentView(name="About", origin="description"),
+            rrb.Horizontal(
+                _series_blueprint(comparison),
+                rrb.Tabs(
+                    rrb.TextDocumentView(name="Summary", origin="summary"),
+                    rrb.TextDocumentView(name="About", origin="description"),
+                ),
+                column_shares=[3, 1],
             ),
-            row_shares=[4, 2, 1],
+            row_shares=[3, 2],
         ),
         rrb.TimePanel(timeline=TRIAL, expanded=False),
         rrb.BlueprintPanel(expanded=False),
@@ -87,25 +83,68 @@ def build_compare_blueprint(comparison: Comparison) -> rrb.Blueprint:
     )
 
 
+def _series_blueprint(comparison: Comparison) -> rrb.Container:
+    """Fig. 2 overlaid: running success (y in [0, 1], the criterion's level drawn), success, TD error, Q per action.
+
+    One legend (on the running success view, in a corner the learning curves leave free): the other views use the
+    same decoder colours, and four legends of four entries covered about 40% of the small series views."""
+    hidden = rrb.PlotLegend(visible=False)
+    views = [
+        rrb.TimeSeriesView(
+            name=f"Running success (last {CRITERION.window} trials; dotted: criterion {CRITERION.level:g})",
+            origin="series/running_success",
+            axis_y=rrb.ScalarAxis(range=(0.0, 1.0), zoom_lock=True),
+            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightBottom, visible=True),
+        ),
+        rrb.TimeSeriesView(
+            name="Success (+1 / -1)",
+            origin="series/success",
+            axis_y=rrb.ScalarAxis(range=(-1.2, 1.2), zoom_lock=True),
+            plot_legend=hidden,
+        ),
+        rrb.TimeSeriesView(name="TD error", origin="series/td_error", plot_legend=hidden),
+        *(
+            rrb.TimeSeriesView(name=f"Q {action}", origin=f"series/q/{part(action)}", plot_legend=hidden)
+            for action in comparison.action_names
+        ),
+    ]
+    return rrb.Grid(*views, grid_columns=min(3, len(views)))
+
+
+def _reach(row: SummaryRow) -> str:
+    return "not reached" if row.trials_to_criterion is None else str(row.trials_to_criterion)
+
+
 def summary_markdown(comparison: Comparison) -> str:
-    rows = []
-    for row in comparison.rows():
-        reach = "never" if row.trials_to_80 is None else str(row.trials_to_80)
-        rows.append(
-            f"| {row.label} | {'yes' if row.reinforcement else '**no** (told the true targets)'} | "
-            f"{row.successes}/{row.n_trials} ({row.success_rate:.0%}) | {row.user_failures} | "
-            f"{row.decoder_failures} | {reach} |"
-        )
+    """The summary table: one row per decoder, its columns short enough to read in a narrow view."""
+    rows = [
+        f"| {row.label} | {'yes' if row.reinforcement else '**no**'} | {row.successes}/{row.n_trials} "
+        f"({row.success_rate:.0%}) | {row.user_failures} | {row.decoder_failures} | {_reach(row)} |"
+        for row in comparison.rows()
+    ]
+    return "\n".join(
+        [
+            f"# {comparison.source}, seed {comparison.seed}",
+            "",
+            "| decoder | RL | success | failed: user | failed: decoder | trials to criterion |",
+            "|---|---|---|---|---|---|",
+            *rows,
+            "",
+            f"Criterion: {CRITERION.describe()} (first trial that meets it). RL **no**: told the true targets.",
+        ]
+    )
+
+
+def description_markdown(comparison: Comparison) -> str:
+    """How the decoders were put on the same trials and how to read the views (the About tab)."""
     return "\n".join(
         [
             f"# Decoders compared on `{comparison.source}`, seed {comparison.seed}",
             "",
             f"How: {comparison.handling()}.",
             "",
-            "| decoder | reinforcement learner | success | failures: user | failures: decoder | "
-            f"trials to 80% (last {SUCCESS_WINDOW_TRIALS}) |",
-            "|---|---|---|---|---|---|",
-            *rows,
+            f"Running success: {CRITERION.describe()}, drawn from trial {CRITERION.window} on (a whole window); "
+            "its first crossing is the summary's trials to criterion.",
             "",
             "Failures are attributed in hindsight (app.analysis.attribution). One pass over the trials.",
         ]
@@ -114,7 +153,9 @@ def summary_markdown(comparison: Comparison) -> str:
 
 def log_comparison(rec: rr.RecordingStream, comparison: Comparison) -> None:
     """Log every decoder's frames and series, trial by trial, and the summary, to ``rec``."""
-    rec.log("description", rr.TextDocument(summary_markdown(comparison), media_type=rr.MediaType.MARKDOWN), static=True)
+    markdown = rr.MediaType.MARKDOWN
+    rec.log("description", rr.TextDocument(description_markdown(comparison), media_type=markdown), static=True)
+    rec.log("summary", rr.TextDocument(summary_markdown(comparison), media_type=markdown), static=True)
     colors = styles.target_colors(comparison.action_names)
     infos = [rr.AnnotationInfo(id=k + 1, label=name, color=colors[k]) for k, name in enumerate(comparison.action_names)]
     for run in comparison.runs:
@@ -128,25 +169,30 @@ def log_comparison(rec: rr.RecordingStream, comparison: Comparison) -> None:
                 rr.SeriesLines(colors=[color], names=[run.label]),
                 static=True,
             )
+    rec.log(
+        "series/running_success/criterion",
+        rr.SeriesLines(colors=[styles.with_alpha(styles.HIGHLIGHT, 160)], names=["criterion"], widths=[1.0]),
+        static=True,
+    )
     n_trials = max(len(run.session.trials) for run in comparison.runs)
+    rates = {run.name: run.running_success() for run in comparison.runs}
     for t in range(1, n_trials + 1):
         rec.set_time(TRIAL, sequence=t)
+        rec.log("series/running_success/criterion", rr.Scalars(CRITERION.level))
         for run in comparison.runs:
             if t > len(run.session.trials):
                 continue
-            _log_series(rec, run, t, comparison.action_names)
+            _log_series(rec, run, t, comparison.action_names, rate=float(rates[run.name][t - 1]))
             frame = run.frames.get(t)
             if frame is not None and frame.ready:
                 _log_frame(rec, run, frame, comparison.action_names)
-    rec.log("summary", rr.TextDocument(summary_markdown(comparison), media_type=rr.MediaType.MARKDOWN))
 
 
-def _log_series(rec: rr.RecordingStream, run: DecoderRun, t: int, action_names: Sequence[str]) -> None:
-    records = run.session.trials
-    record = records[t - 1]
-    window = records[max(0, t - SUCCESS_WINDOW_TRIALS) : t]
+def _log_series(rec: rr.RecordingStream, run: DecoderRun, t: int, action_names: Sequence[str], *, rate: float) -> None:
+    record = run.session.trials[t - 1]
     rec.log(f"series/success/{part(run.name)}", rr.Scalars(1.0 if record.success else -1.0))
-    rec.log(f"series/running_success/{part(run.name)}", rr.Scalars(sum(r.success for r in window) / len(window)))
+    if np.isfinite(rate):  # the criterion's running rate: from the window's last trial on
+        rec.log(f"series/running_success/{part(run.name)}", rr.Scalars(rate))
     if np.isfinite(record.td_error):  # the supervised reference has no TD error
         rec.log(f"series/td_error/{part(run.name)}", rr.Scalars(float(record.td_error)))
     for k, action in enumerate(action_names):
@@ -233,7 +279,8 @@ def record_comparison(comparison: Comparison, stream: Stream) -> str | None:
 
 # ------------------------------------------------------------------ PNG
 def figure2_overlay(comparison: Comparison) -> Figure:
-    """Fig. 2 overlaid per decoder: running success (last 10 trials), success index, TD error."""
+    """Fig. 2 overlaid per decoder: running success (the criterion's rate, each decoder's crossing marked), success
+    index, TD error."""
     fig = Figure(figsize=(9.0, 7.5), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
     ax_rate, ax_success, ax_td = fig.subplots(3, 1, sharex=True)
@@ -241,23 +288,26 @@ def figure2_overlay(comparison: Comparison) -> Figure:
         records = run.session.trials
         trials = np.array([r.trial for r in records])
         success = np.array([r.success for r in records], dtype=np.float64)
-        kernel = np.ones(SUCCESS_WINDOW_TRIALS)
-        counts = np.convolve(success, kernel)[: len(success)]
-        widths = np.convolve(np.ones_like(success), kernel)[: len(success)]
         color = np.array(_color(run.name)) / 255.0
-        ax_rate.plot(trials, counts / widths, color=color, label=run.label)
+        reached = run.summary().trials_to_criterion
+        label = f"{run.label}: {'not reached' if reached is None else f'trial {reached}'}"
+        ax_rate.plot(trials, run.running_success(), color=color, label=label)
+        if reached is not None:
+            ax_rate.axvline(reached, color=color, linewidth=0.8, linestyle="--")
         jitter = 0.06 * (offset - (len(comparison.runs) - 1) / 2)
         ax_success.plot(trials, 2 * success - 1 + jitter, "o", markersize=3, color=color, label=run.label)
         td = np.array([r.td_error for r in records])
         if np.isfinite(td).any():
             ax_td.plot(trials, td, color=color, label=run.label)
-    ax_rate.axhline(0.8, color="black", linewidth=0.6, linestyle=":")
-    ax_rate.set_ylabel(f"running success\n(last {SUCCESS_WINDOW_TRIALS})")
+    ax_rate.axhline(CRITERION.level, color="black", linewidth=0.6, linestyle=":")
+    ax_rate.set_ylim(0.0, 1.02)
+    ax_rate.set_ylabel(f"running success\n(last {CRITERION.window})")
+    ax_rate.set_title(f"criterion: {CRITERION.describe()}; dashed: the trial each decoder meets it", fontsize=9)
     ax_success.set_ylabel("success index")
     ax_success.set_yticks([-1, 1])
     ax_td.set_ylabel("TD error")
     ax_td.set_xlabel("trial")
-    ax_rate.legend(fontsize=8, loc="lower right")
+    ax_rate.legend(fontsize=8, loc="lower right", title="trials to criterion", title_fontsize=8)
     fig.suptitle(f"Decoders on {comparison.source}, seed {comparison.seed}: Fig. 2 overlaid", fontsize=10)
     return fig
 
@@ -295,7 +345,7 @@ def write_figures(comparison: Comparison, out_dir: Path) -> list[Path]:
                 "successes",
                 "user_failures",
                 "decoder_failures",
-                "trials_to_80",
+                "trials_to_criterion",
             ]
         )
         for row in comparison.rows():
@@ -308,7 +358,7 @@ def write_figures(comparison: Comparison, out_dir: Path) -> list[Path]:
                     row.successes,
                     row.user_failures,
                     row.decoder_failures,
-                    "" if row.trials_to_80 is None else row.trials_to_80,
+                    "" if row.trials_to_criterion is None else row.trials_to_criterion,
                 ]
             )
     paths.append(table)
