@@ -20,7 +20,7 @@ from typing import Any
 from app.study.results import StudyDir, runs_table, trials_table
 from app.study.spec import SpecError, StudySpec, load_spec, spec_from_args
 from app.study.summary import format_summary, learning_curves, summarize
-from app.viz.study import RECORDING_FILE, summary_markdown, write_figures, write_recording
+from app.viz.study import RECORDING_FILE, condition_colors, summary_markdown, write_figures, write_recording
 
 EXIT_FAILED_RUNS = 1
 
@@ -46,7 +46,10 @@ def write_outputs(spec: StudySpec, folder: StudyDir) -> list[Path]:
     paths = write_figures(spec, folder.path, summaries, curves)
     if curves:
         recording = write_recording(
-            folder.path / RECORDING_FILE, curves, summary_markdown=summary_markdown(spec, summaries)
+            folder.path / RECORDING_FILE,
+            curves,
+            summary_markdown=summary_markdown(spec, summaries),
+            colors=condition_colors(spec),
         )
         if recording is None:
             print("RERUN=off: no study recording", file=sys.stderr)

@@ -192,6 +192,7 @@ class EpochDrawing:
         if self.pending is not None:
             frame = self.frames.frame_now(end.decoder, trial=self.pending.trial + self.offset)
             self.recorder.log_trial(self.pending, frame, offset=self.offset)
+            self.recorder.log_heldout(end, frame, offset=self.offset)
         self.pending = None
         self.frames.restart()  # Fig. 3 of an epoch shows that epoch's states and failures
         self.recorder.log_epoch(end, offset=self.offset)
@@ -233,7 +234,9 @@ def _drawing(
         options=options,
         n_trials=plan.runs * plan.epochs * (recording.n_trials - n_test),
         n_actions=len(names),
-        blueprint=lambda: epoch_blueprint(names),
+        blueprint=lambda: epoch_blueprint(
+            names, held_out=n_test > 0, projection=options.projection, grid_size=options.grid_size
+        ),
         live_viewer=False,
         extra_outputs=None if summary_path is None else {"--summary": summary_path},  # vs a default recording
     )
@@ -248,6 +251,7 @@ def _drawing(
             action_names=names,
             target_labels=recording.target_labels,
             description=describe_epochs(recording, plan, scenario),
+            held_out=n_test > 0,
         )
     return outputs, EpochDrawing(outputs, recorder, options, draw_runs=draw_runs)
 

@@ -36,6 +36,7 @@ from app.analysis.projection import AnalysisFrame, Marker
 from app.experiment.compare import CRITERION, Comparison, DecoderRun, SummaryRow
 from app.experiment.outputs import atomic_text
 from app.viz import styles
+from app.viz.palette import MEAN_COLOR
 from app.viz.paths import TRIAL, part
 from app.viz.recorder import Stream
 from app.viz.report import figure3, save_figure
@@ -72,7 +73,7 @@ def build_compare_blueprint(comparison: Comparison) -> rrb.Blueprint:
                     rrb.TextDocumentView(name="Summary", origin="summary"),
                     rrb.TextDocumentView(name="About", origin="description"),
                 ),
-                column_shares=[3, 1],
+                column_shares=[3, 2],
             ),
             row_shares=[3, 2],
         ),
@@ -86,21 +87,24 @@ def build_compare_blueprint(comparison: Comparison) -> rrb.Blueprint:
 def _series_blueprint(comparison: Comparison) -> rrb.Container:
     """Fig. 2 overlaid: running success (y in [0, 1], the criterion's level drawn), success, TD error, Q per action.
 
-    One legend (on the running success view, in a corner the learning curves leave free): the other views use the
-    same decoder colours, and four legends of four entries covered about 40% of the small series views."""
+    One legend: the other views use the same decoder colours, and four legends of four entries covered about 40% of
+    the small series views. It sits on the running success view (in the corner rising curves leave free), or on the
+    success view when the sessions are shorter than the criterion's window (no running success to draw)."""
     hidden = rrb.PlotLegend(visible=False)
+    shown = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True)
+    short = max(len(run.session.trials) for run in comparison.runs) < CRITERION.window
     views = [
         rrb.TimeSeriesView(
-            name=f"Running success (last {CRITERION.window} trials; dotted: criterion {CRITERION.level:g})",
+            name=f"Running success (last {CRITERION.window} trials; grey: criterion {CRITERION.level:g})",
             origin="series/running_success",
-            axis_y=rrb.ScalarAxis(range=(0.0, 1.0), zoom_lock=True),
-            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightBottom, visible=True),
+            axis_y=rrb.ScalarAxis(range=(0.0, 1.05), zoom_lock=True),
+            plot_legend=hidden if short else shown,
         ),
         rrb.TimeSeriesView(
             name="Success (+1 / -1)",
             origin="series/success",
-            axis_y=rrb.ScalarAxis(range=(-1.2, 1.2), zoom_lock=True),
-            plot_legend=hidden,
+            axis_y=rrb.ScalarAxis(range=(-1.2, 1.6), zoom_lock=True),  # room above +1 for the legend
+            plot_legend=shown if short else hidden,
         ),
         rrb.TimeSeriesView(name="TD error", origin="series/td_error", plot_legend=hidden),
         *(
@@ -126,11 +130,11 @@ def summary_markdown(comparison: Comparison) -> str:
         [
             f"# {comparison.source}, seed {comparison.seed}",
             "",
-            "| decoder | RL | success | failed: user | failed: decoder | trials to criterion |",
+            "| decoder | RL | success | user failed | decoder failed | to criterion |",
             "|---|---|---|---|---|---|",
             *rows,
             "",
-            f"Criterion: {CRITERION.describe()} (first trial that meets it). RL **no**: told the true targets.",
+            f"To criterion: the first trial where {CRITERION.describe()}. RL **no**: told the true targets.",
         ]
     )
 
@@ -171,7 +175,7 @@ def log_comparison(rec: rr.RecordingStream, comparison: Comparison) -> None:
             )
     rec.log(
         "series/running_success/criterion",
-        rr.SeriesLines(colors=[styles.with_alpha(styles.HIGHLIGHT, 160)], names=["criterion"], widths=[1.0]),
+        rr.SeriesLines(colors=[MEAN_COLOR], names=["criterion"], widths=[1.0]),
         static=True,
     )
     n_trials = max(len(run.session.trials) for run in comparison.runs)

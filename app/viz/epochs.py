@@ -5,10 +5,15 @@ Timelines: ``trial`` (the drawn run's learning step, continuous over the runs wh
 
 Entities beside those of ``app.viz.recording`` (which draws the trials frame by frame):
 
-- ``epochs/success/<split>/run_<r>``: success per epoch of run r, ``split`` = train or test (Fig. 2 per epoch);
-- ``epochs/success/<split>/mean``, ``.../min``, ``.../max``: over the runs, logged at the end on ``epoch``.
+- ``epochs/success/<split>/run_<r>``: success per epoch of run r, ``split`` = train or test (Fig. 2 per epoch),
+  run r in ``app.viz.palette.line_color(r - 1)`` in both splits;
+- ``epochs/success/<split>/mean``, ``.../min``, ``.../max``: over the runs, logged at the end on ``epoch``, grey;
+- ``epochs/note/<split>``: why a split's panel is empty (no held-out trials in this replay);
+- ``projection/states/heldout``: the epoch's held-out trials on the plane, hollow squares by target (decoded after
+  the epoch, never learned from), logged with the epoch's Fig. 3.
 
-Fig. 3 (Q per action, policy) is logged at the last trial of every epoch of a drawn run.
+Fig. 3 (Q per action, policy) is logged at the last trial of every epoch of a drawn run; the first tab shows it
+beside the learning curves, so that moving the ``epoch`` cursor shows that epoch's Fig. 3 and its success.
 """
 
 from __future__ import annotations
@@ -22,35 +27,51 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from app.analysis.projection import AnalysisFrame
-from app.viz.blueprint import build_blueprint
+from app.viz.blueprint import _projection_views, build_blueprint
+from app.viz.palette import MEAN_COLOR, line_color
 from app.viz.paths import TRIAL
-from app.viz.recording import SessionRecorder
+from app.viz.recording import SessionRecorder, _Plane
 
 EPOCH = "epoch"
 RUN = "run"
-_SPLIT_COLORS = {"train": (40, 90, 200), "test": (220, 110, 20)}
+SPLITS = ("train", "test")
+HELDOUT = "projection/states/heldout"
+NO_HELDOUT = (
+    "**No held-out trials in this replay**: every trial is learned from. Hold some out with `--test-fraction 0.2` "
+    "(stratified by target): they are decoded after each epoch, never learned from, and drawn here."
+)
+SPLIT_TITLES = {"train": "Success per epoch: training trials", "test": "Success per epoch: held-out test trials"}
 
 
-def _run_color(color: tuple[int, int, int]) -> tuple[int, int, int, int]:
-    """Every run in the split's colour, translucent: the runs read as a band around their mean."""
-    return (*color, 90)
+def _curve_view(split: str) -> rrb.TimeSeriesView:
+    """A split's success per epoch: y fixed to [0, 1] (a rate; automatic ranges made 0.97-1.00 look like a fall)."""
+    return rrb.TimeSeriesView(
+        name=f"{SPLIT_TITLES[split]} (a line per run; grey: mean, min, max over runs)",
+        origin=f"epochs/success/{split}",
+        axis_y=rrb.ScalarAxis(range=(0.0, 1.05), zoom_lock=True),
+        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True),  # rising curves leave it free
+    )
 
 
-def _tint(color: tuple[int, int, int]) -> tuple[int, int, int]:
-    """The split's colour halfway to white: min and max over runs."""
-    return tuple((c + 255) // 2 for c in color)  # type: ignore[return-value]
+def epoch_blueprint(
+    action_names: Sequence[str], *, held_out: bool = True, projection: str = "pca", grid_size: int = 128
+) -> rrb.Blueprint:
+    """First tab: the learning curves (train, held-out test) beside Fig. 3 of the epoch under the cursor; second
+    tab: the replay layout of ``build_blueprint`` (every view of the drawn trials).
 
-
-def epoch_blueprint(action_names: Sequence[str]) -> rrb.Blueprint:
-    """The replay layout of ``build_blueprint`` in one tab, the learning curves in another (shown first)."""
-    base = build_blueprint(action_names, arm=False)
-    curves = rrb.Vertical(
-        rrb.TimeSeriesView(name="Success per epoch: train", origin="epochs/success/train"),
-        rrb.TimeSeriesView(name="Success per epoch: held-out test", origin="epochs/success/test"),
-        name="Learning curves",
+    ``held_out`` False: the test panel is a note saying why it is empty."""
+    base = build_blueprint(action_names, arm=False, projection=projection, grid_size=grid_size)
+    test = (
+        _curve_view("test") if held_out else rrb.TextDocumentView(name=SPLIT_TITLES["test"], origin="epochs/note/test")
+    )
+    first = rrb.Horizontal(
+        rrb.Vertical(_curve_view("train"), test, rrb.TextDocumentView(name="About", origin="description")),
+        _projection_views(action_names, projection, grid_size),
+        column_shares=[2, 3],
+        name="Learning curves and Fig. 3 per epoch",
     )
     return rrb.Blueprint(
-        rrb.Tabs(curves, rrb.Horizontal(base.root_container, name="Trials (drawn run)")),
+        rrb.Tabs(first, rrb.Horizontal(base.root_container, name="Trials (drawn run)")),
         rrb.TimePanel(timeline=EPOCH, expanded=False),
         rrb.BlueprintPanel(expanded=False),
         rrb.SelectionPanel(expanded=False),
@@ -68,6 +89,7 @@ class EpochRecorder:
         action_names: Sequence[str],
         target_labels: Sequence[str],
         description: str,
+        held_out: bool = True,
     ) -> None:
         self.rec = rec
         self.trials = SessionRecorder(
@@ -75,10 +97,12 @@ class EpochRecorder:
         )
         self._styled: set[str] = set()
         if rec.is_enabled():
-            for split, color in _SPLIT_COLORS.items():
-                self._style(f"epochs/success/{split}/mean", color, f"{split}: mean over runs", 3.0)
+            if not held_out:  # the test panel of ``epoch_blueprint(held_out=False)`` says why it is empty
+                rec.log("epochs/note/test", rr.TextDocument(NO_HELDOUT, media_type=rr.MediaType.MARKDOWN), static=True)
+            for split in SPLITS:
+                self._style(f"epochs/success/{split}/mean", MEAN_COLOR, "mean over runs", 3.0)
                 for stat in ("min", "max"):
-                    self._style(f"epochs/success/{split}/{stat}", _tint(color), f"{split}: {stat} over runs", 1.5)
+                    self._style(f"epochs/success/{split}/{stat}", MEAN_COLOR, f"{stat} over runs", 1.0)
 
     def _style(self, path: str, color: tuple[int, ...], name: str, width: float) -> None:
         if path not in self._styled:
@@ -105,15 +129,39 @@ class EpochRecorder:
         self._times(run=end.run, epoch=end.epoch, trial=end.trial + offset)
         for score in end.scores:
             path = f"epochs/success/{score.split}/run_{end.run}"
-            self._style(path, _run_color(_SPLIT_COLORS[score.split]), f"{score.split}: run {end.run}", 1.0)
+            self._style(path, line_color(end.run - 1), f"run {end.run}", 2.0)
             if not np.isnan(score.success):
                 self.rec.log(path, rr.Scalars(score.success))
+
+    def log_heldout(self, end: Any, frame: AnalysisFrame | None, *, offset: int = 0) -> None:
+        """The epoch's held-out trials (``end.test_trials``) on ``frame``'s plane: hollow squares by target, at the
+        epoch's last trial (with its Fig. 3). Nothing without a linear plane (kernel PCA) or held-out trials."""
+        if not self.rec.is_enabled() or frame is None or not frame.ready or frame.basis is None:
+            return
+        self._times(run=end.run, epoch=end.epoch, trial=end.trial + offset)
+        if not end.test_trials:
+            self.rec.log(HELDOUT, rr.Clear(recursive=False))
+            return
+        states = np.stack([np.asarray(t.state, dtype=np.float64) for t in end.test_trials])
+        plane = _Plane.of(frame)
+        pixels = plane.to_pixels((states - frame.mean) @ frame.basis)  # y = W^T (x - mean), as for every state
+        self.rec.log(
+            HELDOUT,
+            rr.Boxes2D(
+                centers=pixels,
+                half_sizes=[[6.0 * plane.u, 6.0 * plane.u]],
+                class_ids=np.array([t.target for t in end.test_trials]) + 1,
+                radii=[0.8 * plane.u],
+                draw_order=3.5,
+                show_labels=False,
+            ),
+        )
 
     def log_means(self, summary: Sequence[Any]) -> None:
         """Mean, min and max over runs per epoch (``app.experiment.epochs.EpochSummary`` rows), on ``epoch``."""
         if not self.rec.is_enabled() or not summary:
             return
-        for split in _SPLIT_COLORS:
+        for split in SPLITS:
             rows = [s for s in summary if s.split == split]
             if not rows:
                 continue

@@ -4,7 +4,11 @@
 - ``learning_curves.png``: success per trial (share of seeds), mean and interval, a line per condition.
 - ``heatmap.png``: mean success over the two grid keys, a panel per source (only where the grid has two keys).
 - ``study.rrd``: the curves on the ``trial`` timeline, one entity per condition (``curves/<source>/<condition>``,
-  three series: mean, low and high of the interval) and the summary table as a document.
+  three series named after the condition: its mean, and its interval's low and high as thin lines) and the
+  summary table as a document (every column of ``rlbmi study show``).
+
+Condition k of a source has ``app.viz.palette.line_color(k)`` in every figure and in the recording, so the
+recording's legend reads like the PNGs'.
 
 Every file is written under a temporary name and renamed (``app.experiment.outputs``), so a reader never sees
 half a figure.
@@ -25,6 +29,7 @@ from matplotlib.figure import Figure
 from app.experiment.outputs import atomic_path
 from app.study.spec import StudySpec, format_value
 from app.study.summary import ConditionSummary, LearningCurve
+from app.viz.palette import line_color, matplotlib_color
 
 TRIAL_TIMELINE = "trial"
 FIGURES_DIR = "figures"
@@ -46,7 +51,16 @@ def _sources(summaries: Sequence[ConditionSummary | LearningCurve]) -> list[str]
     return list(dict.fromkeys(s.source for s in summaries))
 
 
-def success_figure(summaries: Sequence[ConditionSummary]) -> Figure:
+def condition_colors(spec: StudySpec) -> dict[str, tuple[int, int, int]]:
+    """Condition label -> its colour: condition k of the spec gets ``line_color(k)`` (the PNGs and the recording)."""
+    return {condition.label: line_color(k) for k, condition in enumerate(spec.conditions)}
+
+
+def _color_of(colors: dict[str, tuple[int, int, int]], condition: str) -> tuple[int, int, int]:
+    return colors.get(condition, line_color(len(colors)))
+
+
+def success_figure(summaries: Sequence[ConditionSummary], colors: dict[str, tuple[int, int, int]]) -> Figure:
     sources = _sources(summaries)
     fig = Figure(figsize=(max(6.0, 0.6 * len(summaries) + 3), 3.2 * len(sources)), layout="constrained")
     for row, source in enumerate(sources):
@@ -57,7 +71,9 @@ def success_figure(summaries: Sequence[ConditionSummary]) -> Figure:
         err = np.array(
             [[s.success_rate - s.success_low for s in mine], [s.success_high - s.success_rate for s in mine]]
         )
-        ax.errorbar(x, mean, yerr=np.nan_to_num(err), fmt="o", capsize=4, color="tab:blue")
+        for k, summary in enumerate(mine):  # each condition in its own colour, as in the curves and the recording
+            color = matplotlib_color(_color_of(colors, summary.condition))
+            ax.errorbar(x[k], mean[k], yerr=np.nan_to_num(err[:, k : k + 1]), fmt="o", capsize=4, color=color)
         ax.set_xticks(x, [s.condition for s in mine], rotation=30, ha="right", fontsize=8)
         ax.set_ylim(0, 1.02)
         ax.set_ylabel("success rate")
@@ -67,14 +83,15 @@ def success_figure(summaries: Sequence[ConditionSummary]) -> Figure:
     return fig
 
 
-def curves_figure(curves: Sequence[LearningCurve]) -> Figure:
+def curves_figure(curves: Sequence[LearningCurve], colors: dict[str, tuple[int, int, int]]) -> Figure:
     sources = _sources(curves)
     fig = Figure(figsize=(9.0, 3.4 * len(sources)), layout="constrained")
     for row, source in enumerate(sources):
         ax = fig.add_subplot(len(sources), 1, row + 1)
         for curve in (c for c in curves if c.source == source):
-            (line,) = ax.plot(curve.trials, curve.mean, label=curve.condition, linewidth=1.2)
-            ax.fill_between(curve.trials, curve.low, curve.high, color=line.get_color(), alpha=0.15, linewidth=0)
+            color = matplotlib_color(_color_of(colors, curve.condition))
+            ax.plot(curve.trials, curve.mean, label=curve.condition, linewidth=1.5, color=color)
+            ax.fill_between(curve.trials, curve.low, curve.high, color=color, alpha=0.15, linewidth=0)
         ax.set_ylim(0, 1.02)
         ax.set_xlabel("trial")
         ax.set_ylabel("success (share of seeds)")
@@ -116,10 +133,11 @@ def write_figures(
     out = folder / FIGURES_DIR
     out.mkdir(exist_ok=True)
     paths = []
+    colors = condition_colors(spec)
     if summaries:
-        paths.append(_save(success_figure(summaries), out / "success.png"))
+        paths.append(_save(success_figure(summaries, colors), out / "success.png"))
     if curves:
-        paths.append(_save(curves_figure(curves), out / "learning_curves.png"))
+        paths.append(_save(curves_figure(curves, colors), out / "learning_curves.png"))
     if len(spec.grid) == 2 and summaries:
         paths.append(_save(heatmap_figure(spec, summaries), out / "heatmap.png"))
     return paths
@@ -130,44 +148,67 @@ def curve_entity(source: str, condition: str) -> str:
     return f"curves/{rr.escape_entity_path_part(_source_name(source))}/{rr.escape_entity_path_part(condition)}"
 
 
-def write_recording(path: Path, curves: Sequence[LearningCurve], *, summary_markdown: str) -> Path | None:
+def write_recording(
+    path: Path,
+    curves: Sequence[LearningCurve],
+    *,
+    summary_markdown: str,
+    colors: dict[str, tuple[int, int, int]] | None = None,
+) -> Path | None:
     """The learning curves on the ``trial`` timeline, one entity per condition, and the summary document
-    (None, nothing written, where ``RERUN=off`` disables recording)."""
+    (None, nothing written, where ``RERUN=off`` disables recording). ``colors``: ``condition_colors`` of the spec
+    (the PNGs' colours); by default condition k of the curves gets ``line_color(k)``."""
     sources = _sources(curves)
+    colors = colors or {c: line_color(k) for k, c in enumerate(dict.fromkeys(c.condition for c in curves))}
+    curve_views = [
+        rrb.TimeSeriesView(
+            origin=f"curves/{rr.escape_entity_path_part(_source_name(s))}",
+            name=f"{_source_name(s)}: success per trial, share of seeds (thick: mean; thin: 95% bootstrap interval)",
+            axis_y=rrb.ScalarAxis(range=(0.0, 1.05), zoom_lock=True),
+            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightBottom, visible=True),
+        )
+        for s in sources
+    ]
     blueprint = rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(
-                *(
-                    rrb.TimeSeriesView(
-                        origin=f"curves/{rr.escape_entity_path_part(_source_name(s))}", name=_source_name(s)
-                    )
-                    for s in sources
-                )
-            ),
-            rrb.TextDocumentView(origin="summary", name="summary"),
-            column_shares=[3, 2],
+        rrb.Vertical(
+            rrb.Vertical(*curve_views),
+            rrb.TextDocumentView(origin="summary", name="Summary"),
+            row_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline=TRIAL_TIMELINE),
+        rrb.TimePanel(timeline=TRIAL_TIMELINE, expanded=False),
+        rrb.BlueprintPanel(expanded=False),
+        rrb.SelectionPanel(expanded=False),
+        collapse_panels=False,
     )
     rec = rr.RecordingStream("rlbmi-study", recording_id=f"study-{path.parent.name}")
     if not rec.is_enabled():
         return None
     with atomic_path(path, what="the study recording") as temp:
         rec.save(str(temp), default_blueprint=blueprint)
-        _log_curves(rec, curves, summary_markdown=summary_markdown)
+        _log_curves(rec, curves, summary_markdown=summary_markdown, colors=colors)
         rec.flush()
         rec.disconnect()  # closes the file sink before the file is renamed
     return path
 
 
-def _log_curves(rec: rr.RecordingStream, curves: Sequence[LearningCurve], *, summary_markdown: str) -> None:
-    """The summary document and each condition's curve (mean, low and high of the interval) on ``trial``."""
+def _log_curves(
+    rec: rr.RecordingStream,
+    curves: Sequence[LearningCurve],
+    *,
+    summary_markdown: str,
+    colors: dict[str, tuple[int, int, int]],
+) -> None:
+    """The summary document and each condition's curve (mean, low and high of the interval) on ``trial``.
+
+    The three series carry the condition's name: the viewer's legend has one entry per condition (series of one
+    name share it), in the condition's colour."""
     rec.log("summary", rr.TextDocument(summary_markdown, media_type=rr.MediaType.MARKDOWN), static=True)
     for curve in curves:
         entity = curve_entity(curve.source, curve.condition)
+        color = _color_of(colors, curve.condition)
         rec.log(
             entity,
-            rr.SeriesLines(names=["mean", "low (95%)", "high (95%)"], widths=[2.0, 0.5, 0.5]),
+            rr.SeriesLines(colors=[color] * 3, names=[curve.condition] * 3, widths=[2.5, 0.8, 0.8]),
             static=True,
         )
         values = np.stack([curve.mean, curve.low, curve.high], axis=1)
@@ -183,12 +224,22 @@ def summary_markdown(spec: StudySpec, summaries: Sequence[ConditionSummary]) -> 
     lines = [
         f"# Study: {', '.join(_source_name(s) for s, _ in spec.sources())}, {len(spec.seeds)} seeds",
         "",
-        "| source | condition | runs | success | 95% interval | lapse failures | attribution accuracy |",
-        "|---|---|---|---|---|---|---|",
+        "| source | condition | runs | failed | success | 95% interval | lapse failures | attribution accuracy | "
+        "kernel size (end) | centres (end) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in summaries:
+        interval = "" if math.isnan(s.success_low) else f"[{s.success_low:.1%}, {s.success_high:.1%}]"
         lines.append(
-            f"| {_source_name(s.source)} | {s.condition} | {s.runs} | {s.success_rate:.1%} | "
-            f"[{s.success_low:.1%}, {s.success_high:.1%}] | {s.lapse_failures:.2f} | {s.attribution_accuracy:.3f} |"
+            f"| {_source_name(s.source)} | {s.condition} | {s.runs} | {s.failed} | {_number(s.success_rate, '{:.1%}')} "
+            f"| {interval} | {_number(s.lapse_failures, '{:.2f}')} | {_number(s.attribution_accuracy, '{:.3f}')} "
+            f"| {_number(s.final_kernel_size, '{:.3g}')} | {_number(s.final_n_centers, '{:.1f}')} |"
         )
+    total, failed = sum(s.runs for s in summaries), sum(s.failed for s in summaries)
+    lines += ["", f"{total} runs finished, {failed} failed, of {spec.n_runs} in the study. Colours: as in the PNGs."]
     return "\n".join(lines)
+
+
+def _number(value: float, form: str) -> str:
+    """A table cell: the value formatted, or "n/a" for NaN (no ground truth, no run)."""
+    return "n/a" if math.isnan(value) else form.format(value)
