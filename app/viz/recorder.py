@@ -149,6 +149,17 @@ class Stream:
             self.announced = True
 
 
+WEB_VIEWER_THEME = "dark"
+"""The web viewer's theme, pinned in the address ``--serve`` prints: the recording's colours and grey labels are
+chosen for a dark background, and a browser set to light opened it light, where the labels were nearly invisible."""
+
+
+def web_viewer_url(host: str, *, grpc_port: int, web_port: int) -> str:
+    """The web viewer's address for a ``rerun --serve-web`` on ``host``: connected to its gRPC proxy, dark theme."""
+    host = f"[{host}]" if ":" in host else host
+    return f"http://{host}:{web_port}/?url=rerun+http://{host}:{grpc_port}/proxy&theme={WEB_VIEWER_THEME}"
+
+
 def open_stream(
     *,
     recording_id: str,
@@ -196,9 +207,8 @@ def open_stream(
         if stream.server.poll() is not None:
             raise ViewerError(f"rerun --serve-web stopped at once (exit code {stream.server.returncode})")
         host = f"[{serve}]" if ":" in serve else serve
-        url = f"rerun+http://{host}:{grpc_port}/proxy"
-        stream.sinks.append(("grpc", url))
-        stream.served_at = f"http://{host}:{web_port}/?url={url}"
+        stream.sinks.append(("grpc", f"rerun+http://{host}:{grpc_port}/proxy"))
+        stream.served_at = web_viewer_url(serve, grpc_port=grpc_port, web_port=web_port)
     if connect is not None:
         stream.sinks.append(("grpc", connect))
     stream.spawn_viewer = spawn
