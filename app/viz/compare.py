@@ -311,7 +311,8 @@ def figure2_overlay(comparison: Comparison) -> Figure:
     ax_success.set_yticks([-1, 1])
     ax_td.set_ylabel("TD error")
     ax_td.set_xlabel("trial")
-    ax_rate.legend(fontsize=8, loc="lower right", title="trials to criterion", title_fontsize=8)
+    # Beside the axes, not over them: the curves fill every corner of a long session.
+    ax_rate.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), title="to criterion", title_fontsize=8)
     fig.suptitle(f"Decoders on {comparison.source}, seed {comparison.seed}: Fig. 2 overlaid", fontsize=10)
     return fig
 

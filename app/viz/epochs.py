@@ -149,7 +149,7 @@ class EpochRecorder:
             HELDOUT,
             rr.Boxes2D(
                 centers=pixels,
-                half_sizes=[[6.0 * plane.u, 6.0 * plane.u]],
+                half_sizes=np.full((len(pixels), 2), 6.0 * plane.u),  # the archetype's count: one per box
                 class_ids=np.array([t.target for t in end.test_trials]) + 1,
                 radii=[0.8 * plane.u],
                 draw_order=3.5,
