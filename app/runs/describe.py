@@ -65,8 +65,9 @@ def describe_epochs(recording: RecordedSession, plan: EpochPlan, scenario: Scena
 {test}; order: {plan.trial_order}; rewards {plan.rewards[0]:g} / {plan.rewards[1]:g}; seed {plan.seed}.
 
 - **Decoder**: {decoder_description(scenario.decoder)}.
-- **Learning curves** (`epochs/success`): success per epoch of every run, training and held-out, on the `epoch`
-  timeline, and their mean over runs.
+- **Learning curves** (`epochs/success`): success per epoch of every run (a colour per run), training and
+  held-out, on the `epoch` timeline, and their mean, min and max over runs (grey); y from 0 to 1.
 - **Frame by frame**: the drawn runs' trials on the `trial` timeline (`run` and `epoch` timelines beside it);
-  Fig. 3 (Q per action, policy) at the end of every epoch, over that epoch's states.
+  Fig. 3 (Q per action, policy) at the end of every epoch, over that epoch's states, beside the curves in the
+  first tab (move the `epoch` cursor). Held-out trials: hollow squares in their target's colour on the planes.
 """
