@@ -28,6 +28,7 @@ from app.experiment.epochs import (
 )
 from app.experiment.replay import replay_session
 from app.recordings.examples import synthetic_recording, write_example_nwb
+from app.viz.palette import line_color
 from app.viz.recorder import rerun_binary
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "artifacts"
@@ -188,6 +189,19 @@ def test_the_recording_has_epoch_and_run_timelines_and_every_runs_curves(tmp_pat
         assert sorted(epochs_by_entity[f"/epochs/success/{split}/mean"]) == [1, 2]
     assert runs_by_entity["/metrics/success"] == {1}  # only the first run is drawn trial by trial
     assert sorted(epochs_by_entity["/projection/policy"]) == [1, 2]  # Fig. 3 at the end of each epoch
+    # The held-out trials on the plane with each epoch's Fig. 3: one box per held-out trial (ceil(0.25 * 24) = 6),
+    # in its target's class; each run's line in the palette's colour, the same in both splits.
+    for chunk in RrdReader(rrd).stream():
+        if chunk.entity_path == "/projection/states/heldout":
+            batch = chunk.to_record_batch()
+            assert [len(c) for c in batch.column("Boxes2D:centers").to_pylist()] == [6] * batch.num_rows
+            assert [len(h) for h in batch.column("Boxes2D:half_sizes").to_pylist()] == [6] * batch.num_rows
+    assert sorted(epochs_by_entity["/projection/states/heldout"]) == [1, 2]
+    for split in ("train", "test"):
+        for run in (1, 2):
+            color = _static(rrd, f"/epochs/success/{split}/run_{run}", "SeriesLines:colors")
+            r, g, b = line_color(run - 1)
+            assert color == [(r << 24) | (g << 16) | (b << 8) | 255]
     every = tmp_path / "every.rrd"
     assert main([*args, "--save", str(every), "--grid-size", "16", "--draw-runs", "all"]) == 0
     trials_by_run: dict[int, list[int]] = {}
@@ -198,6 +212,15 @@ def test_the_recording_has_epoch_and_run_timelines_and_every_runs_curves(tmp_pat
                 trials_by_run.setdefault(run, []).append(trial)
     # 18 training trials x 2 epochs per run; run 2 continues the trial timeline after run 1.
     assert sorted(trials_by_run[1]) == list(range(1, 37)) and sorted(trials_by_run[2]) == list(range(37, 73))
+
+
+def _static(path: Path, entity: str, column: str) -> object:
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path == entity and not chunk.timeline_names:
+            batch = chunk.to_record_batch()
+            if column in batch.schema.names:
+                return batch.column(column).to_pylist()[0]
+    raise AssertionError(f"no static {column} on {entity}")
 
 
 def test_rlbmi_replay_over_epochs_of_the_example_nwb_and_bad_plans(tmp_path: Path, capsys) -> None:

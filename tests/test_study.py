@@ -687,3 +687,34 @@ def test_finding_26_the_watchdog_ends_only_what_started_after_it() -> None:
     finally:
         before.kill()
         before.wait()
+
+
+def test_the_study_recording_names_each_condition_in_the_colours_of_its_pngs(tmp_path: Path) -> None:
+    from rerun.chunk import RrdReader
+
+    from app.study.summary import LearningCurve
+    from app.viz.study import condition_colors, curve_entity, write_recording
+
+    spec = load_spec(write(tmp_path / "s.toml", 'scenarios = ["paper-exp2"]\n[grid]\nkernel_size = [1.0, 2.0]\n'))
+    colors = condition_colors(spec)
+    labels = [c.label for c in spec.conditions]
+    assert len(set(colors.values())) == 2 and list(colors) == labels
+    trials = np.arange(1, 4)
+    curves = [LearningCurve("paper-exp2", label, trials, np.full(3, 0.5), np.full(3, 0.4), np.full(3, 0.6), 2)
+              for label in reversed(labels)]  # fmt: skip
+    path = write_recording(tmp_path / "study.rrd", curves, summary_markdown="# s", colors=colors)
+    styles = {}
+    for chunk in RrdReader(path).stream():
+        if not chunk.timeline_names and chunk.entity_path.startswith("/curves/"):
+            batch = chunk.to_record_batch()
+            if "SeriesLines:names" in batch.schema.names:
+                styles[chunk.entity_path] = (
+                    batch.column("SeriesLines:names").to_pylist()[0],
+                    batch.column("SeriesLines:colors").to_pylist()[0],
+                )
+    for label in labels:  # every series of a condition is named after it (one legend entry) in its PNG colour
+        r, g, b = colors[label]
+        assert styles["/" + curve_entity("paper-exp2", label)] == (
+            [label] * 3,
+            [(r << 24) | (g << 16) | (b << 8) | 255] * 3,
+        )

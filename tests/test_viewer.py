@@ -87,7 +87,7 @@ def _study(path: Path) -> None:
     """A study's recording: two conditions' learning curves (mean and interval over seeds) and its summary."""
     trials = np.arange(1, 21)
     curves = []
-    for k, condition in enumerate(("kernel_size=1", "kernel_size=0")):
+    for k, condition in enumerate(("kernel_size=1", "kernel_size=2")):
         mean = np.clip(0.4 + 0.02 * (k + 1) * trials, 0.0, 1.0)
         curves.append(LearningCurve("paper-exp2", condition, trials, mean, mean - 0.1, np.minimum(mean + 0.1, 1), 4))
     table = "| source | condition | runs |\n|---|---|---|\n| paper-exp2 | kernel_size=1 | 4 |"
