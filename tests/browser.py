@@ -23,8 +23,6 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-import websocket
-
 CHROMIUM_FLAGS = (
     "--headless",
     "--no-sandbox",
@@ -55,6 +53,9 @@ class Browser:
     """One headless Chromium with one page, driven over the DevTools protocol; ``close`` ends it by its pid."""
 
     def __init__(self, *, binary: str | None = None, start_secs: float = 30.0) -> None:
+        import websocket  # websocket-client (the dev extra); imported here so that a missing one skips, not errors
+
+        self._timeout = websocket.WebSocketTimeoutException
         binary = binary or chromium_binary()
         if binary is None:
             raise RuntimeError("no Chromium on PATH (apt-get install chromium)")
@@ -95,7 +96,7 @@ class Browser:
         while time.monotonic() < deadline:
             try:
                 message = json.loads(self._ws.recv())
-            except websocket.WebSocketTimeoutException:
+            except self._timeout:
                 continue
             if message.get("id") == ident:
                 if "error" in message:

@@ -194,6 +194,8 @@ def _web_viewer(rrd: Path):
 @pytest.mark.slow
 @needs_chromium
 def test_the_web_viewer_opens_dark_in_a_light_and_a_dark_browser(recordings) -> None:
+    if not os.environ.get("CI"):
+        pytest.importorskip("websocket", reason="websocket-client (the dev extra) drives Chromium")
     path = recordings["run2"][0]
     server, grpc, web = _web_viewer(path)
     try:

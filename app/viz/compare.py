@@ -84,7 +84,7 @@ def build_compare_blueprint(comparison: Comparison) -> rrb.Blueprint:
     )
 
 
-def _series_blueprint(comparison: Comparison) -> rrb.Container:
+def _series_blueprint(comparison: Comparison) -> rrb.Horizontal:
     """Fig. 2 overlaid: running success (y in [0, 1], the criterion's level drawn), success, TD error, Q per action.
 
     One legend: the other views use the same decoder colours, and four legends of four entries covered about 40% of
@@ -112,7 +112,9 @@ def _series_blueprint(comparison: Comparison) -> rrb.Container:
             for action in comparison.action_names
         ),
     ]
-    return rrb.Grid(*views, grid_columns=min(3, len(views)))
+    # The running success view (the criterion's) as large as the other four together: its legend takes about a
+    # tenth of it, where a 3-column grid of equal views left it under half the height the legend needs.
+    return rrb.Horizontal(views[0], rrb.Grid(*views[1:], grid_columns=2), column_shares=[2, 3])
 
 
 def _reach(row: SummaryRow) -> str:
