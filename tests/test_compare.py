@@ -111,8 +111,10 @@ def test_compare_cli_records_every_decoder_side_by_side_and_writes_the_figures(t
     assert rrd_verify(rrd).returncode == 0
     entities = _entities(rrd)
     for name in ("qktd", "mlp", "supervised"):
-        for entity in ("q/A/image", "q/B/image", "q/A/contours", "policy", "states", "current"):
+        # The session recording's table of layers, under each decoder's root.
+        for entity in ("q/A/image", "q/B/image", "q/A/contours", "policy", "states/fill", "attribution/rings"):
             assert f"/decoders/{name}/{entity}" in entities
+        assert f"/decoders/{name}/current" in entities and f"/decoders/{name}/axes/values" in entities
         for series in ("success", "running_success", "q/A"):
             assert f"/series/{series}/{name}" in entities
     assert "/series/td_error/qktd" in entities and "/series/td_error/supervised" not in entities  # no TD error

@@ -26,9 +26,11 @@ from app.runs.pipeline import run_recorded
 from app.runs.sources import ScenarioSource
 from app.viz import styles
 from app.viz.blueprint import build_blueprint
+from app.viz.layers import LegendContext, layers_for
 from app.viz.paths import COLLISION_MESHES
 from app.viz.recorder import rerun_binary
 from app.viz.recording import SessionRecorder, policy_classes, scenario_events
+from app.viz.series import rows_for
 from app.viz.styles import check_action_count
 from decoder import QKTD
 from sim import LapseConfig
@@ -96,38 +98,24 @@ def test_the_recording_holds_the_views_and_the_metrics(recorded) -> None:
     store = RrdReader(rrd).stream().collect()
     schema = store.schema()
     paths = set(schema.entity_paths())
+    ctx = LegendContext(("A", "B"), ("left", "right"), styles.target_colors(("left", "right")))
+    # Every layer of the planes' table, its legend swatch, and every series of the series table.
+    from_tables = [f"/projection/{path}" for layer in layers_for(ctx) for path in layer.paths(ctx)]
+    from_tables += [f"/legend/{layer.path}/0" for layer in layers_for(ctx) if layer.swatch is not None]
+    from_tables += [f"/{path}" for row in rows_for(ctx) if row.path != "metrics/agreement" for path in row.paths(ctx)]
+    assert "/projection/attribution/rings" in from_tables and "/metrics/success_rate/moving" in from_tables
     for entity in (
+        *from_tables,
         "/description",
         "/events",
-        "/metrics/success",
-        "/metrics/td_error",
-        "/metrics/q/left",
-        "/metrics/q/right",
-        "/metrics/success_rate",
-        "/metrics/kernel_size",
-        "/metrics/n_centers",
-        "/projection/q/left/image",
-        "/projection/q/right/image",
-        "/projection/q/left/contours",
-        "/projection/policy",
-        "/projection/states/fill",
-        "/projection/states/outline",
-        "/projection/failures/missed_a",
-        "/projection/failures/missed_b/fill",
-        "/projection/attribution",
-        "/projection/current",
-        "/projection/axes",
+        "/readout",
+        "/data/rates/image",
         "/projection/colorbar/bar/image",
-        "/projection/colorbar/values",
-        "/projection/q/left/levels",
-        "/legend/targets/fill",
-        "/legend/markers/star",
+        "/legend/targets/labels",
+        "/legend/markers/labels",
         "/world/targets/A",
         "/world/leds",
         "/arm/joints/lbr_iiwa_joint_1",
-        "/attribution/failures/user",
-        "/attribution/failures/decoder",
-        "/attribution/performance/decoder_success",
         "/summary",
     ):
         assert entity in paths, entity
@@ -242,7 +230,8 @@ def test_other_projections_are_recorded_too_and_the_summary_names_them(tmp_path,
     (summary,) = [text for _, text in rows_on(rrd, "/summary", "trial", "TextDocument:text")]
     assert f"Every plane view uses **{name}** ({axes} x " in summary[0]
     assert "Targets told apart from the plane's two coordinates alone" in summary[0]
-    assert next(labels for _, labels in rows_on(rrd, "/projection/axes", "trial", "Points2D:labels"))[0] == axes
+    names = next(labels for _, labels in rows_on(rrd, "/projection/axes/names", "trial", "Points2D:labels"))
+    assert names[0].startswith(f"{axes} (") and names[0].endswith("% var)")
 
 
 # ------------------------------------------------------------------ the picture (issue 11)
@@ -276,7 +265,7 @@ def test_colours_come_from_one_place_in_the_recording(recorded) -> None:
     assert styles.target_colors(("left", "right")) == (styles.RED, styles.GREEN)
     for name, color in (("left", styles.RED), ("right", styles.GREEN)):
         assert rgba(static_value(rrd, f"/metrics/q/{name}", "SeriesLines:colors")[0])[:3] == color
-    fills = static_value(rrd, "/legend/targets/fill", "Points2D:colors")
+    fills = static_value(rrd, "/legend/states/outline/0", "Points2D:colors")
     assert [rgba(c)[:3] for c in fills] == [styles.RED, styles.GREEN]
     assert rgba(static_value(rrd, "/metrics/success", "SeriesPoints:colors")[0])[:3] == styles.SUCCESS_INDEX
 
@@ -302,11 +291,13 @@ def test_the_arm_view_hides_the_collision_meshes_and_frames_the_task() -> None:
     blueprint = build_blueprint(("left", "right"))
     arm_view = blueprint.root_container.contents[0].contents[0]
     assert arm_view.name == "Arm" and f"- {COLLISION_MESHES}/**" in arm_view.contents
-    # With many targets the policy is large and each Q view is a tab beside it.
+    # Up to 8 targets every Q view at once, in a grid, the policy beside it; beyond, the Q views are tabs.
     many = build_blueprint([f"T{k}" for k in range(8)], arm=False)
     projection = many.root_container.contents[1].contents[0]
-    assert [type(c).__name__ for c in projection.contents] == ["Spatial2DView", "Tabs"]
-    assert len(projection.contents[1].contents) == 8
+    assert [type(c).__name__ for c in projection.contents] == ["Grid", "Spatial2DView"]
+    assert len(projection.contents[0].contents) == 8 and projection.contents[0].grid_columns == 4
+    more = build_blueprint([f"T{k}" for k in range(9)], arm=False).root_container.contents[1].contents[0]
+    assert [type(c).__name__ for c in more.contents] == ["Spatial2DView", "Tabs"]
 
 
 LABELS = ["a", "a/b", "c d", "é", "E", "SE", "S", "SW"]
@@ -389,10 +380,11 @@ def test_scenario_events_lapses_and_uncertain_attributions_are_shown(tmp_path) -
     assert [k for k, _ in rows_on(rrd, "/metrics/lapse", "trial", "Scalars:scalars")] == lapsed
     dots = dict(rows_on(rrd, "/projection/lapses", "trial", "Points2D:positions"))
     assert len(dots[10]) == len(lapsed)
-    # The first failures are judged on too few states: their halos are the uncertain grey, not a verdict.
-    halos = dict(rows_on(rrd, "/projection/attribution", "trial", "Points2D:colors"))
-    first = min(halos)
-    assert halos[first] and {rgba(c)[:3] for c in halos[first]} == {styles.UNCERTAIN}
+    # The first failures are judged on too few states: their rings and glyphs say undetermined, not a verdict.
+    glyphs = {k: v for k, v in rows_on(rrd, "/projection/attribution/glyphs", "trial", "Points2D:labels") if v}
+    colors = dict(rows_on(rrd, "/projection/attribution/glyphs", "trial", "Points2D:colors"))
+    first = min(glyphs)
+    assert set(glyphs[first]) == {"?"} and {rgba(c)[:3] for c in colors[first]} == {styles.UNCERTAIN}
 
 
 def test_a_replay_of_more_targets_than_class_ids_is_refused_in_one_line(tmp_path, capsys, monkeypatch) -> None:

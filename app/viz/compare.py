@@ -2,19 +2,19 @@
 
 Entity paths of the recording:
 
-- ``decoders/<decoder>/q/<action>/image`` and ``.../contours``: the decoder's Q^(t) through the pre-images
-  (Fig. 3 a/b), ``decoders/<decoder>/policy`` (Fig. 3 c), ``decoders/<decoder>/states`` (by target),
-  ``decoders/<decoder>/failures/missed_a|missed_b|missed_other`` (red stars, green dots, crosses),
-  ``decoders/<decoder>/current``. On a replay every decoder's frame is on the same projection of the same
-  states; on a simulated scenario on the projection of its own states (module ``app.experiment.compare``);
+- ``decoders/<decoder>/...``: the decoder's Fig. 3 planes, every layer of the session recording's table
+  (``app.viz.layers.PLANE_LAYERS``: ``q/<action>/image``, ``policy``, ``states/...``, ``failures/...``,
+  ``attribution/...`` (its hindsight verdicts), ``axes/...``, ``colorbar/...``, ``current``) under the decoder's
+  root, laid out by the same ``app.viz.blueprint.plane_views``; ``decoders/<decoder>/agreement`` once frames
+  carry it. On a replay every decoder's frame is on the same projection of the same states; on a simulated
+  scenario on the projection of its own states (module ``app.experiment.compare``);
 - ``series/success/<decoder>`` (+1 / -1), ``series/running_success/<decoder>`` (over the last 10 trials),
   ``series/td_error/<decoder>`` (none for the supervised reference), ``series/q/<action>/<decoder>``: Fig. 2,
   overlaid per decoder;
 - ``summary``: the table (success, failures attributed to the user / the decoder, trials to 80% running
   success) and how the decoders were put on the same trials; ``description``.
 
-Decoder and action names are escaped as entity path parts and the missed-A star is drawn from
-``app.viz.styles.STAR_OUTLINE``, as in the run's recording (``app.viz.recording.part``). The supervised reference is
+Decoder and action names are escaped as entity path parts (``app.viz.paths.part``). The supervised reference is
 labelled "(not RL)" in every view, series name and table row.
 """
 
@@ -30,10 +30,12 @@ import rerun.blueprint as rrb
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from app.analysis.projection import AnalysisFrame, Marker
+from app.analysis.projection import AnalysisFrame
 from app.experiment.compare import SUCCESS_WINDOW_TRIALS, Comparison, DecoderRun
 from app.experiment.outputs import atomic_text
 from app.viz import styles
+from app.viz.blueprint import plane_views
+from app.viz.layers import LegendContext, Plane, PlaneMarks, Verdicts, log_colorbar, log_plane, plane_agreement, q_range
 from app.viz.paths import TRIAL, part
 from app.viz.recorder import Stream
 from app.viz.report import figure3, save_figure
@@ -47,20 +49,12 @@ def _color(name: str) -> tuple[int, int, int]:
 
 def build_compare_blueprint(comparison: Comparison) -> rrb.Blueprint:
     """A column per decoder (its Q views and policy), the overlaid Fig. 2 series and the summary below."""
-    columns = []
-    for run in comparison.runs:
-        base = f"decoders/{part(run.name)}"
-        common = [f"+ {base}/states/**", f"+ {base}/failures/**", f"+ {base}/current/**"]
-        views = [
-            rrb.Spatial2DView(
-                name=f"{run.label}: Q {action}", origin=base, contents=[f"+ {base}/q/{part(action)}/**", *common]
-            )
-            for action in comparison.action_names
-        ]
-        views.append(
-            rrb.Spatial2DView(name=f"{run.label}: policy", origin=base, contents=[f"+ {base}/policy/**", *common])
-        )
-        columns.append(rrb.Vertical(*views))
+    ctx = _context(comparison)
+    grid = int(next((f.policy.shape[1] for run in comparison.runs for f in run.frames.values() if f.ready), 128))
+    columns = [
+        plane_views(f"decoders/{part(run.name)}", ctx, grid_size=grid, title=f"{run.label}: ")
+        for run in comparison.runs
+    ]
     series = rrb.Horizontal(
         rrb.TimeSeriesView(name=f"Running success (last {SUCCESS_WINDOW_TRIALS})", origin="series/running_success"),
         rrb.TimeSeriesView(name="Success (+1 / -1)", origin="series/success"),
@@ -72,7 +66,7 @@ def build_compare_blueprint(comparison: Comparison) -> rrb.Blueprint:
     )
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.Horizontal(*columns),
+            rrb.Vertical(*columns) if len(columns) > 1 else columns[0],
             series,
             rrb.Tabs(
                 rrb.TextDocumentView(name="Summary", origin="summary"),
@@ -128,6 +122,8 @@ def log_comparison(rec: rr.RecordingStream, comparison: Comparison) -> None:
                 rr.SeriesLines(colors=[color], names=[run.label]),
                 static=True,
             )
+    ctx = _context(comparison)
+    drawn: set[str] = set()
     n_trials = max(len(run.session.trials) for run in comparison.runs)
     for t in range(1, n_trials + 1):
         rec.set_time(TRIAL, sequence=t)
@@ -137,7 +133,10 @@ def log_comparison(rec: rr.RecordingStream, comparison: Comparison) -> None:
             _log_series(rec, run, t, comparison.action_names)
             frame = run.frames.get(t)
             if frame is not None and frame.ready:
-                _log_frame(rec, run, frame, comparison.action_names)
+                if run.name not in drawn:  # the colour bar's gradient, once: it carries forward
+                    log_colorbar(rec, f"decoders/{part(run.name)}", Plane.of(frame))
+                    drawn.add(run.name)
+                _log_frame(rec, run, frame, ctx)
     rec.log("summary", rr.TextDocument(summary_markdown(comparison), media_type=rr.MediaType.MARKDOWN))
 
 
@@ -153,66 +152,35 @@ def _log_series(rec: rr.RecordingStream, run: DecoderRun, t: int, action_names: 
         rec.log(f"series/q/{part(action)}/{part(run.name)}", rr.Scalars(float(record.q[k])))
 
 
-def _log_frame(rec: rr.RecordingStream, run: DecoderRun, frame: AnalysisFrame, action_names: Sequence[str]) -> None:
-    base = f"decoders/{part(run.name)}"
-    gy, gx = frame.policy.shape
-    x0, x1, y0, y1 = frame.extent
-    size = max(gx, gy) / 128.0
+def _verdicts(run: DecoderRun, n_states: int) -> Verdicts:
+    """The hindsight verdict of each drawn state's trial (states are in trial order, trial 1 first)."""
+    judged = run.attribution.hindsight
+    words = []
+    for trial in range(1, n_states + 1):
+        verdict = judged.get(trial)
+        words.append("" if verdict is None else verdict.attribution if verdict.determined else "undetermined")
+    return Verdicts(np.array(words, dtype=str))
 
-    def to_pixels(points: np.ndarray) -> np.ndarray:
-        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        px = (points[:, 0] - x0) / (x1 - x0) * (gx - 1) + 0.5
-        py = (y1 - points[:, 1]) / (y1 - y0) * (gy - 1) + 0.5  # image row 0 is the top: the largest y
-        return np.stack([px, py], axis=1)
 
-    lo, hi = float(frame.q_images.min()), float(frame.q_images.max())
-    if hi <= lo:
-        lo, hi = lo - 1.0, hi + 1.0
-    for k, action in enumerate(action_names):
-        image = np.ascontiguousarray(frame.q_images[k][::-1], dtype=np.float32)
-        rec.log(
-            f"{base}/q/{part(action)}/image",
-            rr.DepthImage(image, meter=1.0, colormap="viridis", depth_range=[lo, hi], draw_order=0.0),
-        )
-        strips = [to_pixels(line.points) for line in frame.contours[k] if len(line.points) > 1]
-        rec.log(
-            f"{base}/q/{part(action)}/contours", rr.LineStrips2D(strips, colors=[styles.HIGHLIGHT], radii=[0.6 * size])
-        )
-    rec.log(
-        f"{base}/policy",
-        rr.SegmentationImage(
-            np.ascontiguousarray(frame.policy[::-1] + 1, dtype=np.uint8), opacity=0.55, draw_order=0.0
-        ),
-    )
-    pixels = to_pixels(frame.projected_states)
-    rec.log(
-        f"{base}/states",
-        rr.Points2D(pixels, class_ids=frame.targets + 1, radii=[2.5 * size], draw_order=2.0, show_labels=False),
-    )
-    stars = [p + styles.STAR_OUTLINE * 7.0 * size for p in pixels[frame.markers == Marker.MISSED_A]]
-    rec.log(f"{base}/failures/missed_a", rr.LineStrips2D(stars, colors=[styles.RED], radii=[1.0 * size]))
-    rec.log(
-        f"{base}/failures/missed_b",
-        rr.Points2D(
-            pixels[frame.markers == Marker.MISSED_B], colors=[styles.GREEN], radii=[5.0 * size], draw_order=3.0
-        ),
-    )
-    rec.log(
-        f"{base}/failures/missed_other",
-        rr.Points2D(
-            pixels[frame.markers == Marker.MISSED_OTHER], colors=[styles.HIGHLIGHT], radii=[4.0 * size], draw_order=3.0
-        ),
-    )
-    rec.log(
-        f"{base}/current",
-        rr.Points2D(
-            pixels[-1:],
-            radii=[7.0 * size],
-            colors=[styles.with_alpha(styles.HIGHLIGHT, 90)],
-            labels=[f"trial {frame.trial}"],
-            draw_order=4.0,
-        ),
-    )
+def _context(comparison: Comparison) -> LegendContext:
+    names = tuple(comparison.action_names)
+    frames = (frame for run in comparison.runs for frame in run.frames.values() if frame.ready)
+    projection = next((frame.projection for frame in frames), "pca")
+    return LegendContext(tuple(comparison.target_labels), names, styles.target_colors(names), projection)
+
+
+def _log_frame(rec: rr.RecordingStream, run: DecoderRun, frame: AnalysisFrame, ctx: LegendContext) -> None:
+    """One decoder's Fig. 3 planes at a trial: every row of the layer table, under ``decoders/<decoder>``."""
+    root = f"decoders/{part(run.name)}"
+    plane = Plane.of(frame)
+    lo, hi = q_range(frame.q_images)
+    pixels = plane.to_pixels(frame.projected_states)
+    verdicts = _verdicts(run, len(pixels))
+    marks = PlaneMarks(frame, plane, pixels, ctx.colors, lo, hi, trial=frame.trial, verdicts=verdicts)
+    log_plane(rec, root, marks, ctx)
+    agreement = plane_agreement(frame)
+    if agreement is not None:
+        rec.log(f"{root}/agreement", rr.Scalars(agreement))
 
 
 def record_comparison(comparison: Comparison, stream: Stream) -> str | None:

@@ -7,20 +7,23 @@ holding ``/``, spaces or any unicode stays one part):
   transforms under ``arm/joints/<joint>``), the targets, their LEDs (``world/leds``) and the end-effector path.
   On ``time`` every motion frame is logged; on ``trial`` each trial holds the arm's end pose, its path and the
   LED it lit, so scrubbing trials shows every reach;
-- ``projection/...``: the paper's Fig. 3 at every trial, in image pixel coordinates: ``projection/q/<action>``
-  (Q^(t) heatmap as a DepthImage with a colormap, its labelled ``contours``), ``projection/colorbar`` (the
-  shared Q scale), ``projection/policy`` (the partition as a SegmentationImage coloured by the action annotation
-  context), ``projection/states`` (outlined discs by target), ``projection/failures/...``,
-  ``projection/attribution`` (halos: who failed), ``projection/lapses`` (ground truth), ``projection/current``,
-  ``projection/axes`` (the plane's axis names) and ``projection/status`` (why the plane is empty, until it is
-  not);
-- ``metrics/...``: the paper's Fig. 2 series (success +1/-1, TD error, Q per action) plus running success rate,
-  kernel size and dictionary size, ground-truth lapses and session events (``metrics/events``);
+- ``projection/...``: the paper's Fig. 3 at every trial, in image pixel coordinates, one entity per row of the
+  table of layers (``app.viz.layers.PLANE_LAYERS``): every action's Q image (a DepthImage with a colormap) and
+  contours, the shared colour bar with its ticks, the policy partition, the plane's axes (names with their share
+  of variance, numeric ticks), its title (agreement), the states, the failures, the attribution's rings and
+  glyphs (drawn above every marker), the ground-truth lapses, the selected trial and, until there is a plane,
+  ``projection/status`` (why it is empty);
+- ``metrics/...`` and ``attribution/...``: one entity per row of the series table (``app.viz.series.SERIES_ROWS``):
+  the paper's Fig. 2 (success +1/-1, TD error, Q) with moving averages, the running success rate, kernel and
+  dictionary size, lapses, session events, who failed so far and the plane's agreement;
+- ``data/...``: the neural data, units x trials up to the current trial (``app.viz.data``);
+- ``readout``: the current trial's Q value of every action;
 - ``events``: a text log of each trial (go cue, LED, decoded action, reward; lapses, scenario events);
-- ``legend``: a drawn legend of every marker, colour and series (``app.viz.legend``, which also writes the About
+- ``legend``: the drawn legend of every mark (``app.viz.legend``, generated from the layer table, as is the About
   text's reading guide); ``description`` and ``summary``: markdown.
 
-Each entity family of a frame has its own small ``_log_*`` method. Timelines and path parts come from
+The planes and the series are logged from their tables; the arm and the texts by small ``_log_*`` methods.
+Timelines and path parts come from
 ``app.viz.paths``, the default layout from ``app.viz.blueprint``, colours and marker styles from
 ``app.viz.styles``. Constants and styles are logged once, statically. Every
 per-trial method returns at once when the stream is disabled, before any conversion (a disabled ``rr.log``
@@ -31,31 +34,46 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import rerun as rr
 import rerun.urdf as rru
 
-from app.analysis.attribution import DECODER, USER, separability
+from app.analysis.attribution import separability
 from app.analysis.projection import AXIS_NAMES, AnalysisFrame
 from app.experiment.records import ArmScene, AttributionSnapshot, TrialLabel, TrialRecord
 from app.experiment.scenarios import Scenario
 from app.viz import styles
-from app.viz.legend import left_aligned, log_legend, reading_guide
+from app.viz.data import DataView
+from app.viz.layers import (
+    LegendContext,
+    Plane,
+    PlaneMarks,
+    Verdicts,
+    log_colorbar,
+    log_plane,
+    plane_agreement,
+    policy_classes,
+    q_range,
+)
+from app.viz.legend import log_legend, reading_guide
 from app.viz.paths import TIME, TRIAL, part
+from app.viz.series import SeriesInput, SeriesState, log_series_styles, log_series_values
 from app.viz.styles import check_action_count
 
-_COLORBAR_STEPS = 64
+__all__ = ["SessionRecorder", "policy_classes", "scenario_events", "verdicts_of"]
 
 
-def policy_classes(policy: np.ndarray, n_actions: int) -> np.ndarray:
-    """The policy image as class ids (action + 1, 0 = background), rows flipped for a top-left image origin:
-    uint8 up to 254 actions, uint16 beyond (so 256+ targets do not wrap)."""
-    check_action_count(n_actions)
-    dtype = np.uint8 if n_actions + 1 <= 255 else np.uint16
-    return np.ascontiguousarray(np.asarray(policy)[::-1] + 1, dtype=dtype)
+def verdicts_of(attribution: AttributionSnapshot) -> Verdicts:
+    """Each trial's verdict word from the run's attribution snapshot: "user", "decoder", "undetermined" (a failure
+    judged on too few states: confidence 0) or "" (a success). The one place a snapshot becomes verdicts."""
+    labels = np.asarray(attribution.labels)
+    confidence = np.asarray(attribution.confidence, dtype=np.float64)
+    words = np.where(labels == TrialLabel.USER, "user", "decoder").astype(object)
+    words[(labels != TrialLabel.SUCCESS) & (confidence <= 0.0)] = "undetermined"
+    words[labels == TrialLabel.SUCCESS] = ""
+    return Verdicts(words.astype(str))
 
 
 def scenario_events(scenario: Scenario) -> tuple[tuple[int, str], ...]:
@@ -72,42 +90,6 @@ def scenario_events(scenario: Scenario) -> tuple[tuple[int, str], ...]:
         changes.append(f"{reorganization.appear_share:.0%} start firing")
     what = ", ".join(changes) or "the population changes"
     return ((int(reorganization.at_trial) + 1, f"reorganization: {what}"),)
-
-
-@dataclass(frozen=True)
-class _Plane:
-    """A frame's grid as an image: its size in pixels and the plane's extent it covers."""
-
-    gx: int
-    gy: int
-    extent: tuple[float, float, float, float]
-    """(x0, x1, y0, y1) of the grid's nodes on the plane."""
-
-    @classmethod
-    def of(cls, frame: AnalysisFrame) -> _Plane:
-        gy, gx = frame.policy.shape
-        return cls(gx, gy, tuple(frame.extent))
-
-    @property
-    def u(self) -> float:
-        """The unit of the geometry around the image, in pixels: in proportion to the grid."""
-        return max(self.gx, self.gy) / 128.0
-
-    def to_pixels(self, points: np.ndarray) -> np.ndarray:
-        """Plane coordinates (n, 2) as image pixel coordinates (n, 2)."""
-        x0, x1, y0, y1 = self.extent
-        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-        px = (points[:, 0] - x0) / (x1 - x0) * (self.gx - 1) + 0.5
-        py = (y1 - points[:, 1]) / (y1 - y0) * (self.gy - 1) + 0.5  # image row 0 is the top: the largest y
-        return np.stack([px, py], axis=1)
-
-
-def _q_range(q_images: np.ndarray) -> tuple[float, float]:
-    """The Q scale shared by every action's image at a trial (widened when the images are flat)."""
-    lo, hi = float(q_images.min()), float(q_images.max())
-    if hi <= lo:
-        lo, hi = lo - 1.0, hi + 1.0
-    return lo, hi
 
 
 class SessionRecorder:
@@ -133,11 +115,13 @@ class SessionRecorder:
         self.projection = projection
         self._grid = int(grid_size)
         self.colors = styles.target_colors(self.action_names)
+        self.ctx = LegendContext(self.target_labels, self.action_names, self.colors, projection)
+        self._series = SeriesState()
+        self._data = DataView(rec)
         self.scenario_events = {int(trial): text for trial, text in scenario_events}
-        self._successes = 0
         self._lapses: list[bool] = []
         self._ground_truth = True
-        self._axes_logged = False
+        self._colorbar_logged = False
         self._status_shown = False
         self._last_frame: AnalysisFrame | None = None
         self._urdf: rru.UrdfTree | None = None
@@ -158,54 +142,8 @@ class SessionRecorder:
         # Policy classes are action + 1 (class 0 is the background); states use their target's colour.
         rec.log("projection", rr.AnnotationContext(infos), static=True)
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        rec.log(
-            "metrics/success",
-            rr.SeriesPoints(
-                colors=[styles.SUCCESS_INDEX], markers=["circle"], marker_sizes=[2.5], names=["success index"]
-            ),
-            static=True,
-        )
-        rec.log(
-            "metrics/recorded_success",
-            rr.SeriesPoints(
-                colors=[styles.RECORDED_OUTCOME], markers=["cross"], marker_sizes=[4.0], names=["recorded outcome"]
-            ),
-            static=True,
-        )
-        rec.log(
-            "metrics/lapse",
-            rr.SeriesPoints(
-                colors=[styles.UNCERTAIN], markers=["asterisk"], marker_sizes=[4.0], names=["lapse (ground truth)"]
-            ),
-            static=True,
-        )
-        rec.log(
-            "metrics/events/scenario",
-            rr.SeriesPoints(colors=[styles.EVENT], markers=["diamond"], marker_sizes=[7.0], names=["session event"]),
-            static=True,
-        )
-        rec.log("metrics/td_error", rr.SeriesLines(colors=[styles.TD_ERROR], names=["TD error"]), static=True)
-        for k, name in enumerate(self.action_names):
-            rec.log(
-                f"metrics/q/{part(name)}", rr.SeriesLines(colors=[self.colors[k]], names=[f"Q {name}"]), static=True
-            )
-        rec.log(
-            "metrics/success_rate",
-            rr.SeriesLines(colors=[styles.SUCCESS_RATE], widths=[2.0], names=["running success rate"]),
-            static=True,
-        )
-        rec.log(
-            "metrics/kernel_size", rr.SeriesLines(colors=[styles.KERNEL_SIZE], names=["kernel size h"]), static=True
-        )
-        for name, color, label in (
-            ("attribution/failures/user", styles.USER, "failures: the user's"),
-            ("attribution/failures/decoder", styles.DECODER, "failures: the decoder's"),
-            ("attribution/performance/separability", styles.SEPARABILITY, "subject: separability (CV accuracy)"),
-            ("attribution/performance/decoder_success", styles.DECODER_SUCCESS, "decoder: success when separable"),
-        ):
-            rec.log(name, rr.SeriesLines(colors=[color], names=[label]), static=True)
-        rec.log("metrics/n_centers", rr.SeriesLines(colors=[styles.DICTIONARY_SIZE], names=["centres"]), static=True)
-        log_legend(rec, target_labels=self.target_labels, action_names=self.action_names, colors=self.colors)
+        log_series_styles(rec, self.ctx)
+        log_legend(rec, self.ctx)
         if self.arm is not None:
             self._log_arm_static()
 
@@ -216,11 +154,20 @@ class SessionRecorder:
         self._urdf = rru.UrdfTree.from_file_path(arm.urdf_path, entity_path_prefix="arm")
         # Ties the URDF's named frames to the entity tree, so the arm and the world entities share one view.
         rec.log("arm", rr.Transform3D(parent_frame="tf#/", child_frame=self._urdf.root_link().name), static=True)
+        home = np.asarray(arm.home_xyz_m, dtype=np.float64)
         for k, xyz in enumerate(arm.target_xyz_m):
             label = f"{self.target_labels[k]} ({self.action_names[k]})"
             rec.log(
                 f"world/targets/{part(self.target_labels[k])}",
-                rr.Points3D([xyz], radii=[0.035], labels=[label], colors=[self.colors[k]], show_labels=True),
+                rr.Points3D([xyz], radii=[0.035], colors=[self.colors[k]]),
+                static=True,
+            )
+            # The label beyond the target, away from home, so that the arm (which reaches from home) never covers it.
+            away = np.asarray(xyz, dtype=np.float64) - home
+            where = np.asarray(xyz) + 0.12 * away / max(float(np.linalg.norm(away)), 1e-9) + [0.0, 0.0, 0.05]
+            rec.log(
+                f"world/targets/{part(self.target_labels[k])}/label",
+                rr.Points3D([where], radii=[0.0], labels=[label], colors=[self.colors[k]], show_labels=True),
                 static=True,
             )
         rec.log(
@@ -236,7 +183,7 @@ class SessionRecorder:
         )
         rec.log(
             "world/home",
-            rr.Points3D([arm.home_xyz_m], radii=[0.015], colors=[(170, 170, 170)], labels=["home"], show_labels=True),
+            rr.Points3D([arm.home_xyz_m], radii=[0.015], colors=[(170, 170, 170)], labels=["home"], show_labels=False),
             static=True,
         )
         # Before the first trial: home posture and every LED off.
@@ -300,14 +247,17 @@ class SessionRecorder:
         """
         if not self.rec.is_enabled():
             return
-        self._successes += int(record.success)
+        self._series.update(record)
         self._lapses.append(bool(record.lapse))
         self._ground_truth = self._ground_truth and record.lapse_kind != ""
         self._log_events_and_arm(record, motion_stride=motion_stride)
         self.rec.set_time(TRIAL, sequence=record.trial)
-        self._log_series(record)
-        if attribution is not None:
-            self._log_attribution(attribution)
+        ready = frame is not None and frame.ready
+        event = record.trial in self.scenario_events
+        agreement = plane_agreement(frame) if ready else None
+        log_series_values(self.rec, self.ctx, SeriesInput(record, self._series, attribution, event, agreement))
+        self._log_readout(record)
+        self._log_data(record, event=event)
         if frame is not None:
             if frame.ready:
                 self._log_frame(frame, record, attribution=attribution)
@@ -332,15 +282,6 @@ class SessionRecorder:
             )
         self.rec.set_time(TRIAL, sequence=trial)
         self.rec.log("summary", rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN))
-
-    def _log_attribution(self, values: AttributionSnapshot) -> None:
-        rec = self.rec
-        rec.log("attribution/failures/user", rr.Scalars(float(values.user_failures)))
-        rec.log("attribution/failures/decoder", rr.Scalars(float(values.decoder_failures)))
-        if not math.isnan(values.decoder_success):
-            rec.log("attribution/performance/decoder_success", rr.Scalars(values.decoder_success))
-        if not math.isnan(values.separability):
-            rec.log("attribution/performance/separability", rr.Scalars(values.separability))
 
     def _log_events_and_arm(self, record: TrialRecord, *, motion_stride: int) -> None:
         rec = self.rec
@@ -431,25 +372,27 @@ class SessionRecorder:
             self._log_leds(record.target, times_secs=on[1:], trial=None)
         self._log_leds(None, times_secs=off, trial=None)
 
-    def _log_series(self, record: TrialRecord) -> None:
-        rec = self.rec
-        index = 1.0 if record.success else -1.0
-        rec.log("metrics/success", rr.Scalars(index))
-        recorded = record.recorded_success
-        if recorded is not None:  # a replay: the outcome the file recorded, beside the replayed one
-            rec.log("metrics/recorded_success", rr.Scalars(1.0 if recorded else -1.0))
-        if record.lapse:
-            rec.log("metrics/lapse", rr.Scalars(index))
-        if record.trial in self.scenario_events:
-            rec.log("metrics/events/scenario", rr.Scalars(0.0))
-        rec.log("metrics/td_error", rr.Scalars(record.td_error))
+    def _log_readout(self, record: TrialRecord) -> None:
+        """This trial's Q value of every action at the decoded state, the decoded one (and the target) marked."""
+        q = np.asarray(record.q, dtype=np.float64)
+        rows = []
         for k, name in enumerate(self.action_names):
-            rec.log(f"metrics/q/{part(name)}", rr.Scalars(float(record.q[k])))
-        rec.log("metrics/success_rate", rr.Scalars(self._successes / record.trial))
-        if not math.isnan(record.kernel_size):
-            rec.log("metrics/kernel_size", rr.Scalars(record.kernel_size))
-        if record.n_centers is not None:  # a decoder without centres has no dictionary size
-            rec.log("metrics/n_centers", rr.Scalars(float(record.n_centers)))
+            marks = ("decoded" if k == record.action else "") + (" target" if k == record.target else "")
+            value = f"**{q[k]:+.3f}**" if k == record.action else f"{q[k]:+.3f}"
+            rows.append(f"| {name} | {value} | {marks.strip()} |")
+        text = "\n".join(
+            [f"Trial {record.trial}: Q(x, a) at its state", "", "| action | Q | |", "|---|---:|---|", *rows]
+        )
+        self.rec.log("readout", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
+
+    def _log_data(self, record: TrialRecord, *, event: bool) -> None:
+        """The data view: the trial's first state joins the units x trials image (redrawn every few trials)."""
+        states = np.asarray(record.states)
+        if states.size == 0:
+            return
+        self._data.add(states.reshape(len(states), -1)[0], lapse=record.lapse, event=event)
+        if self._data.due(record.trial):
+            self._data.log()
 
     def _log_status(self, frame: AnalysisFrame) -> None:
         """Why the planes are empty (e.g. fewer than 3 states yet), where the planes would be."""
@@ -466,230 +409,27 @@ class SessionRecorder:
         )
 
     def _log_frame(self, frame: AnalysisFrame, record: TrialRecord, *, attribution: AttributionSnapshot | None) -> None:
-        """The trial's Fig. 3 planes: Q images, policy and every state's marks, in image pixel coordinates."""
+        """The trial's Fig. 3 planes: every row of the layer table (``app.viz.layers.PLANE_LAYERS``)."""
         self._last_frame = frame
-        plane = _Plane.of(frame)
+        plane = Plane.of(frame)
         if self._status_shown:
             self.rec.log("projection/status", rr.Clear(recursive=False))
             self._status_shown = False
-        if not self._axes_logged:
-            self._log_axes(plane.gx, plane.gy)
-        lo, hi = _q_range(frame.q_images)
-        for k, name in enumerate(self.action_names):
-            self._log_q_image(f"projection/q/{part(name)}", frame, k, plane, lo=lo, hi=hi)
-        self._log_colorbar_values(plane, lo=lo, hi=hi)
-        self._log_policy(frame)
-        pixels = plane.to_pixels(frame.projected_states)
-        self._log_states(frame, pixels)
-        if attribution is not None and len(attribution.labels) == len(pixels):
-            self._log_attribution_halos(attribution, pixels)
-        if styles.uses_paper_markers(frame.n_actions):
-            self._log_failures_paper(frame, pixels, size=plane.u)
-        else:
-            self._log_failures_crosses(frame, pixels, size=plane.u)
-        if self._ground_truth and len(self._lapses) >= len(pixels):
-            self._log_lapses(pixels)
-        self._log_current(pixels[-1], trial=record.trial, size=plane.u)
-
-    def _log_q_image(self, path: str, frame: AnalysisFrame, k: int, plane: _Plane, *, lo: float, hi: float) -> None:
-        """Action ``k``'s Q image on the shared scale [lo, hi], its labelled contours and their ticks on the scale."""
-        rec, gx, gy, u = self.rec, plane.gx, plane.gy, plane.u
-        image = np.ascontiguousarray(frame.q_images[k][::-1], dtype=np.float32)
-        rec.log(
-            f"{path}/image", rr.DepthImage(image, meter=1.0, colormap="viridis", depth_range=[lo, hi], draw_order=0.0)
+        if not self._colorbar_logged:
+            log_colorbar(self.rec, "projection", plane)
+            self._colorbar_logged = True
+        lo, hi = q_range(frame.q_images)
+        n = len(frame.projected_states)
+        lapses = np.asarray(self._lapses[:n], dtype=bool) if self._ground_truth and len(self._lapses) >= n else None
+        marks = PlaneMarks(
+            frame,
+            plane,
+            plane.to_pixels(frame.projected_states),
+            self.colors,
+            lo,
+            hi,
+            trial=record.trial,
+            verdicts=None if attribution is None else verdicts_of(attribution),
+            lapses=lapses,
         )
-        lines = [line for line in frame.contours[k] if len(line.points) > 1]
-        rec.log(
-            f"{path}/contours",
-            rr.LineStrips2D(
-                [plane.to_pixels(line.points) for line in lines],
-                colors=[(255, 255, 255, 200)],
-                radii=[-0.75],
-                draw_order=1.0,
-            ),
-        )
-        # The contour levels as ticks on the colour scale, with their values.
-        levels = sorted({line.level for line in frame.contours[k]})
-        heights = [(hi - level) / (hi - lo) * gy for level in levels]
-        rec.log(
-            f"{path}/levels",
-            rr.LineStrips2D(
-                [[[gx + 3.0 * u, y], [gx + 8.0 * u, y]] for y in heights],
-                colors=[styles.HIGHLIGHT],
-                radii=[-0.9],
-                draw_order=1.0,
-            ),
-        )
-        rec.log(
-            f"{path}/levels/values",
-            rr.Points2D(
-                [
-                    left_aligned(gx + 10.0 * u, y, f"{level:.2f}", char=2.0 * u)
-                    for y, level in zip(heights, levels, strict=True)
-                ],
-                radii=[0.0],
-                labels=[f"{level:.2f}" for level in levels],
-                show_labels=True,
-                colors=[styles.LABEL],
-            ),
-        )
-
-    def _log_colorbar_values(self, plane: _Plane, *, lo: float, hi: float) -> None:
-        """The shared Q scale's two ends, as values beside the colour bar (its gradient is logged once)."""
-        gx, gy, u = plane.gx, plane.gy, plane.u
-        ends = [f"Q {hi:.2f}", f"Q {lo:.2f}"]
-        self.rec.log(
-            "projection/colorbar/values",
-            rr.Points2D(
-                [
-                    left_aligned(gx + 3.0 * u, -8.0 * u, ends[0], char=2.0 * u),
-                    left_aligned(gx + 3.0 * u, gy + 8.0 * u, ends[1], char=2.0 * u),
-                ],
-                radii=[0.0],
-                labels=ends,
-                show_labels=True,
-                colors=[styles.LABEL],
-            ),
-        )
-
-    def _log_policy(self, frame: AnalysisFrame) -> None:
-        """The partition (argmax Q), each region in its action's colour (the ``projection`` annotation context)."""
-        self.rec.log(
-            "projection/policy",
-            rr.SegmentationImage(policy_classes(frame.policy, frame.n_actions), opacity=0.45, draw_order=0.0),
-        )
-
-    def _log_states(self, frame: AnalysisFrame, pixels: np.ndarray) -> None:
-        """The states of successful trials: outlined discs in their target's colour."""
-        # Many states: smaller discs, so that they do not bury each other.
-        radius = styles.STATE.size_points * (1.0 if len(pixels) <= 200 else 0.75)
-        ok = frame.success
-        self.rec.log(
-            "projection/states/outline",
-            rr.Points2D(pixels[ok], radii=[-(radius + 1.2)], colors=[styles.STATE_OUTLINE], draw_order=2.0),
-        )
-        self.rec.log(
-            "projection/states/fill",
-            rr.Points2D(
-                pixels[ok], class_ids=frame.targets[ok] + 1, radii=[-radius], draw_order=2.1, show_labels=False
-            ),
-        )
-
-    def _log_attribution_halos(self, attribution: AttributionSnapshot, pixels: np.ndarray) -> None:
-        """A halo behind each failure in the colour of whom its causal attribution blames, by its confidence."""
-        labels = np.asarray(attribution.labels)
-        confidence = np.asarray(attribution.confidence, dtype=np.float64)
-        chosen = np.flatnonzero(labels != TrialLabel.SUCCESS)
-        colors = [
-            styles.with_alpha(
-                styles.attribution_color(USER if labels[i] == TrialLabel.USER else DECODER, float(confidence[i])),
-                styles.HALO_ALPHA,
-            )
-            for i in chosen
-        ]
-        self.rec.log(
-            "projection/attribution",
-            rr.Points2D(pixels[chosen], radii=[-styles.ATTRIBUTION.size_points], colors=colors, draw_order=1.8),
-        )
-
-    def _log_failures_paper(self, frame: AnalysisFrame, pixels: np.ndarray, *, size: float) -> None:
-        """Two targets: missed A trials as the paper's stars, missed B trials as its filled dots."""
-        rec = self.rec
-        failed, targets = ~frame.success, frame.targets
-        missed_a = pixels[failed & (targets == 0)]
-        # One (n, points, 2) array per batch: Rerun converts it in one go (a list of strips costs ~0.1 ms each).
-        stars = missed_a[:, None, :] + styles.STAR_OUTLINE[None] * 3.2 * size
-        rec.log(
-            "projection/failures/missed_a",
-            rr.LineStrips2D(
-                np.concatenate([stars, stars]),
-                colors=[styles.OUTLINE] * len(stars) + [self.colors[0]] * len(stars),
-                radii=[-2.6] * len(stars) + [-1.3] * len(stars),
-                draw_order=3.0,
-            ),
-        )
-        missed_b = pixels[failed & (targets == 1)]
-        rec.log(
-            "projection/failures/missed_b/outline",
-            rr.Points2D(
-                missed_b, radii=[-(styles.MISSED_B.size_points + 1.2)], colors=[styles.OUTLINE], draw_order=3.0
-            ),
-        )
-        rec.log(
-            "projection/failures/missed_b/fill",
-            rr.Points2D(
-                missed_b,
-                radii=[-styles.MISSED_B.size_points],
-                colors=[self.colors[-1 if len(self.colors) < 2 else 1]],
-                draw_order=3.1,
-            ),
-        )
-
-    def _log_failures_crosses(self, frame: AnalysisFrame, pixels: np.ndarray, *, size: float) -> None:
-        """More than two targets: every missed trial as a cross in its target's colour, outlined."""
-        chosen = np.flatnonzero(~frame.success)
-        arm = 2.2 * size
-        crosses = (pixels[chosen][:, None, None, :] + styles.CROSS[None] * arm).reshape(-1, 2, 2)
-        palette = np.asarray(self.colors, dtype=np.uint8)
-        outline = np.broadcast_to(np.asarray(styles.OUTLINE, dtype=np.uint8), (len(crosses), 3))
-        self.rec.log(
-            "projection/failures/missed",
-            rr.LineStrips2D(
-                np.concatenate([crosses, crosses]),
-                colors=np.concatenate([outline, palette[frame.targets[chosen]].repeat(len(styles.CROSS), axis=0)]),
-                radii=np.repeat(np.array([-2.2, -1.1], dtype=np.float32), len(crosses)),
-                draw_order=3.0,
-            ),
-        )
-
-    def _log_lapses(self, pixels: np.ndarray) -> None:
-        """The ground-truth lapses of the simulated subject, as centre dots."""
-        lapsed = np.asarray(self._lapses[: len(pixels)], dtype=bool)
-        self.rec.log(
-            "projection/lapses",
-            rr.Points2D(pixels[lapsed], radii=[-styles.LAPSE.size_points], colors=[styles.OUTLINE], draw_order=3.5),
-        )
-
-    def _log_current(self, current: np.ndarray, *, trial: int, size: float) -> None:
-        """The selected trial's state, ringed black and white and labelled."""
-        ring = current + styles.RING * 6.0 * size
-        self.rec.log(
-            "projection/current",
-            rr.LineStrips2D(
-                [ring, ring],
-                colors=[styles.OUTLINE, styles.HIGHLIGHT],
-                radii=[-2.4, -1.1],
-                labels=["", f"trial {trial}"],
-                show_labels=True,
-                draw_order=4.0,
-            ),
-        )
-
-    def _log_axes(self, gx: int, gy: int) -> None:
-        """The plane's axis names beside the image and the colour scale's gradient (once: they carry forward)."""
-        rec = self.rec
-        self._axes_logged = True
-        u = max(gx, gy) / 128.0
-        axes = AXIS_NAMES.get(self.projection, AXIS_NAMES["pca"])
-        rec.log(
-            "projection/axes",
-            rr.Points2D(
-                [[gx / 2.0, gy + 7.0 * u], [-10.0 * u, gy / 2.0]],
-                radii=[0.0],
-                labels=list(axes),
-                show_labels=True,
-                colors=[styles.HIGHLIGHT],
-            ),
-        )
-        # Depth 0 reads as "no depth": the gradient runs over (0, 1].
-        gradient = np.linspace(1.0, 1.0 / _COLORBAR_STEPS, _COLORBAR_STEPS, dtype=np.float32)[:, None].repeat(2, 1)
-        rec.log(
-            "projection/colorbar/bar",
-            rr.Transform3D(translation=[gx + 4.0 * u, 0.0, 0.0], scale=[3.0 * u, gy / _COLORBAR_STEPS, 1.0]),
-        )
-        rec.log(
-            "projection/colorbar/bar/image",
-            rr.DepthImage(
-                gradient, meter=1.0, colormap="viridis", depth_range=[1.0 / _COLORBAR_STEPS, 1.0], draw_order=0.0
-            ),
-        )
+        log_plane(self.rec, "projection", marks, self.ctx)

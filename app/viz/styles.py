@@ -9,9 +9,10 @@ of middle lightness so that it reads on the viewer's dark and light themes alike
 
 Marker styles follow the paper's Fig. 3 (red stars = missed A trials, green dots = missed B trials) and extend it:
 states of successful trials are outlined discs in their target's colour; with more than two targets every miss is
-a cross in its target's colour; a halo behind a failure says whom its causal attribution blames (orange = the
-user, blue = the decoder, grey = uncertain); a black centre dot marks a ground-truth lapse; the current trial is
-a black-and-white ring.
+a cross in its target's colour; a ring outside a failure's marker, with a
+glyph, says whom its causal attribution blames (lime U = the user, magenta D = the decoder, grey ? =
+undetermined: ``VERDICTS``); a black centre dot marks a ground-truth lapse; the current trial is a black-and-white
+ring.
 """
 
 from __future__ import annotations
@@ -27,32 +28,33 @@ import numpy as np
 RGB = tuple[int, int, int]
 RGBA = tuple[int, int, int, int]
 
-RED: RGB = (220, 50, 47)
-"""Target A, left: the red LED."""
-GREEN: RGB = (38, 170, 60)
-"""Target B, right: the green LED."""
+RED: RGB = (213, 94, 0)
+"""Target A, left: the red LED (Okabe-Ito vermillion)."""
+GREEN: RGB = (0, 158, 115)
+"""Target B, right: the green LED (Okabe-Ito bluish green)."""
 _OTHERS: tuple[RGB, ...] = (
-    (40, 120, 230),  # blue
-    (235, 150, 20),  # orange
-    (165, 95, 215),  # purple
-    (20, 175, 175),  # teal
-    (225, 90, 160),  # pink
-    (175, 165, 30),  # olive
-    (150, 105, 60),  # brown
+    (86, 180, 233),  # sky blue
+    (230, 159, 0),  # orange
+    (0, 114, 178),  # blue
+    (204, 121, 167),  # reddish purple
+    (240, 228, 66),  # yellow
+    (153, 153, 153),  # grey (Okabe-Ito's black, which vanishes on the dark theme, as grey 60%)
 )
-"""Colours of targets beyond A and B, in order (center-out: counter-clockwise from the right, skipping left)."""
+"""Colours of targets beyond A and B, in order (center-out: counter-clockwise from the right, skipping left): with
+red and green, the 8 colours of Okabe & Ito's colour-blind-safe palette (https://jfly.uni-koeln.de/color/), black
+replaced by grey. Beyond 8 targets, evenly spread hues follow."""
 
 _DIRECTION_COLOR = {"left": RED, "right": GREEN}
 _DEGREES = re.compile(r"^deg(\d{3})$")
 
-USER: RGB = (255, 140, 0)
-"""A failure the attribution blames on the user (orange)."""
-DECODER: RGB = (60, 130, 255)
-"""A failure the attribution blames on the decoder (blue)."""
-UNCERTAIN: RGB = (150, 150, 150)
-"""A failure whose attribution is uncertain (confidence below ``CONFIDENT``): grey."""
-CONFIDENT = 0.6
-"""An attribution with a confidence below this is shown as uncertain."""
+USER: RGB = (160, 240, 0)
+"""A failure the attribution blames on the user: a lime ring and a "U" glyph (no target is lime; it reads on the
+viewer's dark theme and, outlined, on the report's white)."""
+DECODER: RGB = (255, 0, 255)
+"""A failure the attribution blames on the decoder: a magenta ring and a "D" glyph (no target is magenta; the glyph
+tells it from reddish purple where colour vision does not)."""
+UNCERTAIN: RGB = (110, 110, 110)
+"""A failure whose attribution is undetermined: a dark grey ring and a "?" glyph."""
 OUTLINE: RGB = (15, 15, 15)
 """Outline of the state discs and of the current-trial ring (reads on every target colour and on the images)."""
 STATE_OUTLINE: RGB = (235, 235, 235)
@@ -83,10 +85,16 @@ RECORDED_OUTCOME: RGB = (150, 150, 150)
 TD_ERROR: RGB = (110, 110, 230)
 KERNEL_SIZE: RGB = (165, 95, 215)
 DICTIONARY_SIZE: RGB = (190, 130, 50)
-SEPARABILITY: RGB = USER
-"""The subject's separability series: the user's colour (the subject's side)."""
-DECODER_SUCCESS: RGB = DECODER
-"""The decoder's success on the trials not blamed on the user: the decoder's colour."""
+SEPARABILITY: RGB = (230, 159, 0)
+"""The subject's separability series (orange)."""
+DECODER_SUCCESS: RGB = (86, 180, 233)
+"""The decoder's success on the trials not blamed on the user (sky blue)."""
+MOVING: RGB = (240, 228, 66)
+"""A moving average drawn beside its raw series (yellow)."""
+Q_DECODED: RGB = (86, 180, 233)
+"""More than two actions: Q of the decoded action."""
+Q_BEST_OTHER: RGB = (230, 159, 0)
+"""More than two actions: the best Q among the other actions."""
 EVENT: RGB = (235, 150, 20)
 """Session events (a reorganization) marked on the series."""
 
@@ -112,7 +120,7 @@ STATE = MarkerStyle("disc", 3.0, "a state of a successful trial, in its target's
 MISSED_A = MarkerStyle("star", 9.0, "a missed A trial (the paper's red star)", "*")
 MISSED_B = MarkerStyle("dot", 5.0, "a missed B trial (the paper's green dot)", "o")
 MISSED_OTHER = MarkerStyle("cross", 5.0, "a missed trial, in its target's colour (more than two targets)", "X")
-ATTRIBUTION = MarkerStyle("halo", 10.0, "who failed (causal): orange = user, blue = decoder, grey = uncertain", "o")
+ATTRIBUTION = MarkerStyle("ring", 9.0, "who failed (causal): a ring outside the marker and a U / D / ? glyph", "o")
 LAPSE = MarkerStyle("centre-dot", 1.6, "a ground-truth lapse of the simulated subject", ".")
 CURRENT = MarkerStyle("ring", 11.0, "the selected trial", "o")
 
@@ -193,11 +201,31 @@ def hex_color(color: RGB) -> str:
     return "#{:02x}{:02x}{:02x}".format(*color)
 
 
-def attribution_color(attribution: str, confidence: float) -> RGB:
-    """The halo colour of a failure: the user's, the decoder's, or grey when the confidence is below CONFIDENT."""
-    if confidence < CONFIDENT:
-        return UNCERTAIN
-    return USER if attribution == "user" else DECODER
+@dataclass(frozen=True)
+class VerdictStyle:
+    """How one attribution verdict is drawn on the planes: a ring outside every marker and a glyph beside it."""
+
+    word: str
+    """The verdict: "user", "decoder" or "undetermined"."""
+    color: RGB
+    """The ring's and the glyph's colour: none of the target colours."""
+    glyph: str
+    """The letter drawn at the ring's upper right."""
+    meaning: str
+    """What it says, as the legend and the About text write it."""
+
+
+VERDICTS: dict[str, VerdictStyle] = {
+    "user": VerdictStyle("user", USER, "U", "failed: the user's (not separable)"),
+    "decoder": VerdictStyle("decoder", DECODER, "D", "failed: the decoder's"),
+    "undetermined": VerdictStyle("undetermined", UNCERTAIN, "?", "failed: undetermined (too few states)"),
+}
+"""The one mapping from an attribution verdict to its drawing (the recording's planes, its legend and guide)."""
+
+
+def verdict_style(word: str) -> VerdictStyle:
+    """The drawing of verdict ``word`` ("user", "decoder", "undetermined")."""
+    return VERDICTS[word]
 
 
 def color_name(color: RGB) -> str:
@@ -205,13 +233,12 @@ def color_name(color: RGB) -> str:
     names = {
         RED: "red",
         GREEN: "green",
-        _OTHERS[0]: "blue",
+        _OTHERS[0]: "sky blue",
         _OTHERS[1]: "orange",
-        _OTHERS[2]: "purple",
-        _OTHERS[3]: "teal",
-        _OTHERS[4]: "pink",
-        _OTHERS[5]: "olive",
-        _OTHERS[6]: "brown",
+        _OTHERS[2]: "blue",
+        _OTHERS[3]: "purple",
+        _OTHERS[4]: "yellow",
+        _OTHERS[5]: "grey",
     }
     return names.get(tuple(color), "#{:02x}{:02x}{:02x}".format(*color))
 
@@ -223,8 +250,6 @@ def uses_paper_markers(n_targets: int) -> bool:
 
 LABEL: RGB = (175, 175, 175)
 """Text of the legend's and the scales' labels: a grey that reads on both themes."""
-HALO_ALPHA = 210
-"""Opacity of the attribution halos (0-255)."""
 
 
 MAX_CLASS_ID = 65535
