@@ -20,17 +20,19 @@ from rerun.encodings import ChannelDatatype
 
 from app.analysis.projection import ProjectionTracker
 from app.cli.main import main
+from app.experiment.records import AttributionSnapshot
 from app.experiment.scenarios import SCENARIOS
 from app.runs.options import RunOptions
 from app.runs.pipeline import run_recorded
 from app.runs.sources import ScenarioSource
 from app.viz import styles
 from app.viz.blueprint import build_blueprint
+from app.viz.data import DataView
 from app.viz.layers import LegendContext, layers_for
 from app.viz.paths import COLLISION_MESHES
 from app.viz.recorder import rerun_binary
-from app.viz.recording import SessionRecorder, policy_classes, scenario_events
-from app.viz.series import rows_for
+from app.viz.recording import SessionRecorder, policy_classes, scenario_events, verdicts_of
+from app.viz.series import MOVING_WINDOW_TRIALS, rows_for
 from app.viz.styles import check_action_count
 from decoder import QKTD
 from sim import LapseConfig
@@ -198,8 +200,8 @@ def test_the_real_viewer_shows_two_targets_without_view_errors(recorded, monkeyp
     # ViewerClient.spawn looks the viewer up on PATH: this interpreter's, activated venv or not.
     monkeypatch.setenv("PATH", os.pathsep.join([str(Path(rerun_binary()).parent), os.environ.get("PATH", "")]))
     rrd, rows = recorded
-    views, reports, shots = viewer_screenshots(rrd, [2, len(rows) // 2, len(rows)], "paper-exp1", min_views=12)
-    assert views >= 12  # arm, legend, 3 texts, 2 Q + policy, 7 series
+    views, reports, shots = viewer_screenshots(rrd, [2, len(rows) // 2, len(rows)], "paper-exp1", min_views=18)
+    assert views >= 18  # arm, legend, 4 texts, 2 Q + policy, 8 series views, data
     assert reports == []
     for shot in shots:
         assert_picture(shot)
@@ -210,8 +212,8 @@ def test_the_real_viewer_shows_two_targets_without_view_errors(recorded, monkeyp
 def test_the_real_viewer_shows_eight_targets_without_view_errors(eight_targets, monkeypatch) -> None:
     monkeypatch.setenv("PATH", os.pathsep.join([str(Path(rerun_binary()).parent), os.environ.get("PATH", "")]))
     rrd, rows = eight_targets
-    views, reports, shots = viewer_screenshots(rrd, [3, len(rows)], "replay-eight-targets", min_views=18)
-    assert views >= 18  # legend, 3 texts, policy + 8 Q tabs, 7 series
+    views, reports, shots = viewer_screenshots(rrd, [3, len(rows)], "replay-eight-targets", min_views=24)
+    assert views >= 24  # legend, 4 texts, policy + 8 Q views, 9 series views, data
     assert reports == []
     for shot in shots:
         assert_picture(shot)
@@ -393,3 +395,138 @@ def test_a_replay_of_more_targets_than_class_ids_is_refused_in_one_line(tmp_path
     assert main(["replay", str(data), "--headless"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "8 targets: the policy view draws at most 7" in err[0]
+
+
+# ------------------------------------------------------------------ the tables of layers and series (issue 23)
+def test_the_legend_and_the_guide_are_made_from_the_layer_table(recorded, eight_targets) -> None:
+    for rrd, names in ((recorded[0], ("left", "right")), (eight_targets[0], tuple(LABELS))):
+        labels = ("A", "B") if len(names) == 2 else names
+        ctx = LegendContext(labels, names, styles.target_colors(names))
+        shown = static_value(rrd, "/legend/markers/labels", "Points2D:labels")
+        shown += static_value(rrd, "/legend/targets/labels", "Points2D:labels")
+        (guide,) = static_value(rrd, "/description", "TextDocument:text")
+        for layer in layers_for(ctx):
+            for text in layer.legend(ctx) if layer.legend is not None else ():
+                assert text in shown, text
+            sentence = layer.guide(ctx) if callable(layer.guide) else layer.guide
+            assert sentence in guide, sentence
+        # Two targets: the paper's star and dot; more: crosses. Never both.
+        assert ("missed A (star)" in shown) == (len(names) == 2) and ("missed (cross, target's colour)" in shown) == (
+            len(names) > 2
+        )
+
+
+def test_adding_a_view_is_one_row_of_the_layer_table(tmp_path, monkeypatch) -> None:
+    import app.viz.layers as layers
+
+    extra = layers.Layer(
+        "extra/marks",
+        "policy",
+        lambda m, k: rr.Points2D(m.pixels[:1], radii=[-2.0]),
+        guide="EXTRA: the first state, marked.",
+        legend=lambda ctx: ("extra mark",),
+        swatch=lambda at, ctx: rr.Points2D(at, radii=[-2.0]),
+    )
+    monkeypatch.setattr(layers, "PLANE_LAYERS", (*layers.PLANE_LAYERS, extra))
+    rng = np.random.default_rng(0)
+    decoder = QKTD(n_actions=2, kernel_size=5.0)
+    tracker = ProjectionTracker("pca", grid_size=8)
+    for k in range(4):
+        state = rng.normal(10.0, 3.0, size=6)
+        decoder.update(state, k % 2, 1.0)
+        tracker.observe(state, target=k % 2, success=True)
+    rrd = tmp_path / "extra.rrd"
+    rec = rr.RecordingStream("rlbmi-test", recording_id="extra")
+    rec.save(str(rrd))
+    rec.set_time("trial", sequence=4)
+    recorder = SessionRecorder(rec, action_names=["l", "r"], target_labels=["A", "B"], arm=None, description="x")
+    recorder._log_frame(tracker.frame(decoder, trial=4), type("Record", (), {"trial": 4})(), attribution=None)
+    rec.flush()
+    rec.disconnect()
+    paths = set(RrdReader(rrd).stream().collect().schema().entity_paths())
+    assert "/projection/extra/marks" in paths and "/legend/extra/marks/0" in paths
+    assert "extra mark" in static_value(rrd, "/legend/markers/labels", "Points2D:labels")
+    assert "EXTRA: the first state, marked." in static_value(rrd, "/description", "TextDocument:text")[0]
+    policy = build_blueprint(["l", "r"], arm=False).root_container.contents[1].contents[0].contents[1]
+    assert "+ projection/extra/marks/**" in policy.contents
+    q_view = build_blueprint(["l", "r"], arm=False).root_container.contents[1].contents[0].contents[0].contents[0]
+    assert "+ projection/extra/marks/**" not in q_view.contents  # a "policy" row: not in the Q views
+
+
+def test_more_than_two_actions_show_the_decoded_q_and_the_best_other(eight_targets) -> None:
+    rrd, rows = eight_targets
+    decoded = rrd_series(rrd, "/metrics/q_pair/decoded")
+    best = rrd_series(rrd, "/metrics/q_pair/best_other")
+    for row in rows:
+        q = {label: float(row[f"q_{label}"]) for label in LABELS}
+        k = int(row["trial"])
+        assert decoded[k] == [[q[row["action"]]]]
+        assert best[k] == [[max(v for label, v in q.items() if label != row["action"])]]
+    view = build_blueprint(LABELS, arm=False).root_container.contents[1].contents[1].contents[0].contents[2]
+    first = view.contents[0]  # the Q view in front shows the pair, the per-action lines are behind it
+    assert first.contents == ["+ metrics/q_pair/decoded", "+ metrics/q_pair/best_other"]
+
+
+def test_moving_averages_state_their_window_and_match_the_table(recorded) -> None:
+    rrd, rows = recorded
+    moving = rrd_series(rrd, "/metrics/success_rate/moving")
+    successes = [1.0 if r["success"] == "1" else 0.0 for r in rows]
+    for k in range(1, len(rows) + 1):
+        window = successes[max(0, k - MOVING_WINDOW_TRIALS) : k]
+        assert moving[k] == [[pytest.approx(sum(window) / len(window))]]
+    name = static_value(rrd, "/metrics/success_rate/moving", "SeriesLines:names")
+    assert name == [f"success rate, last {MOVING_WINDOW_TRIALS} trials"]
+
+
+def test_verdicts_come_from_the_snapshot_and_are_drawn_in_colours_no_target_uses() -> None:
+    snapshot = AttributionSnapshot(
+        labels=np.array([0, 1, 2, 2], dtype=np.int8),
+        confidence=np.array([1.0, 0.9, 0.7, 0.0]),
+        user_failures=1,
+        decoder_failures=2,
+        decoder_success=0.5,
+        separability=0.8,
+    )
+    assert verdicts_of(snapshot).words.tolist() == ["", "user", "decoder", "undetermined"]
+    eight = styles.target_colors([f"deg{45 * k:03d}" for k in range(8)])
+    okabe_ito = {(213, 94, 0), (0, 158, 115), (86, 180, 233), (230, 159, 0), (0, 114, 178), (204, 121, 167)}
+    assert okabe_ito <= set(eight) and len(set(eight)) == 8
+    drawn = {v.color for v in styles.VERDICTS.values()}
+    assert len(drawn) == 3 and not drawn & set(eight)
+    assert [v.glyph for v in styles.VERDICTS.values()] == ["U", "D", "?"]
+
+
+def test_the_data_view_is_the_rates_normalized_per_unit_up_to_the_cursor(tmp_path) -> None:
+    rng = np.random.default_rng(3)
+    rates = rng.gamma(3.0, 4.0, size=(12, 5))  # 12 trials, 5 units
+    rrd = tmp_path / "data.rrd"
+    rec = rr.RecordingStream("rlbmi-test", recording_id="data")
+    rec.save(str(rrd))
+    view = DataView(rec)
+    lapses = [k in (2, 7) for k in range(12)]
+    for k in range(12):
+        rec.set_time("trial", sequence=k + 1)
+        view.add(rates[k], lapse=lapses[k], event=k == 9)
+        view.log()
+    rec.flush()
+    rec.disconnect()
+    (buffer,) = dict(rows_on(rrd, "/data/rates/image", "trial", "DepthImage:buffer"))[8]
+    shown = np.frombuffer(bytes(buffer), dtype=np.float32).reshape(5, 8)  # units x trials, up to trial 8
+    seen = rates[:8].T
+    expected = 1.0 + 254.0 * (seen - seen.min(1, keepdims=True)) / np.ptp(seen, axis=1, keepdims=True)
+    np.testing.assert_allclose(shown, expected, rtol=1e-5)
+    ticks = dict(rows_on(rrd, "/data/lapses", "trial", "LineStrips2D:strips"))
+    assert len(ticks[12]) == 2 and len(ticks[6]) == 1
+    events = dict(rows_on(rrd, "/data/events", "trial", "LineStrips2D:labels"))
+    assert events[12] == ["reorganization"]
+
+
+def test_the_q_readout_names_every_action_and_marks_the_decoded_one(eight_targets) -> None:
+    rrd, rows = eight_targets
+    texts = dict(rows_on(rrd, "/readout", "trial", "TextDocument:text"))
+    last = rows[-1]
+    text = texts[int(last["trial"])][0]
+    for label in LABELS:
+        assert f"| {label} |" in text
+    decoded = float(last["q_" + last["action"]])
+    assert f"**{decoded:+.3f}**" in text and "decoded" in text

@@ -19,8 +19,8 @@ WIDTH = 100.0
 HEIGHT = 60.0
 """The image is drawn WIDTH x HEIGHT view units whatever the trials and units (its columns narrow as trials
 come), so that the view's fixed bounds always frame it."""
-DATA_X_RANGE = (-14.0, WIDTH + 4.0)
-DATA_Y_RANGE = (-8.0, HEIGHT + 14.0)
+DATA_X_RANGE = (-4.0, WIDTH + 4.0)
+DATA_Y_RANGE = (-12.0, HEIGHT + 12.0)
 
 
 class DataView:
@@ -81,9 +81,9 @@ class DataView:
         rec.log(
             f"{root}/axes",
             rr.Points2D(
-                [[WIDTH / 2.0, HEIGHT + 6.0], [-7.0, HEIGHT / 2.0]],
+                [[WIDTH / 2.0, HEIGHT + 6.0], [WIDTH / 2.0, -5.0]],
                 radii=[0.0],
-                labels=[f"trials 1-{trials}, lapses ticked", f"{units} units"],
+                labels=[f"trials 1-{trials} (across), lapses ticked", f"{units} units (down), rate / unit's range"],
                 show_labels=True,
                 colors=[styles.LABEL],
             ),

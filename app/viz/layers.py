@@ -241,9 +241,9 @@ def _axis_values(m: PlaneMarks, k: int) -> Any:
 def _axis_names(m: PlaneMarks, k: int) -> Any:
     gx, gy, u = m.plane.gx, m.plane.gy, m.plane.u
     names = axis_labels(m.frame)
-    # x's name centred below its tick values; y's name above the image's left edge (a label is drawn centred on its
-    # point, so a name left of the image would run out of the view).
-    return _label_points([[gx / 2.0, gy + 9.0 * u], [0.3 * gx, -7.0 * u]], names, styles.HIGHLIGHT)
+    # x's name centred below its tick values; y's name centred above the image (a label is drawn centred on its
+    # point and keeps its size in points, so a name left of a small view's image would run out of the view).
+    return _label_points([[gx / 2.0, gy + 12.0 * u], [gx / 2.0, -7.0 * u]], names, styles.HIGHLIGHT)
 
 
 def _title(m: PlaneMarks, k: int) -> Any:
@@ -251,7 +251,7 @@ def _title(m: PlaneMarks, k: int) -> Any:
     if agreement is None:
         return rr.Clear(recursive=False)
     text = f"agreement {agreement:.2f}"
-    return _label_points([[0.78 * m.plane.gx, -7.0 * m.plane.u]], [text], styles.HIGHLIGHT)
+    return _label_points([[m.plane.gx / 2.0, -16.0 * m.plane.u]], [text], styles.HIGHLIGHT)
 
 
 def _state_radius(m: PlaneMarks) -> float:
@@ -626,4 +626,4 @@ def log_colorbar(rec: rr.RecordingStream, root: str, plane: Plane) -> None:
 def plane_bounds(grid_size: int) -> tuple[list[float], list[float]]:
     """The x and y ranges of a plane view: the image with room for its axes, title and colour bar."""
     u = grid_size / 128.0
-    return [-24.0 * u, grid_size + 24.0 * u], [-12.0 * u, grid_size + 14.0 * u]
+    return [-16.0 * u, grid_size + 24.0 * u], [-21.0 * u, grid_size + 18.0 * u]
