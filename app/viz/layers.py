@@ -626,4 +626,4 @@ def log_colorbar(rec: rr.RecordingStream, root: str, plane: Plane) -> None:
 def plane_bounds(grid_size: int) -> tuple[list[float], list[float]]:
     """The x and y ranges of a plane view: the image with room for its axes, title and colour bar."""
     u = grid_size / 128.0
-    return [-16.0 * u, grid_size + 24.0 * u], [-21.0 * u, grid_size + 18.0 * u]
+    return [-16.0 * u, grid_size + 24.0 * u], [-21.0 * u, grid_size + 22.0 * u]
