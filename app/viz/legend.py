@@ -15,7 +15,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from app.viz import styles
-from app.viz.layers import PLANE_LAYERS, Layer, LegendContext, guide_lines, layers_for
+from app.viz.layers import Layer, LegendContext, guide_lines, layers_for
 from app.viz.series import guide_line
 
 COLUMN = 9.0
@@ -118,4 +118,4 @@ def reading_guide(target_labels: Sequence[str], action_names: Sequence[str], pro
 """
 
 
-__all__ = ["PLANE_LAYERS", "left_aligned", "legend_bounds", "log_legend", "reading_guide"]
+__all__ = ["left_aligned", "legend_bounds", "log_legend", "reading_guide"]

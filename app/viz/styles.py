@@ -107,9 +107,9 @@ class MarkerStyle:
     """How one kind of marker is drawn: its shape, its size in UI points (a radius) and its description."""
 
     shape: str
-    """"disc", "star", "dot", "cross", "halo", "ring", "centre-dot"."""
+    """"disc", "star", "dot", "cross", "ring", "centre-dot"."""
     size_points: float
-    """Radius (disc, dot, halo, ring) or half-width (star, cross) in UI points."""
+    """Radius (disc, dot, ring) or half-width (star, cross) in UI points."""
     description: str
     """What it marks, as the legend and the About text say it."""
     matplotlib_marker: str
