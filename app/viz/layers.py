@@ -28,7 +28,7 @@ COLORBAR_STEPS = 64
 FADE_AFTER_TRIALS = 100
 """Failures older than this many trials fade (down to ``FADE_FLOOR`` opacity), so that hundreds of old crosses do
 not bury the states of successful trials: the recent ones, which the decoder is learning from, stay opaque."""
-FADE_FLOOR = 70
+FADE_FLOOR = 40
 GLYPHS_SHOWN = 8
 """The attribution's glyphs (U / D / ?) are drawn beside the most recent this many failures only; every failure has
 its ring. Hundreds of glyph labels would bury the plane."""
@@ -336,7 +336,7 @@ def _attribution_rings(m: PlaneMarks, k: int) -> Any:
         np.concatenate([rings, rings]).reshape(-1, len(styles.RING), 2),
         colors=np.concatenate([np.concatenate([outline, alpha], 1), np.concatenate([color, alpha], 1)]),
         radii=[-2.2] * len(drawn) + [-1.1] * len(drawn),
-        draw_order=3.6,
+        draw_order=3.15,  # above every failure's own mark; the successful states (3.2) above it, never buried
     )
 
 
@@ -450,7 +450,8 @@ def _guide_states(ctx: LegendContext) -> str:
 def _guide_rings(ctx: LegendContext) -> str:
     parts = ", ".join(f"{styles.verdict_style(w).glyph} = {styles.verdict_style(w).meaning}" for w in _VERDICT_ORDER)
     return (
-        "A **ring outside a failure's marker and its glyph**, drawn above every marker, say whom the causal "
+        "A **ring outside a failure's marker and its glyph**, drawn above every failure's mark (the states of "
+        "successful trials above them), say whom the causal "
         f"attribution (data up to that trial) blames: {parts}. Their colours (lime, magenta, dark grey) are no "
         f"target's; the glyphs are on the last {GLYPHS_SHOWN} failures."
     )
