@@ -104,7 +104,9 @@ def test_the_recording_holds_the_views_and_the_metrics(recorded) -> None:
     # Every layer of the planes' table, its legend swatch, and every series of the series table.
     from_tables = [f"/projection/{path}" for layer in layers_for(ctx) for path in layer.paths(ctx)]
     from_tables += [f"/legend/{layer.path}/0" for layer in layers_for(ctx) if layer.swatch is not None]
-    from_tables += [f"/{path}" for row in rows_for(ctx) if row.path != "metrics/agreement" for path in row.paths(ctx)]
+    # (projection/agreement has values once AnalysisFrame.agreement lands: then it joins this list too)
+    series = [row for row in rows_for(ctx) if row.path != "projection/agreement"]
+    from_tables += [f"/{path}" for row in series for path in row.paths(ctx)]
     assert "/projection/attribution/rings" in from_tables and "/metrics/success_rate/moving" in from_tables
     for entity in (
         *from_tables,

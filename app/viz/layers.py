@@ -12,6 +12,7 @@ Coordinates are image pixels (row 0 at the top, the plane's largest y); ``Plane`
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -82,12 +83,14 @@ def axis_labels(frame: AnalysisFrame) -> tuple[str, str]:
 
 
 def plane_agreement(frame: AnalysisFrame) -> float | None:
-    """The share of the drawn states whose policy region equals the decoder's own greedy action there.
+    """The share of the drawn states whose policy region equals the decoder's own greedy action there (None: not
+    known).
 
-    ``AnalysisFrame.agreement`` (issue 23, deliverable 1) carries it once it lands on main; until then no frame has
-    it and the planes' titles and the ``agreement`` series are left out (None)."""
+    ``AnalysisFrame.agreement`` (issue 23, deliverable 1) carries it once it lands on main: this body becomes
+    ``value = frame.agreement``; until then no frame has it and the planes' titles and the ``projection/agreement``
+    series are left out."""
     value = getattr(frame, "agreement", None)
-    return None if value is None else float(value)
+    return None if value is None or not math.isfinite(float(value)) else float(value)
 
 
 def nice_ticks(lo: float, hi: float, *, n: int = 4) -> np.ndarray:

@@ -252,7 +252,7 @@ SERIES_ROWS: tuple[SeriesRow, ...] = (
         guide="the dictionary size",
     ),
     SeriesRow(
-        "metrics/agreement",
+        "projection/agreement",
         "agreement",
         _line(styles.HIGHLIGHT, "agreement of the policy plane"),
         lambda inp, k: inp.agreement,
