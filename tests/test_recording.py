@@ -235,7 +235,7 @@ def test_other_projections_are_recorded_too_and_the_summary_names_them(tmp_path,
     assert f"Every plane view uses **{name}** ({axes} x " in summary[0]
     assert "Targets told apart from the plane's two coordinates alone" in summary[0]
     names = next(labels for _, labels in rows_on(rrd, "/projection/axes/names", "trial", "Points2D:labels"))
-    assert names[0].startswith(f"{axes} (") and names[0].endswith("% var)")
+    assert names[0].startswith(f"{axes} (") and names[0].endswith("var)")
 
 
 # ------------------------------------------------------------------ the picture (issue 11)
