@@ -497,10 +497,10 @@ PLANE_LAYERS: tuple[Layer, ...] = (
     Layer("axes/values", "all", _axis_values),
     Layer(
         "title",
-        "all",
+        "policy",
         _title,
-        guide="A plane's title gives its **agreement**: the share of the drawn states whose region is the "
-        "decoder's own greedy action on that state (also the `agreement` series).",
+        guide="The policy's title gives the plane's **agreement**: the share of the drawn states whose region is "
+        "the decoder's own greedy action on that state (also the `agreement` series).",
     ),
     Layer(
         "states/outline",
