@@ -496,6 +496,11 @@ def test_verdicts_come_from_the_snapshot_and_are_drawn_in_colours_no_target_uses
     drawn = {v.color for v in styles.VERDICTS.values()}
     assert len(drawn) == 3 and not drawn & set(eight)
     assert [v.glyph for v in styles.VERDICTS.values()] == ["U", "D", "?"]
+    assert [styles.verdict_color(w) for w in ("user", "decoder", "undetermined")] == [
+        styles.USER,
+        styles.DECODER,
+        styles.UNCERTAIN,
+    ]
 
 
 def test_the_data_view_is_the_rates_normalized_per_unit_up_to_the_cursor(tmp_path) -> None:

@@ -225,7 +225,12 @@ VERDICTS: dict[str, VerdictStyle] = {
 
 def verdict_style(word: str) -> VerdictStyle:
     """The drawing of verdict ``word`` ("user", "decoder", "undetermined")."""
-    return VERDICTS[word]
+    return VERDICTS[str(word)]
+
+
+def verdict_color(word: str) -> RGB:
+    """The colour of verdict ``word``, for outputs that draw only its colour (the report's PNGs)."""
+    return verdict_style(word).color
 
 
 def color_name(color: RGB) -> str:
