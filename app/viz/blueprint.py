@@ -21,10 +21,10 @@ from app.viz.paths import COLLISION_MESHES, TIME, TRIAL
 from app.viz.series import SERIES_VIEWS, view_paths
 from app.viz.styles import check_action_count
 
-ARM_EYE_M = (-0.55, 0.0, 1.35)
+ARM_EYE_M = (-0.4, 0.0, 1.45)
 """Where the arm view's camera sits: behind and above the robot's base, looking over it at the task plane, so
 that A (left, +y) is on the left and B (right, -y) on the right, the workspace filling the view."""
-ARM_LOOK_M = (0.5, 0.0, 0.45)
+ARM_LOOK_M = (0.55, 0.0, 0.45)
 MAX_GRID_ACTIONS = 8
 """Up to this many actions every Q view is shown at once (a grid); beyond, they are tabs beside the policy."""
 
