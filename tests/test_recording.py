@@ -481,12 +481,13 @@ def test_moving_averages_state_their_window_and_match_the_table(recorded) -> Non
 
 def test_verdicts_come_from_the_snapshot_and_are_drawn_in_colours_no_target_uses() -> None:
     snapshot = AttributionSnapshot(
-        labels=np.array([0, 1, 2, 2], dtype=np.int8),
+        labels=np.array([0, 1, 2, 3], dtype=np.int8),
         confidence=np.array([1.0, 0.9, 0.7, 0.0]),
         user_failures=1,
-        decoder_failures=2,
+        decoder_failures=1,
         decoder_success=0.5,
         separability=0.8,
+        undetermined_failures=1,
     )
     assert verdicts_of(snapshot).words.tolist() == ["", "user", "decoder", "undetermined"]
     eight = styles.target_colors([f"deg{45 * k:03d}" for k in range(8)])

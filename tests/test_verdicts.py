@@ -94,18 +94,21 @@ def _packed_rgb(packed: int) -> tuple[int, int, int]:
 
 
 def _halos(rrd) -> dict[int, list[str]]:
-    """Per trial, the words the recording's halos say (their colours, read back with Rerun's reader), in the order
-    of the failures so far."""
+    """Per trial, the words the recording's rings say (their colours, read back with Rerun's reader), in the order
+    of the failures so far. Each ring is drawn twice: a dark outline, then in its verdict's colour (the second
+    half of the strips)."""
     out: dict[int, list[str]] = {}
     for chunk in RrdReader(rrd).stream():
-        if chunk.entity_path != "/projection/attribution" or "trial" not in chunk.timeline_names:
+        if chunk.entity_path != "/projection/attribution/rings" or "trial" not in chunk.timeline_names:
             continue
         batch = chunk.to_record_batch()
-        if "Points2D:colors" not in batch.schema.names:
+        if "LineStrips2D:colors" not in batch.schema.names:
             continue
-        trials, colours = batch.column("trial").to_pylist(), batch.column("Points2D:colors").to_pylist()
+        trials, colours = batch.column("trial").to_pylist(), batch.column("LineStrips2D:colors").to_pylist()
         for trial, colors in zip(trials, colours, strict=True):
-            out[trial] = [str(_WORD_OF_COLOR[_packed_rgb(c)]) for c in colors]
+            if colors is None:
+                continue
+            out[trial] = [str(_WORD_OF_COLOR[_packed_rgb(c)]) for c in colors[len(colors) // 2 :]]
     return out
 
 

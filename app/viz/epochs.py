@@ -27,10 +27,12 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from app.analysis.projection import AnalysisFrame
-from app.viz.blueprint import _projection_views, build_blueprint
+from app.viz import styles
+from app.viz.blueprint import build_blueprint, plane_views
+from app.viz.layers import LegendContext, Plane
 from app.viz.palette import MEAN_COLOR, line_color
 from app.viz.paths import TRIAL
-from app.viz.recording import SessionRecorder, _Plane
+from app.viz.recording import SessionRecorder
 
 EPOCH = "epoch"
 RUN = "run"
@@ -53,6 +55,11 @@ def _curve_view(split: str) -> rrb.TimeSeriesView:
     )
 
 
+def _context(action_names: Sequence[str], projection: str, *, held_out: bool) -> LegendContext:
+    names = tuple(action_names)
+    return LegendContext(names, names, styles.target_colors(names), projection, held_out=held_out)
+
+
 def epoch_blueprint(
     action_names: Sequence[str], *, held_out: bool = True, projection: str = "pca", grid_size: int = 128
 ) -> rrb.Blueprint:
@@ -66,7 +73,7 @@ def epoch_blueprint(
     )
     first = rrb.Horizontal(
         rrb.Vertical(_curve_view("train"), test, rrb.TextDocumentView(name="About", origin="description")),
-        _projection_views(action_names, projection, grid_size),
+        plane_views("projection", _context(action_names, projection, held_out=held_out), grid_size=grid_size),
         column_shares=[2, 3],
         name="Learning curves and Fig. 3 per epoch",
     )
@@ -143,7 +150,7 @@ class EpochRecorder:
             self.rec.log(HELDOUT, rr.Clear(recursive=False))
             return
         states = np.stack([np.asarray(t.state, dtype=np.float64) for t in end.test_trials])
-        plane = _Plane.of(frame)
+        plane = Plane.of(frame)
         pixels = plane.to_pixels((states - frame.mean) @ frame.basis)  # y = W^T (x - mean), as for every state
         self.rec.log(
             HELDOUT,

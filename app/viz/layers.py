@@ -21,6 +21,7 @@ import numpy as np
 import rerun as rr
 
 from app.analysis.projection import AnalysisFrame, axis_ticks
+from app.experiment.verdicts import UNDETERMINED_RULE
 from app.viz import styles
 from app.viz.paths import part
 
@@ -117,6 +118,8 @@ class LegendContext:
     action_names: tuple[str, ...]
     colors: tuple[styles.RGB, ...]
     projection: str = "pca"
+    held_out: bool = False
+    """The planes also show held-out trials (a multi-epoch replay with a test split)."""
 
     @property
     def paper(self) -> bool:
@@ -439,7 +442,7 @@ def _guide_rings(ctx: LegendContext) -> str:
         "A **ring outside a failure's marker and its glyph**, drawn above every failure's mark (the states of "
         "successful trials above them), say whom the causal "
         f"attribution (data up to that trial) blames: {parts}. Their colours (lime, magenta, dark grey) are no "
-        f"target's; the glyphs are on the last {GLYPHS_SHOWN} failures."
+        f"target's; the glyphs are on the last {GLYPHS_SHOWN} failures; {UNDETERMINED_RULE}."
     )
 
 
@@ -477,6 +480,13 @@ PLANE_LAYERS: tuple[Layer, ...] = (
         guide="The axes are named with the share of the states' variance they hold, their ticks in plane units.",
     ),
     Layer("axes/ticks", "all", _axis_ticks),
+    Layer(
+        "states/heldout",
+        "all",
+        None,  # logged by the epochs recording at each epoch's end (``app.viz.epochs``), not per frame
+        guide="**Hollow squares** in a target's colour are the held-out trials' states (never learned from).",
+        when=lambda ctx: ctx.held_out,
+    ),
     Layer("axes/values", "all", _axis_values),
     Layer(
         "title",
