@@ -20,11 +20,11 @@ from typing import TYPE_CHECKING, Any
 
 from app.cli.decoder_args import check_inert_flags as _check_inert_flags
 from app.cli.decoder_args import decoder_overrides as _decoder_overrides
+from app.cli.decoder_args import flag_spelling
 from app.cli.errors import EXIT_FAILED, RunFailed, UsageError
 from app.cli.recording_args import check_read_flags, read_options
 from app.experiment.outputs import PlanError, check_outputs
 from app.runs.options import RunOptions
-from decoder.names import DEFAULT_DECODER
 
 if TYPE_CHECKING:
     from app.experiment.scenarios import Scenario
@@ -194,68 +194,36 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _epoch_plan(args: argparse.Namespace, recording: object) -> tuple[object, dict[str, object]]:
-    """The plan and the decoder settings: the protocol's, overridden by explicit flags; checked here."""
-    from app.experiment.epochs import PROTOCOLS, EpochPlan
-    from app.experiment.loop import make_decoder
-    from app.experiment.replay import replay_scenario
-    from app.experiment.scenarios import DECODER_NAME, merge_decoder_settings
+    """The plan and the decoder settings: the protocol's, overridden by explicit flags; checked here
+    (``app.runs.requests.epoch_plan``, as the Python API's ``replay``)."""
+    from app.runs.requests import epoch_plan
 
-    protocol = PROTOCOLS[args.protocol]
-    flags = _decoder_overrides(args)
-    n_targets = len(recording.target_labels)
-    name = flags.get(DECODER_NAME, DEFAULT_DECODER)
-    if name != DEFAULT_DECODER:  # another decoder: epochs, runs and a held-out test as for Q-KTD; no lab protocol
-        if args.protocol != "paper" or args.epsilon_decay_epochs:
-            raise UsageError(
-                f"--protocol and --epsilon-decay-epochs are Q-KTD's (the lab's code), not the {name} decoder's"
-            )
-        try:
-            make_decoder(replay_scenario(recording, decoder=flags), args.seed, n_targets)
-        except (TypeError, ValueError) as error:
-            raise UsageError(str(error)) from None
-        return (
-            EpochPlan(
-                epochs=args.epochs or 1,
-                runs=args.runs or 1,
-                test_fraction=args.test_fraction or 0.0,
-                seed=args.seed,
-                order=args.order or "auto",
-                attribution=args.attribution,
-            ),
-            flags,
-        )
-    overrides = merge_decoder_settings(protocol.decoder, flags)
-    scenario = replay_scenario(recording, decoder=overrides)  # the run's settings: the paper's, merged
-    _check_inert_flags(flags, scenario.decoder, epsilon_decay_epochs=args.epsilon_decay_epochs)
     try:
-        make_decoder(scenario, args.seed, n_targets)  # a bad combination fails here, in one line
-        plan = EpochPlan(
-            epochs=args.epochs or protocol.epochs,
-            runs=args.runs or protocol.runs,
-            test_fraction=args.test_fraction or 0.0,
+        return epoch_plan(
+            recording,
+            _decoder_overrides(args),
             seed=args.seed,
-            order=args.order or protocol.order,
-            epsilon_decay_epochs=(
-                args.epsilon_decay_epochs if args.epsilon_decay_epochs is not None else protocol.epsilon_decay_epochs
-            ),
-            rewards=protocol.rewards(n_targets),
+            protocol=args.protocol,
+            epochs=args.epochs,
+            runs=args.runs,
+            test_fraction=args.test_fraction,
+            order=args.order,
             attribution=args.attribution,
+            epsilon_decay_epochs=args.epsilon_decay_epochs,
+            spell=flag_spelling,
         )
     except ValueError as error:
         raise UsageError(str(error)) from None
-    return plan, overrides
 
 
 def _check_epoch_work(plan: Any, n_trials: int) -> None:
     """Refuse, before any work, a replay that would learn more trials than ``--trials`` may ask of a run."""
-    from checks import MAX_TRIALS
+    from app.runs.requests import check_epoch_work
 
-    total = plan.runs * plan.epochs * n_trials
-    if total > MAX_TRIALS:
-        raise UsageError(
-            f"--epochs {plan.epochs} x --runs {plan.runs} x {n_trials} trials is {total:,} trials to learn: "
-            f"at most {MAX_TRIALS:,} (as --trials)"
-        )
+    try:
+        check_epoch_work(plan, n_trials, spell=flag_spelling)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
 
 
 def _replay_epochs(
@@ -292,7 +260,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from app.experiment.compare import parse_decoders
     from app.experiment.scenarios import get_scenario
     from app.recordings import RecordingError
-    from app.runs.compare import run_comparison
+    from app.runs.compare import record_to_plan, run_comparison
     from app.runs.plan import plan_outputs
     from app.viz.compare import write_figures
 
@@ -343,7 +311,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         if args.out is not None:
             for path in write_figures(comparison, args.out):
                 print(f"figure: {path}" if path.suffix == ".png" else f"table: {path}")
-        error = _record_comparison(comparison, plan)
+        error = record_to_plan(comparison, plan)
     except BaseException:
         plan.discard()
         raise
@@ -351,20 +319,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if error is not None:
         raise RunFailed(error)
     return 0
-
-
-def _record_comparison(comparison: Any, plan: Any) -> str | None:
-    """Log the comparison to the planned stream and commit the saved file; an error line or None."""
-    if not plan.recording:
-        return None
-    from app.runs.plan import commit_recording
-    from app.viz.compare import build_compare_blueprint, record_comparison
-
-    plan.stream.blueprint = build_compare_blueprint(comparison)
-    error = commit_recording(plan, record_comparison(comparison, plan.stream), started=True)
-    if error is None and plan.save is not None:
-        print(f"recording: {plan.save}")
-    return error
 
 
 def _report_comparison(args: argparse.Namespace) -> int:

@@ -17,9 +17,9 @@ from typing import Any
 
 from app.cli.errors import UsageError
 from decoder.names import DEFAULT_DECODER, declared_flags, decoder_names, decoder_spec
-from decoder.params import CHOICE, Param, format_param_value, parse_declared
+from decoder.params import CHOICE, Param, parse_declared
 
-__all__ = ["add_decoder_args", "check_inert_flags", "decoder_flags", "decoder_overrides"]
+__all__ = ["add_decoder_args", "check_inert_flags", "decoder_flags", "decoder_overrides", "flag_spelling"]
 
 
 def decoder_flags() -> dict[str, str]:
@@ -82,40 +82,43 @@ def add_decoder_args(parser: argparse.ArgumentParser) -> None:
             group.add_argument(flag, type=_flag_type(name, params), metavar=name.upper(), help=help)
 
 
+def flag_spelling(key: str) -> str:
+    """A setting as the command line spells it: its flag (``step_size`` -> ``--step-size``)."""
+    return decoder_flags().get(key) or "--" + key.replace("_", "-")
+
+
 def decoder_overrides(args: argparse.Namespace) -> dict[str, object]:
-    """The decoder flags given (and ``--decoder``), checked against the declaration of the decoder they apply to:
-    a flag it does not declare, or a value it does not take, is a one-line ``UsageError``."""
-    from app.experiment.scenarios import DECODER_NAME  # the presets import sim: only when a command runs
+    """The decoder flags given (and ``--decoder``), checked against the declaration of the decoder they apply to
+    (``app.runs.requests.decoder_settings``, as the Python API checks its arguments): a flag it does not declare,
+    or a value it does not take, is a one-line ``UsageError``."""
+    from app.runs.requests import decoder_settings
 
     flags = decoder_flags()
     given = {key: getattr(args, key) for key in flags if getattr(args, key, None) is not None}
-    name = getattr(args, "decoder", None)
-    decoder = name or DEFAULT_DECODER
-    spec = decoder_spec(decoder)
-    wrong = [flags[key] for key in given if key not in spec.names]
-    if wrong:
-        raise UsageError(f"{', '.join(wrong)} does not apply to the {decoder} decoder")
-    for key, value in given.items():  # the flag took any decoder's values: this decoder's own (e.g. --normalization)
-        try:
-            given[key] = spec.param(key).parse(value)
-        except ValueError as error:
-            raise UsageError(f"{flags[key]} {format_param_value(value)}: {error} for the {decoder} decoder") from None
-    return {DECODER_NAME: name, **given} if name is not None else given
+    try:
+        return decoder_settings(given, decoder=getattr(args, "decoder", None), spell=flag_spelling)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
 
 
 def check_inert_flags(
     given: Mapping[str, object], settings: Mapping[str, object], *, epsilon_decay_epochs: int | None = None
 ) -> None:
     """Refuse a decoder flag that the run's other settings make do nothing (it would be silently ignored); the lab
-    rule with a fixed kernel size is refused by Q-KTD itself.
+    rule with a fixed kernel size is refused by Q-KTD itself (``app.runs.requests.check_inert_settings``).
 
     ``given``: the flags given (``decoder_overrides``); ``settings``: the decoder settings the run ends up with (the
     scenario's or protocol's, merged with the flags by ``app.experiment.scenarios.merge_decoder_settings``);
     ``epsilon_decay_epochs``: ``--epsilon-decay-epochs``."""
-    from app.experiment.scenarios import inert_settings  # the presets import sim: only when a command runs
+    from app.runs.requests import check_inert_settings
 
-    flags = decoder_flags()
-    extra = ["--epsilon-decay-epochs"] if epsilon_decay_epochs else []
-    problems = inert_settings(given, settings, spell=lambda key: flags.get(key, key), extra_decays=extra)
-    if problems:
-        raise UsageError("; ".join(problems))
+    try:
+        check_inert_settings(
+            given,
+            settings,
+            spell=flag_spelling,
+            epsilon_decay_epochs=epsilon_decay_epochs,
+            decay_name="--epsilon-decay-epochs",
+        )
+    except ValueError as error:
+        raise UsageError(str(error)) from None

@@ -17,12 +17,12 @@ from app.cli.errors import EXIT_USAGE
 from app.cli.recording_args import add_read_args
 from app.cli.recover import add_recover_parser
 from app.experiment.outputs import viewer_url
+from app.runs.requests import MAX_GRID, MIN_GRID
 from checks import MAX_TRIALS, parse_int, parse_real
 from decoder.names import DECODER_NAMES
 
 __all__ = ["PROTOCOL_NAMES", "build_parser"]
 
-MIN_GRID, MAX_GRID = 2, 4096
 """``--grid-size`` bounds: a Q image needs 2 nodes per axis; past 4096 one image is > 128 MiB (more is refused
 earlier still when the free memory cannot hold a frame's images, see ``app.runs.plan``)."""
 

@@ -3,8 +3,9 @@
 ``add_read_args`` adds one group of flags (the NWB window and columns, the CSV columns, the MAT variables) to a
 parser; ``read_options`` turns the parsed flags into the typed options ``app.recordings.load_recording`` takes.
 ``rlbmi replay``, ``compare``, ``report`` and ``stream`` all read recordings through these two, so each accepts the
-same flags with the same meaning. Importing this module imports nothing beyond the standard library and ``checks``
-(``rlbmi --help`` stays light); ``read_options`` imports ``app.recordings`` (numpy) when a command runs.
+same flags with the same meaning, checked by ``app.runs.requests`` (the Python API's checks too). Importing this module
+imports nothing beyond the standard library, ``checks`` and the torch-free ``app.runs.requests`` (``rlbmi --help``
+stays light); ``read_options`` imports ``app.recordings`` (numpy) when a command runs.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from app.runs.requests import FORMAT_OPTIONS, check_read_settings, read_settings
 from checks import parse_real
 
 if TYPE_CHECKING:
@@ -22,18 +24,9 @@ if TYPE_CHECKING:
 __all__ = ["FLAG_FORMATS", "add_read_args", "check_read_flags", "read_options", "window_ms_arg"]
 
 FLAG_FORMATS: dict[str, tuple[str, ...]] = {
-    "--window-secs": ("nwb",),
-    "--go-cue-column": ("nwb",),
-    "--target-column": ("nwb", "csv"),
-    "--outcome-column": ("nwb", "csv"),
-    "--states-variable": ("mat",),
-    "--targets-variable": ("mat",),
-    "--outcomes-variable": ("mat",),
-    "--trials-variable": ("mat",),
-    "--window-ms": ("mat",),
+    "--" + name.replace("_", "-"): formats for name, formats in FORMAT_OPTIONS.items()
 }
-"""Each format flag and the formats it applies to: given with a file of another format, it is refused (a flag
-silently ignored would look like a setting that was used). Their defaults are the options' own (None here)."""
+"""Each format flag and the formats it applies to (``app.runs.requests.FORMAT_OPTIONS``, the Python API's too)."""
 
 _WHOLE_MS = re.compile(r"[0-9]+")
 
@@ -74,47 +67,21 @@ def add_read_args(parser: argparse.ArgumentParser) -> None:
     mat.add_argument("--window-ms", type=window_ms_arg, metavar="START:END", help="struct layout window (0:300)")
 
 
+def _given(args: argparse.Namespace) -> dict[str, object]:
+    return {name: getattr(args, name, None) for name in FORMAT_OPTIONS}
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
 def check_read_flags(args: argparse.Namespace, source: Path | None) -> None:
     """Refuse (``ValueError``, one line naming the flag) a format flag given with a file it does not apply to
-    (``FLAG_FORMATS``), or with no recording at all (``source`` None)."""
-    from app.recordings import FORMATS
-
-    kind = None if source is None else FORMATS.get(Path(source).suffix.lower())
-    if source is not None and kind is None:
-        return  # an unknown extension: the reader refuses the file itself
-    for flag, formats in FLAG_FORMATS.items():
-        if getattr(args, flag.removeprefix("--").replace("-", "_"), None) is None or kind in formats:
-            continue
-        if kind is None:
-            raise ValueError(f"{flag} reads a recording file; none is given")
-        raise ValueError(f"{flag} applies to {' and '.join(f.upper() for f in formats)} files, not {source} ({kind})")
+    (``FLAG_FORMATS``), or with no recording at all (``source`` None): ``app.runs.requests.check_read_settings``."""
+    check_read_settings(_given(args), source, spell=_flag)
 
 
 def read_options(args: argparse.Namespace) -> ReadOptions:
     """The ``ReadOptions`` of the flags ``add_read_args`` added (each format gets the flags that apply to it; a flag
     not given keeps the option's default)."""
-    from app.recordings import MATOptions, NWBOptions, ReadOptions, TableOptions
-
-    def given(**values: object) -> dict[str, object]:
-        return {name: value for name, value in values.items() if value is not None}
-
-    return ReadOptions(
-        nwb=NWBOptions(
-            **given(
-                window_secs=args.window_secs,
-                go_cue_column=args.go_cue_column,
-                target_column=args.target_column,
-                outcome_column=args.outcome_column,
-            )
-        ),
-        table=TableOptions(**given(target_column=args.target_column, outcome_column=args.outcome_column)),
-        mat=MATOptions(
-            **given(
-                states_variable=args.states_variable,
-                targets_variable=args.targets_variable,
-                outcomes_variable=args.outcomes_variable,
-                trials_variable=args.trials_variable,
-                window_ms=args.window_ms,
-            )
-        ),
-    )
+    return read_settings(_given(args))

@@ -17,10 +17,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from app.study.outputs import write_outputs
 from app.study.results import StudyDir, runs_table, trials_table
 from app.study.spec import SpecError, StudySpec, load_spec, spec_from_args
-from app.study.summary import format_summary, learning_curves, summarize
-from app.viz.study import RECORDING_FILE, summary_markdown, write_figures, write_recording
+from app.study.summary import format_summary, summarize
 
 EXIT_FAILED_RUNS = 1
 
@@ -36,23 +36,6 @@ def _spec(args: argparse.Namespace) -> StudySpec:
     return spec_from_args(
         scenarios=args.scenario or [], recordings=args.recording or [], seeds=args.seeds, grid=args.grid or []
     )
-
-
-def write_outputs(spec: StudySpec, folder: StudyDir) -> list[Path]:
-    """Figures and the Rerun recording of the study's tables as they are now."""
-    runs, trials = folder.merged()
-    summaries = summarize(spec, runs)
-    curves = learning_curves(spec, trials)
-    paths = write_figures(spec, folder.path, summaries, curves)
-    if curves:
-        recording = write_recording(
-            folder.path / RECORDING_FILE, curves, summary_markdown=summary_markdown(spec, summaries)
-        )
-        if recording is None:
-            print("RERUN=off: no study recording", file=sys.stderr)
-        else:
-            paths.append(recording)
-    return paths
 
 
 HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0])

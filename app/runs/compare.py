@@ -19,7 +19,7 @@ from app.runs.sources import ReplaySource, ScenarioSource, Source
 if TYPE_CHECKING:
     from app.recordings import RecordedSession
 
-__all__ = ["run_comparison"]
+__all__ = ["record_to_plan", "run_comparison"]
 
 
 def run_comparison(
@@ -67,3 +67,18 @@ def run_comparison(
         target_labels=tuple(first.target_labels),
         runs=runs,
     )
+
+
+def record_to_plan(comparison: Comparison, plan: Any) -> str | None:
+    """Log ``comparison`` to the planned stream (its layout: one row of maps per decoder) and commit the saved
+    file (``rlbmi compare --save``, ``app.api.compare``); an error line, or None."""
+    if not plan.recording:
+        return None
+    from app.runs.plan import commit_recording
+    from app.viz.compare import build_compare_blueprint, record_comparison
+
+    plan.stream.blueprint = build_compare_blueprint(comparison)
+    error = commit_recording(plan, record_comparison(comparison, plan.stream), started=True)
+    if error is None and plan.save is not None:
+        print(f"recording: {plan.save}")
+    return error

@@ -1,0 +1,131 @@
+"""The Python API (``app.api``): the same results, bit for bit, as the commands with the same settings; its
+arguments checked as the command line checks its flags; ``import app.api`` light."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from app import api
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cli(*args: str, cwd: Path) -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "app", *args], cwd=cwd, capture_output=True, text=True, timeout=300, check=False
+    )
+    assert done.returncode == 0, done.stderr
+
+
+def _rrd_equal(a: Path, b: Path) -> None:
+    from app.viz.recorder import rerun_binary
+
+    done = subprocess.run(
+        [rerun_binary(), "rrd", "compare", str(a), str(b)], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def _same_table(frame, path: Path) -> None:
+    """The API's DataFrame cell by cell against the command's CSV, each cell parsed by its own column's parser."""
+    from app.experiment.table import COLUMN, actions_of
+
+    with open(path, newline="", encoding="utf-8") as handle:
+        rows = list(csv.reader(handle))
+    header, body = rows[0], rows[1:]
+    assert list(frame.columns) == header
+    assert len(frame) == len(body)
+    per_action = actions_of(header)
+    for index, name in enumerate(header):
+        column = COLUMN["q_{action}"] if name in per_action else COLUMN.get(name)
+        for got, text in zip(frame[name].tolist(), (row[index] for row in body), strict=True):
+            if column is None:  # an epoch column (run, epoch, split, file_trial)
+                assert ("" if got is None or got != got else str(got)) == text, name
+                continue
+            want = column.kind.value(column.parse(text))
+            if want is None:
+                assert got is None or got != got, name  # missing: pandas.NA / NaN
+            else:
+                assert got == want and type(got) is type(want) or float(got) == float(want), name
+
+
+def test_import_is_light() -> None:
+    code = "import sys, app.api; print(sorted({'torch', 'rerun', 'pandas', 'ray'} & set(sys.modules)))"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    assert done.stdout.strip() == "[]"
+
+
+def test_run_is_the_command_bit_for_bit(tmp_path: Path) -> None:
+    result = api.run("lapses", seed=2, trials=25, step_size=0.4)
+    _cli(
+        "run", "--scenario", "lapses", "--seed", "2", "--trials", "25", "--step-size", "0.4",
+        "--save", str(tmp_path / "cli.rrd"), "--metrics", str(tmp_path / "cli.csv"), "--quiet",
+        cwd=tmp_path,
+    )  # fmt: skip
+    _same_table(result.trials, tmp_path / "cli.csv")
+    saved = result.save(tmp_path / "api.rrd")
+    _rrd_equal(saved, tmp_path / "cli.rrd")
+    assert result.summary["trials"] == 25
+    assert result.summary["successes"] == int(result.trials["success"].sum())
+    who = api.attribute(result)
+    assert who.summary["failures"] == 25 - result.summary["successes"]
+    assert set(who.trials["attribution"].dropna()) <= {"user", "decoder"}
+
+
+def test_replay_over_epochs_is_the_command(tmp_path: Path) -> None:
+    from app.recordings.examples import write_example_nwb
+
+    nwb = write_example_nwb(tmp_path / "session.nwb", n_trials=30)
+    result = api.replay(nwb, epochs=2, runs=2, test_fraction=0.2, seed=1, record=False)
+    _cli(
+        "replay", str(nwb), "--epochs", "2", "--runs", "2", "--test-fraction", "0.2", "--seed", "1", "--headless",
+        "--metrics", str(tmp_path / "cli.csv"), "--summary", str(tmp_path / "curves.csv"), "--quiet",
+        cwd=tmp_path,
+    )  # fmt: skip
+    _same_table(result.trials, tmp_path / "cli.csv")
+    _same_table(result.curves, tmp_path / "curves.csv")
+    assert result.recording is None
+    with pytest.raises(ValueError, match="no recording"):
+        result.save(tmp_path / "x.rrd")
+
+
+def test_compare_is_the_command(tmp_path: Path) -> None:
+    result = api.compare(["qktd", "linear"], scenario="paper-exp2", seed=1, trials=15, grid_size=16)
+    _cli(
+        "compare", "--decoders", "qktd,linear", "--scenario", "paper-exp2", "--seed", "1", "--trials", "15",
+        "--grid-size", "16", "--save", str(tmp_path / "cli.rrd"),
+        cwd=tmp_path,
+    )  # fmt: skip
+    _rrd_equal(result.save(tmp_path / "api.rrd"), tmp_path / "cli.rrd")
+    assert list(result.summary["decoder"]) == ["qktd", "linear"]
+    for row in result.summary.itertuples():
+        own = result.trials[result.trials["decoder"] == row.decoder]
+        assert row.successes == int(own["success"].sum()) and row.n_trials == len(own) == 15
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda: api.run("nope"), "unknown scenario 'nope'"),
+        (lambda: api.run(step_size=5), "step_size 5: must be in"),
+        (lambda: api.run(decoder="mlp", kernel_size=3.0), "kernel_size does not apply to the mlp decoder"),
+        (lambda: api.run(decoder="toy"), "unknown decoder 'toy'"),
+        (lambda: api.run(grid_size=1), "grid_size must be"),
+        (lambda: api.run(projection="tsne"), "projection must be one of"),
+        (lambda: api.run(trials=0), "trials must be"),
+        (lambda: api.run(kernel_size_factor=0.3), "add kernel_size_rule lab"),
+        (lambda: api.replay("x.npz", read={"window_secs": 1.0}), "window_secs applies to NWB files"),
+        (lambda: api.replay("x.npz", read={"window": 1.0}), "unknown format option 'window'"),
+        (lambda: api.replay("x.npz", order="random"), "order must be one of"),
+        (lambda: api.compare("qktd,nope"), "nope"),
+    ],
+)
+def test_bad_arguments_are_one_line_value_errors(call, message: str) -> None:
+    with pytest.raises(ValueError, match=message) as caught:
+        call()
+    assert "\n" not in str(caught.value)
