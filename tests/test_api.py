@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import rrd_compare
 
 from app import api
 
@@ -23,16 +24,15 @@ def _cli(*args: str, cwd: Path) -> None:
 
 
 def _rrd_equal(a: Path, b: Path) -> None:
-    from app.viz.recorder import rerun_binary
-
-    done = subprocess.run(
-        [rerun_binary(), "rrd", "compare", str(a), str(b)], capture_output=True, text=True, timeout=120, check=False
-    )
+    done = rrd_compare(a, b, folder=a.parent)
     assert done.returncode == 0, done.stdout + done.stderr
 
 
-def _same_table(frame, path: Path) -> None:
-    """The API's DataFrame cell by cell against the command's CSV, each cell parsed by its own column's parser."""
+def _same_table(frame, path: Path, own: tuple[str, ...] = ()) -> None:
+    """The API's DataFrame cell by cell against the command's CSV, each cell parsed by its own column's parser
+    (``own``: columns of another table, compared as text)."""
+    import pandas as pd
+
     from app.experiment.table import COLUMN, actions_of
 
     with open(path, newline="", encoding="utf-8") as handle:
@@ -42,16 +42,16 @@ def _same_table(frame, path: Path) -> None:
     assert len(frame) == len(body)
     per_action = actions_of(header)
     for index, name in enumerate(header):
-        column = COLUMN["q_{action}"] if name in per_action else COLUMN.get(name)
+        column = None if name in own else COLUMN["q_{action}"] if name in per_action else COLUMN.get(name)
         for got, text in zip(frame[name].tolist(), (row[index] for row in body), strict=True):
             if column is None:  # an epoch column (run, epoch, split, file_trial)
-                assert ("" if got is None or got != got else str(got)) == text, name
+                assert ("" if pd.isna(got) else str(got)) == text, name
                 continue
             want = column.kind.value(column.parse(text))
             if want is None:
-                assert got is None or got != got, name  # missing: pandas.NA / NaN
+                assert pd.isna(got), name  # missing: pandas.NA / NaN
             else:
-                assert got == want and type(got) is type(want) or float(got) == float(want), name
+                assert got == want, name
 
 
 def test_import_is_light() -> None:
@@ -88,7 +88,7 @@ def test_replay_over_epochs_is_the_command(tmp_path: Path) -> None:
         cwd=tmp_path,
     )  # fmt: skip
     _same_table(result.trials, tmp_path / "cli.csv")
-    _same_table(result.curves, tmp_path / "curves.csv")
+    _same_table(result.curves, tmp_path / "curves.csv", own=tuple(api.CURVE_COLUMNS))
     assert result.recording is None
     with pytest.raises(ValueError, match="no recording"):
         result.save(tmp_path / "x.rrd")
