@@ -39,7 +39,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from app.runs.requests import MAX_GRID, MIN_GRID
-from checks import MAX_TRIALS, check_choice, check_int
+from checks import MAX_TRIALS, check_choice, check_int, check_real
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -106,22 +106,25 @@ class _Recorded:
             temp.unlink(missing_ok=True)
         return target
 
-    def show(self, *, width: int | str = "auto", height: int = 720) -> Any:
+    def show(self, *, width: int | str = "auto", height: int = 720) -> None:
         """Show the recording: inline in a Jupyter notebook (``rerun-notebook``'s widget, fed the ``.rrd``), else
-        in the native viewer where a display exists (else say how to open it). Returns the widget, or None."""
+        in the native viewer where a display exists (else say how to open it)."""
         path = self._recording()
         if not _in_notebook():
             from app.runs.plan import open_in_viewer
+            from app.viz.display import has_display
 
-            open_in_viewer(path)
-            return None
+            if has_display():
+                open_in_viewer(path)
+            else:  # the temporary file goes with the result: say how to keep it
+                print("no display here: result.save('NAME.rrd'), then `rerun NAME.rrd` (or `rerun --web-viewer`)")
+            return
         from IPython.display import display
         from rerun_notebook import Viewer
 
         viewer = Viewer(width=width, height=height)
-        display(viewer)
-        viewer.send_rrd(path.read_bytes())
-        return viewer
+        display(viewer)  # shown here, not returned: a returned widget would be shown twice as a cell's value
+        viewer.send_rrd(path.read_bytes())  # queued until the page's viewer says it is ready
 
 
 @dataclass(frozen=True, eq=False)
@@ -384,8 +387,8 @@ def replay(
     for name, value in (("epochs", epochs), ("runs", runs), ("epsilon_decay_epochs", epsilon_decay_epochs)):
         if value is not None:
             check_int(name, value, low=0, low_open=True)
-    if test_fraction is not None and not 0.0 <= test_fraction < 1.0:
-        raise ValueError(f"test_fraction must be in [0, 1), got {test_fraction!r}")
+    if test_fraction is not None:
+        check_real("test_fraction", test_fraction, low=0.0, high=1.0, high_open=True)
     source, read = Path(path), dict(read or {})
     unknown = sorted(set(read) - set(FORMAT_OPTIONS))
     if unknown:
@@ -518,44 +521,47 @@ def compare(
             blueprint=lambda: None,
         )  # fmt: skip
         try:
-            comparison = run_comparison(
-                names,
-                scenario=chosen,
-                recording=loaded,
-                seed=seed,
-                frames=plan.recording,
-                projection=options.projection,
-                grid_size=grid_size,
-                frame_every=frame_every,
-            )
-            error = record_to_plan(comparison, plan)
+            with _quiet(work):
+                comparison = run_comparison(
+                    names,
+                    scenario=chosen,
+                    recording=loaded,
+                    seed=seed,
+                    frames=plan.recording,
+                    projection=options.projection,
+                    grid_size=grid_size,
+                    frame_every=frame_every,
+                )
+                error = record_to_plan(comparison, plan)
         except BaseException:
             plan.discard()
             raise
         if error is not None:
             raise OSError(error)
-        tables = []
-        for decoder_run in comparison.runs:
-            path = work.path / f"{decoder_run.name}.csv"
-            _write_session_table(decoder_run, path)
-            tables.append(_read_table(path).assign(decoder=decoder_run.name))
+        trials_table = _comparison_table(comparison, work)
     except BaseException:
         work.discard()
         raise
-    trials_table = pd.concat(tables, ignore_index=True)
-    trials_table = trials_table[["decoder", *[c for c in trials_table.columns if c != "decoder"]]]
     summary = pd.DataFrame([vars(row) for row in comparison.rows()])
     result = ComparisonResult(_recording(work), trials_table, summary, comparison.handling())
     work.keep_with(result)
     return result
 
 
-def _write_session_table(decoder_run: Any, path: Path) -> None:
+def _comparison_table(comparison: Any, work: _Workspace) -> pd.DataFrame:
+    """Every decoder's per-trial table (written as ``--metrics`` writes one, read back), a ``decoder`` column first."""
+    import pandas as pd
+
     from app.experiment.metrics import write_table
 
-    session = decoder_run.session
-    recorded = any(t.recorded_success is not None for t in session.trials)
-    write_table(path, session.trials, session.action_names, attribution=decoder_run.attribution, recorded=recorded)
+    tables = []
+    for decoder_run in comparison.runs:
+        path, session = work.path / f"{decoder_run.name}.csv", decoder_run.session
+        recorded = any(t.recorded_success is not None for t in session.trials)
+        write_table(path, session.trials, session.action_names, attribution=decoder_run.attribution, recorded=recorded)
+        tables.append(_read_table(path).assign(decoder=decoder_run.name))
+    table = pd.concat(tables, ignore_index=True)
+    return table[["decoder", *[c for c in table.columns if c != "decoder"]]]
 
 
 def study(

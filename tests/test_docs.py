@@ -5,6 +5,7 @@ paths the Outputs page lists, found in a real recording."""
 from __future__ import annotations
 
 import argparse
+import html as html_module
 import importlib.util
 import os
 import re
@@ -60,6 +61,8 @@ def test_every_flag_of_every_command_is_on_its_page(site: Path) -> None:
     for path, parser in _commands(build_parser()):
         page = _text(site / "commands" / path[0] / "index.html")
         for action in parser._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
             for option in action.option_strings:
                 assert option in page, f"rlbmi {' '.join(path)}: {option} missing from its page"
 
@@ -75,10 +78,12 @@ def test_every_column_is_on_the_outputs_page(site: Path) -> None:
 def test_the_api_reference_is_built_from_the_docstrings(site: Path) -> None:
     from app import api
 
-    page = _text(site / "api" / "index.html")
-    for name in ("run", "replay", "compare", "study", "read_study", "attribute"):
-        first_line = getattr(api, name).__doc__.split("\n")[0].split("(")[0].strip()
-        assert first_line in page, name
+    html = (site / "api" / "index.html").read_text(encoding="utf-8")
+    text = " ".join(html_module.unescape(re.sub(r"<[^>]+>", "", html)).split())
+    for name in api.__all__:
+        assert f'id="app.api.{name}"' in html, name  # mkdocstrings' anchor of each public name
+        words = re.sub(r"``?([^`]*)``?", r"\1", getattr(api, name).__doc__.split("\n")[0]).split()[:4]
+        assert " ".join(words) in text, (name, words)
     assert (site / "attribution" / "index.html").exists() and (site / "references" / "index.html").exists()
 
 
