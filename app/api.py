@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import os
 import shutil
 import sys
 import tempfile
@@ -108,7 +109,11 @@ class _Recorded:
 
     def show(self, *, width: int | str = "auto", height: int = 720) -> None:
         """Show the recording: inline in a Jupyter notebook (``rerun-notebook``'s widget, fed the ``.rrd``), else
-        in the native viewer where a display exists (else say how to open it)."""
+        in the native viewer where a display exists (else say how to open it).
+
+        In a notebook the viewer's code comes from the installed ``rerun-notebook``, inlined in the page
+        (``RERUN_NOTEBOOK_ASSET=inline``, about 20 MB once per kernel) so that it works offline; set
+        ``RERUN_NOTEBOOK_ASSET`` before the first ``show()`` to choose otherwise (its hosted URL is lighter)."""
         path = self._recording()
         if not _in_notebook():
             from app.runs.plan import open_in_viewer
@@ -120,6 +125,11 @@ class _Recorded:
                 print("no display here: result.save('NAME.rrd'), then `rerun NAME.rrd` (or `rerun --web-viewer`)")
             return
         from IPython.display import display
+
+        # The viewer's code and wasm from the installed rerun-notebook, inlined in the page, unless the user chose
+        # otherwise: its default fetches them from app.rerun.io, which an offline lab (or a firewalled one) lacks.
+        # Read by rerun_notebook when it is first imported.
+        os.environ.setdefault("RERUN_NOTEBOOK_ASSET", "inline")
         from rerun_notebook import Viewer
 
         viewer = Viewer(width=width, height=height)
