@@ -129,3 +129,26 @@ def test_bad_arguments_are_one_line_value_errors(call, message: str) -> None:
     with pytest.raises(ValueError, match=message) as caught:
         call()
     assert "\n" not in str(caught.value)
+
+
+@pytest.mark.slow  # two local Rays
+def test_study_is_the_command_and_reads_back(tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    spec = {"scenarios": ["paper-exp2"], "seeds": "0-1", "grid": {"step_size": [0.3, 0.6], "trials": [8]}}
+    spec_file = tmp_path / "spec.toml"
+    spec_file.write_text('scenarios = ["paper-exp2"]\nseeds = "0-1"\n[grid]\nstep_size = [0.3, 0.6]\ntrials = [8]\n')
+    result = api.study(spec, out=tmp_path / "api", workers=2)
+    _cli("study", "run", str(spec_file), "--out", str(tmp_path / "cli"), "--workers", "1", "--quiet", cwd=tmp_path)
+    for name in ("runs", "trials"):
+        ours = pq.read_table(tmp_path / "api" / f"{name}.parquet")
+        theirs = pq.read_table(tmp_path / "cli" / f"{name}.parquet")
+        if name == "runs":  # a run's own time is the only cell that may differ
+            ours, theirs = ours.drop_columns(["wall_secs"]), theirs.drop_columns(["wall_secs"])
+        assert ours.equals(theirs), name
+    again = api.read_study(tmp_path / "cli")
+    assert len(again.runs) == 4 and len(again.trials) == 4 * 8
+    assert list(again.summary["condition"]) == list(result.summary["condition"])
+    per_condition = again.query("select condition, sum(successes) as s from runs group by all order by 1")
+    expected = again.runs.groupby("condition")["successes"].sum().sort_index()
+    assert per_condition["s"].tolist() == expected.tolist()
