@@ -100,12 +100,17 @@ def test_the_entity_paths_listed_are_in_a_recording(tmp_path: Path) -> None:
 
     from app import api
 
-    listed = re.findall(r"^\| `([a-z_/<>.]+)`", (ROOT / "docs" / "outputs.md").read_text(), flags=re.M)
-    listed += re.findall(r"^\| `[^`]+`, `([a-z_/<>.]+)`", (ROOT / "docs" / "outputs.md").read_text(), flags=re.M)
-    assert len(listed) >= 8
+    page = _hook().render((ROOT / "docs" / "outputs.md").read_text())
+    # The generated rows (layer and series tables) say in which sessions each exists; the hand-written ones are of
+    # every session.
+    generated = re.findall(r"^\| `([a-z_/<>.]+)` \| [^|]+ \| ([^|]+) \|", page, flags=re.M)
+    listed = [path for path, when in generated if when.strip() in ("every session", "two targets")]
+    hand = re.findall(r"^\| `([a-z_/<>.]+)` \| [^|]+ \|$", page, flags=re.M)
+    hand += re.findall(r"^\| `[^`]+`, `([a-z_/<>.]+)`", page, flags=re.M)
+    assert len(generated) >= 30 and len(hand) >= 5
     result = api.run("paper-exp2", seed=0, trials=4, grid_size=8)
     store = RrdReader(result.recording).stream().collect()
     paths = [p.lstrip("/") for p in store.schema().entity_paths()]
-    for entry in listed:
+    for entry in [*listed, *hand]:
         prefix = entry.split("<")[0].removesuffix("...").rstrip("/")
         assert any(p == prefix or p.startswith(prefix + "/") for p in paths), f"{entry}: not in {sorted(paths)}"

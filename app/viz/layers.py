@@ -480,13 +480,6 @@ PLANE_LAYERS: tuple[Layer, ...] = (
         guide="The axes are named with the share of the states' variance they hold, their ticks in plane units.",
     ),
     Layer("axes/ticks", "all", _axis_ticks),
-    Layer(
-        "states/heldout",
-        "all",
-        None,  # logged by the epochs recording at each epoch's end (``app.viz.epochs``), not per frame
-        guide="**Hollow squares** in a target's colour are the held-out trials' states (never learned from).",
-        when=lambda ctx: ctx.held_out,
-    ),
     Layer("axes/values", "all", _axis_values),
     Layer(
         "title",
@@ -504,6 +497,13 @@ PLANE_LAYERS: tuple[Layer, ...] = (
         swatch=_swatch_states,
     ),
     Layer("states/fill", "all", _states_fill),
+    Layer(
+        "states/heldout",
+        "all",
+        None,  # logged by the epochs recording at each epoch's end (``app.viz.epochs``), not per frame
+        guide="**Hollow squares** in a target's colour are the held-out trials' states (never learned from).",
+        when=lambda ctx: ctx.held_out,
+    ),
     Layer(
         "failures/missed_a",
         "all",

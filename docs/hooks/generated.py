@@ -8,7 +8,8 @@ A page writes a marker and the hook replaces it with Markdown:
 - ``<!-- rlbmi:columns -->``: the per-trial table's columns (``app.experiment.table.COLUMNS``);
 - ``<!-- rlbmi:format-options -->``: the recording-format options and the formats each applies to
   (``app.runs.requests.FORMAT_OPTIONS``);
-- ``<!-- rlbmi:scenarios -->``: the scenario presets (``app.experiment.scenarios.SCENARIOS``).
+- ``<!-- rlbmi:scenarios -->``: the scenario presets (``app.experiment.scenarios.SCENARIOS``);
+- ``<!-- rlbmi:entities -->``: the recording's plane layers and series (``app.viz.layers``, ``app.viz.series``).
 """
 
 from __future__ import annotations
@@ -123,12 +124,56 @@ def scenarios_markdown() -> str:
     return "| scenario | trials | what it is |\n| --- | --- | --- |\n" + "\n".join(rows)
 
 
+def _when(when: Any) -> str:
+    """In which sessions a layer or series exists, read off its ``when`` on four kinds of session."""
+    from app.viz import styles
+    from app.viz.layers import LegendContext
+
+    def ctx(n: int, held_out: bool = False) -> LegendContext:
+        names = ("left", "right") if n == 2 else tuple(f"deg{45 * k:03d}" for k in range(n))
+        return LegendContext(names, names, styles.target_colors(names), "pca", held_out=held_out)
+
+    two, many, held = when(ctx(2)), when(ctx(8)), when(ctx(2, held_out=True))
+    if two and many:
+        return "every session"
+    if two:
+        return "two targets"
+    if many:
+        return "more than two targets"
+    return "held-out trials (a multi-epoch replay)" if held else "never"
+
+
+def entities_markdown() -> str:
+    """The planes' layers (``app.viz.layers.PLANE_LAYERS``) and the series (``app.viz.series.SERIES_ROWS``): the
+    same tables the recording, its Legend view and its About text are made from."""
+    from app.viz import styles
+    from app.viz.layers import PLANE_LAYERS, LegendContext
+    from app.viz.series import SERIES_ROWS, SERIES_VIEWS
+
+    names = ("left", "right")
+    ctx = LegendContext(("A", "B"), names, styles.target_colors(names), "pca")
+    views = {"all": "every plane view", "q": "each action's Q view", "policy": "the policy view"}
+    rows = []
+    for layer in PLANE_LAYERS:
+        guide = layer.guide(ctx) if callable(layer.guide) else layer.guide
+        legend = "; ".join(layer.legend(ctx)) if layer.legend is not None else ""
+        text = guide or legend or "(drawn with the layer above)"
+        path = layer.path.replace("{action}", "<action>")
+        rows.append(f"| `projection/{path}` | {views[layer.views]} | {_when(layer.when)} | {_cell(text)} |")
+    for row in SERIES_ROWS:
+        path = row.path.replace("{action}", "<action>")
+        text = row.guide or "(with the series above)"
+        rows.append(f"| `{path}` | {_cell(SERIES_VIEWS[row.view].name)} | {_when(row.when)} | {_cell(text)} |")
+    return "| entity path | shown in | exists in | what it holds |\n| --- | --- | --- | --- |\n" + "\n".join(rows)
+
+
 MAKERS = {
     "flags": flags_markdown,
     "commands": commands_markdown,
     "columns": columns_markdown,
     "format-options": format_options_markdown,
     "scenarios": scenarios_markdown,
+    "entities": entities_markdown,
 }
 
 
