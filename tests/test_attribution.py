@@ -11,11 +11,12 @@ from sklearn.covariance import ledoit_wolf
 
 from app.analysis.attribution import (
     DECODER,
+    METHODS,
     USER,
-    CausalAttributor,
     attribute_failures,
     attribute_session,
     attribute_state,
+    causal_attributor,
     fit_target_model,
     ledoit_wolf_covariance,
     performance_series,
@@ -151,12 +152,13 @@ def test_too_few_states_give_the_decoder_with_confidence_one_half() -> None:
 
 
 def test_hindsight_is_leave_one_out_and_causal_uses_only_the_past() -> None:
+    """The reference method's incremental forms against ``attribute_state`` on the same references."""
     states, targets, _, means = clusters(15)
     success = np.ones(len(states), dtype=bool)
     success[[1, 10, 25]] = False
     states[25] = means[1 - targets[25]]
     for form in ("hindsight", "causal"):
-        results = attribute_failures(states, targets, success, form=form)
+        results = attribute_failures(states, targets, success, form=form, method="reference")
         assert [r.trial for r in results] == [2, 11, 26] and all(r.form == form for r in results)
         for r in results:
             i = r.trial - 1
@@ -174,20 +176,23 @@ def test_hindsight_is_leave_one_out_and_causal_uses_only_the_past() -> None:
                 r.determined,
             )
             assert abs(again.p_user - r.p_user) < 0.05
-    hindsight = {r.trial: r for r in attribute_failures(states, targets, success)}
-    causal = {r.trial: r for r in attribute_failures(states, targets, success, form="causal")}
+    hindsight = {r.trial: r for r in attribute_failures(states, targets, success, method="reference")}
+    causal = {r.trial: r for r in attribute_failures(states, targets, success, form="causal", method="reference")}
     assert hindsight[26].is_user and causal[26].is_user
     assert not causal[2].determined and hindsight[2].determined  # 1 state before trial 2, 29 others in hindsight
     # The future does not change a causal attribution.
     later = states.copy()
     later[20:] += 50.0
-    assert attribute_failures(later, targets, success, form="causal")[1] == causal[11]
+    assert attribute_failures(later, targets, success, form="causal", method="reference")[1] == causal[11]
 
 
-def test_the_live_attributor_equals_the_causal_form() -> None:
+@pytest.mark.parametrize("method", METHODS)
+def test_the_live_attributor_equals_the_causal_form(method: str) -> None:
+    """What a run logs as it goes (``causal_attributor``, one trial at a time) is, verdict for verdict and bit for
+    bit, the causal form of the whole session (``attribute_session``), for each method."""
     session = run_session(SCENARIOS["lapses"], seed=1)
-    expected = attribute_session(session).causal
-    live = CausalAttributor()
+    expected = attribute_session(session, method=method).causal
+    live = causal_attributor(n_targets=len(session.target_labels), method=method)
     got = {}
     for record in session.trials:
         result = live.observe(record.state, target=record.target, success=record.success, trial=record.trial)
@@ -195,6 +200,7 @@ def test_the_live_attributor_equals_the_causal_form() -> None:
         if result is not None:
             got[record.trial] = result
     assert got == expected
+    assert sum(a.determined for a in got.values()) >= 6  # of 8 failures: judged, not only the undetermined start
     assert live.n_states == len(session.trials)
 
 
@@ -530,20 +536,23 @@ def test_a_warm_started_covariance_update_is_the_eigendecomposition() -> None:
     np.testing.assert_allclose(warm.mahalanobis(points), fresh.mahalanobis(points), rtol=1e-4)
 
 
-def test_the_causal_pass_in_blocks_agrees_with_the_trial_by_trial_fit() -> None:
-    """``causal_posteriors`` takes the states in blocks (the covariance and rates of the trials before the block):
-    against ``CausalMixture.observe`` one trial at a time, the same verdict on nearly every failure."""
+def test_the_causal_pass_in_blocks_is_the_trial_by_trial_fit() -> None:
+    """``causal_posteriors`` takes the states in blocks (the covariance and rates of the trials before the block);
+    ``CausalMixture.observe``, one trial at a time, judges its pending block the same way: the same posterior of
+    every state, bit for bit, and the same temperature."""
     from app.analysis.attribution.fits import CausalMixture, causal_posteriors
 
     states, targets, success, _ = simulated_session(600, seed=6)
     blocks = causal_posteriors(states, targets, success, tau=30.0, min_states=3, n_targets=2)
     live = CausalMixture(tau=30.0, min_states=3, n_targets=2)
     single = [live.observe(states[i], int(targets[i]), bool(success[i])) for i in range(len(states))]
-    failed = [i for i in np.flatnonzero(~success) if single[i] is not None]
-    assert len(failed) > 100 and all(blocks.enough[i] for i in failed)
-    agree = [(single[i].p_user[0] > 0.5) == (blocks.p_user[i] > 0.5) for i in failed]
-    close = [abs(single[i].p_user[0] - blocks.p_user[i]) < 0.1 for i in failed]
-    assert np.mean(agree) >= 0.97 and np.mean(close) >= 0.9
+    judged = [i for i in range(len(states)) if single[i] is not None]
+    assert len(judged) > 500
+    assert [bool(blocks.enough[i]) for i in range(len(states))] == [single[i] is not None for i in range(len(states))]
+    np.testing.assert_array_equal(np.concatenate([single[i].post for i in judged]), blocks.post[judged])
+    np.testing.assert_array_equal([single[i].p_user[0] for i in judged], blocks.p_user[judged])
+    np.testing.assert_array_equal([single[i].temperature[0] for i in judged], blocks.temperature[judged])
+    assert live.block_size() > 1  # the blocks were longer than one trial: the pending block was judged by copies
 
 
 def test_the_temperature_is_the_one_that_best_predicts_the_labels() -> None:

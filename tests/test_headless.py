@@ -35,9 +35,9 @@ from sim import LapseConfig, PopulationConfig, Subject, SubjectConfig
 # ------------------------------------------------------------------ item 1: incremental == today's verdicts
 @pytest.mark.parametrize("name", ["lapses", "near-targets"])
 def test_incremental_attribution_keeps_the_batch_forms_verdicts(name: str) -> None:
-    """On seeded sessions of the validation scenarios the incremental form's balanced accuracy is within 0.01 of
-    the batch form's (or above), in both forms, and most verdicts are the same (near-targets: the off-axis test
-    of step 5 changes some, on purpose)."""
+    """On seeded sessions of the validation scenarios the reference method's incremental form's balanced accuracy is
+    within 0.01 of its batch form's (or above), in both forms, and most verdicts are the same (near-targets: the
+    off-axis test of step 5 changes some, on purpose)."""
     pooled: dict[tuple[str, str], object] = {}
     same = total = 0
     for seed in (0, 1, 2):
@@ -45,7 +45,7 @@ def test_incremental_attribution_keeps_the_batch_forms_verdicts(name: str) -> No
         states, targets, success, numbers = session_arrays(session)
         lapse = {r.trial: r.lapse for r in session.trials}
         for form in FORMS:
-            new = attribute_failures(states, targets, success, form=form, trials=numbers)
+            new = attribute_failures(states, targets, success, form=form, trials=numbers, method="reference")
             old = reference_attribute_failures(states, targets, success, form=form, trials=numbers)
             assert [a.trial for a in new] == [a.trial for a in old]
             same += sum(a.attribution == b.attribution for a, b in zip(new, old, strict=True))
@@ -75,7 +75,7 @@ def test_the_live_attributor_holds_only_its_window() -> None:
     assert max(held) == REFERENCE_WINDOW_TRIALS + 1  # the window: trials t-300..t
     assert live.n_states == n
     assert live._engine.states.shape[0] <= 4 * (REFERENCE_WINDOW_TRIALS + 1)  # the buffer does not grow with n
-    hindsight = attribute_failures(states, targets, success, form="hindsight")
+    hindsight = attribute_failures(states, targets, success, form="hindsight", method="reference")
     assert max(a.n_references for a in hindsight) == 2 * REFERENCE_WINDOW_TRIALS
     assert all(a.determined for a in hindsight)
 

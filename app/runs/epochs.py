@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
 
-from app.analysis.attribution import CausalAttributor, SessionAttribution, attribute_failures
+from app.analysis.attribution import SessionAttribution, attribute_forms
 from app.experiment.epochs import (
     TEST,
     TRAIN,
@@ -160,19 +160,17 @@ def write_summary(path: Path, scores: list[EpochScore]) -> None:
 
 
 def _attribute_epoch(trials: list[EpochTrial]) -> SessionAttribution:
-    """Who failed in one epoch's training trials, judged as one session (causal in their order, hindsight)."""
+    """Who failed in one epoch's training trials, judged as one session (both forms, one pass)."""
     numbers = np.array([t.trial for t in trials])
     states = np.stack([t.state for t in trials])
     targets = np.array([t.target for t in trials])
     success = np.array([t.success for t in trials])
-    causal = {}
-    attributor = CausalAttributor()
-    for t in trials:
-        result = attributor.observe(t.state, target=t.target, success=t.success, trial=t.trial)
-        if result is not None:
-            causal[t.trial] = result
-    hindsight = attribute_failures(states, targets, success, form="hindsight", trials=numbers)
-    return SessionAttribution(trials=numbers, hindsight={a.trial: a for a in hindsight}, causal=causal)
+    forms = attribute_forms(states, targets, success, trials=numbers)
+    return SessionAttribution(
+        trials=numbers,
+        hindsight={a.trial: a for a in forms["hindsight"]},
+        causal={a.trial: a for a in forms["causal"]},
+    )
 
 
 class EpochDrawing:

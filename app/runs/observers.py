@@ -100,11 +100,20 @@ class AttributionObserver(Observer):
     session goes."""
 
     def __init__(self) -> None:
-        self.who = LiveAttribution()
+        self._who: LiveAttribution | None = None  # made at the first trial (the mixture: one class per target)
         self.causal: TrialAttribution | None = None
 
+    @property
+    def who(self) -> LiveAttribution:
+        """The session's ``LiveAttribution`` (asked before any trial: one whose classes grow as targets come)."""
+        if self._who is None:
+            self._who = LiveAttribution()
+        return self._who
+
     def observe(self, step: Step) -> None:
-        self.causal = self.who.observe(step.record)
+        if self._who is None:
+            self._who = LiveAttribution(n_targets=len(step.session.target_labels))
+        self.causal = self._who.observe(step.record)
 
     def snapshot(self, *, with_separability: bool) -> Any:
         """What the recording shows of who failed at this trial (``AttributionSnapshot``)."""

@@ -89,7 +89,10 @@ def _session_figures(
     session, attribution = result.session, result.attribution
     series = series_from_session(session, attribution)
     summary = summary_table(
-        series, performance=session_performance(session), attribution=attribution, block_trials=block_trials
+        series,
+        performance=session_performance(session, attribution=attribution),
+        attribution=attribution,
+        block_trials=block_trials,
     )
     figure = figure3(
         frames.frames[trial],

@@ -38,6 +38,7 @@ itself T stays near 1 (tests).
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -49,6 +50,7 @@ __all__ = [
     "CAUSAL_BOUND",
     "EM_ITERATIONS",
     "CausalMixture",
+    "CausalMixtureAttributor",
     "Posterior",
     "causal_posteriors",
     "hindsight_posteriors",
@@ -291,8 +293,9 @@ def causal_posteriors(
 
 class CausalMixture:
     """The model fitted online (module docstring): ``observe`` gives the posterior of a state from the trials
-    before it, then adds the state to the sufficient statistics; ``observe_block`` does so for a few states at once
-    (the covariance, rates and disengaged mean of the trials before the block)."""
+    before it, in the blocks of ``causal_posteriors`` (so a live session's verdicts are the batch causal form's);
+    ``observe_block`` judges a whole block at once and learns it (the covariance, rates and disengaged mean of the
+    trials before the block)."""
 
     def __init__(self, *, tau: float, min_states: int, n_targets: int = 0) -> None:
         self.decay = math.exp(-1.0 / tau)
@@ -302,6 +305,7 @@ class CausalMixture:
         self.n = 0
         self.d: int | None = None
         self._lowers: dict[int, np.ndarray] = {}
+        self._pending: list[tuple[np.ndarray, int, bool]] = []  # ``observe``'s block so far, not learnt yet
 
     def _start(self, d: int) -> None:
         self.d = d
@@ -331,11 +335,19 @@ class CausalMixture:
         return max(MIN_BLOCK_TRIALS, int(REFIT_SHARE * min(self.n, COVARIANCE_TIME_CONSTANT_TRIALS)))
 
     def observe(self, x: np.ndarray, target: int, success: bool) -> Posterior | None:
-        """The posterior of ``x`` from the trials before it (None while the model cannot judge it); then it is
-        learnt."""
-        post, log_likelihood, log_prior, enough, temperature = self.observe_block(
-            np.asarray(x, dtype=np.float64)[None, :], np.array([target]), np.array([success])
+        """The posterior of ``x`` from the trials before it (None while the model cannot judge it), as
+        ``causal_posteriors`` gives it: the state joins the pending block, which is judged by a copy of the model
+        until it is as long as ``block_size`` and then learnt (a row of ``observe_block`` depends only on the rows
+        before it, so each state's posterior is the one the whole block gives it)."""
+        self._pending.append((np.asarray(x, dtype=np.float64), int(target), bool(success)))
+        states, targets, outcomes = (np.array(column) for column in zip(*self._pending, strict=True))
+        full = len(self._pending) >= self.block_size()
+        judge = self if full else copy.deepcopy(self)
+        post, log_likelihood, log_prior, enough, temperature = (
+            value[-1:] for value in judge.observe_block(states, targets, outcomes)
         )
+        if full:
+            self._pending = []
         if not enough[0]:
             return None
         return Posterior(post, log_likelihood, log_prior, np.array([target]), enough, temperature=temperature)
@@ -429,8 +441,7 @@ class CausalMixture:
         for f in (0, 1):
             chosen = folds == f
             if chosen.any():
-                self.scatter.scatter[f] += (r[chosen] * w[chosen, None]).T @ r[chosen]
-                self.scatter.weight[f] += w[chosen].sum()
+                self.scatter.add_rows(r[chosen], w[chosen], f)
 
     def _refit(self) -> None:
         if self.reselect or self.covariance is None:
@@ -489,6 +500,33 @@ def causal_verdict(result: Posterior | None, trial: int, target: int, n_refs: in
     if result is None:
         return verdict(trial, target, "causal", 0.5, enough_data=False, n_references=n_refs)
     return _verdict_of(result, 0, trial, target, "causal", n_refs)
+
+
+class CausalMixtureAttributor:
+    """The mixture's causal form, live: fed one trial at a time (``CausalMixture.observe``), the verdict on a failed
+    trial from the trials before it (``causal_verdict``), the one ``mixture_forms`` gives it in the causal form
+    when ``n_targets`` is the session's number of targets (0: those assigned so far)."""
+
+    def __init__(self, *, tau: float, min_states: int, n_targets: int = 0) -> None:
+        self._mixture = CausalMixture(tau=tau, min_states=min_states, n_targets=n_targets)
+        self.n_states = 0
+        """States observed so far."""
+
+    def observe(
+        self, state: np.ndarray, *, target: int, success: bool, trial: int | None = None
+    ) -> TrialAttribution | None:
+        """This trial's causal verdict (None when it succeeded); then its state is learnt."""
+        x = np.asarray(state, dtype=np.float64).ravel()
+        if x.size == 0 or not np.isfinite(x).all():
+            raise ValueError("state must have at least one unit and only finite values")
+        if self._mixture.d is not None and x.size != self._mixture.d:
+            raise ValueError(f"state has dimension {x.size}, earlier states have {self._mixture.d}")
+        if isinstance(target, bool) or not isinstance(target, (int, np.integer)) or target < 0:
+            raise ValueError(f"target must be a target index >= 0, got {target!r}")
+        before, self.n_states = self.n_states, self.n_states + 1
+        number = before + 1 if trial is None else int(trial)
+        result = self._mixture.observe(x, int(target), bool(success))
+        return None if success else causal_verdict(result, number, int(target), before)
 
 
 def mixture_forms(

@@ -29,7 +29,8 @@ modelled as a rank-q factor part plus an isotropic rest (probabilistic PCA of th
 eigenvalues kept, the others replaced by their mean). q = 0 is the diagonal model; q = d - 1 is (nearly) the full
 sample covariance. q is chosen by the model, not by a constant: the held-out log-likelihood of the residuals of
 odd trials under the fit of even ones and vice versa (``select_rank``), from the two folds' scatter matrices
-alone (sufficient statistics: no residual is kept).
+alone (sufficient statistics: no residual is kept). States wider than ``DENSE_MAX_UNITS`` (many units) take the
+diagonal model q = 0 and keep only the scatter's diagonal: memory O(d), never a units x units matrix.
 
 Two kinds of disengagement share one mean mu_none: the untuned baseline (as tight as a target's states: the
 ``lapses`` scenario's midway states) and a state tuned elsewhere (lam times as wide: ``near-targets``, the cortex-like
@@ -47,6 +48,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from app.analysis.attribution.reference import DENSE_MAX_UNITS
 
 __all__ = ["Covariance", "Scatter", "component_logpdf", "select_rank"]
 
@@ -94,12 +97,11 @@ def fit_covariance(scatter: np.ndarray, weight: float, rank: int, *, start: np.n
     basis of the same rank from an earlier fit of a scatter that has changed little since, the q leading
     eigenvectors are updated by ``SUBSPACE_ITERATIONS`` block power iterations from it (O(d^2 q) instead of the
     O(d^3) eigendecomposition); the error is the eigengap ratio to that power times the start's."""
+    if scatter.ndim == 1 or rank == 0:
+        return _diagonal(np.diagonal(scatter) if scatter.ndim == 2 else scatter, weight)
     d = scatter.shape[0]
     rank = min(rank, d - 1)
     variance, scale = _variances(scatter, weight)
-    if rank == 0:
-        trace = float(np.sum(np.diagonal(scatter) / weight / variance))
-        return _covariance(variance, np.zeros(0), np.zeros((d, 0)), trace)
     trace = float(np.sum(np.diagonal(scatter) / weight / variance))
     if start is None or start.shape != (d, rank) or rank > d // 4:
         values, vectors = np.linalg.eigh(scatter / weight / np.outer(scale, scale))
@@ -113,6 +115,13 @@ def fit_covariance(scatter: np.ndarray, weight: float, rank: int, *, start: np.n
         basis = np.linalg.qr(correlation_times(basis))[0]
     values, rotation = np.linalg.eigh(basis.T @ correlation_times(basis))
     return _covariance(variance, values[::-1], basis @ rotation[:, ::-1], trace)
+
+
+def _diagonal(diagonal: np.ndarray, weight: float) -> Covariance:
+    """The rank-0 (diagonal) covariance: the per-unit variances of the scatter's diagonal alone."""
+    variance = np.maximum(diagonal / weight, _VARIANCE_FLOOR * max(float((diagonal / weight).mean()), 1e-12))
+    trace = float(np.sum(diagonal / weight / variance))
+    return _covariance(variance, np.zeros(0), np.zeros((len(diagonal), 0)), trace)
 
 
 SUBSPACE_ITERATIONS = 2
@@ -173,35 +182,39 @@ def candidate_ranks(d: int) -> list[int]:
 @dataclass
 class Scatter:
     """The weighted scatter of residuals in two folds (trials of even and odd index): enough for the fit of any
-    rank and for the held-out likelihood of each fold under the other's fit."""
+    rank and for the held-out likelihood of each fold under the other's fit. States wider than ``DENSE_MAX_UNITS``
+    keep the diagonal alone (``dense`` False): the diagonal model is then the only one fitted."""
 
     scatter: np.ndarray
-    """(2, d, d) sum of w r r' per fold."""
+    """(2, d, d) sum of w r r' per fold; (2, d) its diagonal, sum of w r * r, when not ``dense``."""
     weight: np.ndarray
     """(2,) sum of w per fold."""
 
+    @property
+    def dense(self) -> bool:
+        return self.scatter.ndim == 3
+
     @classmethod
     def empty(cls, d: int) -> Scatter:
-        return cls(np.zeros((2, d, d)), np.zeros(2))
+        return cls(np.zeros((2, d, d) if d <= DENSE_MAX_UNITS else (2, d)), np.zeros(2))
 
     @classmethod
     def of(cls, residuals: np.ndarray, weights: np.ndarray, folds: np.ndarray) -> Scatter:
-        d = residuals.shape[1]
-        out = cls.empty(d)
+        out = cls.empty(residuals.shape[1])
         for f in (0, 1):
             rows = folds == f
-            r, w = residuals[rows], weights[rows]
-            out.scatter[f] = (r * w[:, None]).T @ r
-            out.weight[f] = w.sum()
+            out.add_rows(residuals[rows], weights[rows], f)
         return out
 
     def decay(self, factor: float) -> None:
         self.scatter *= factor
         self.weight *= factor
 
-    def add(self, residual: np.ndarray, weight: float, fold: int) -> None:
-        self.scatter[fold] += weight * np.outer(residual, residual)
-        self.weight[fold] += weight
+    def add_rows(self, residuals: np.ndarray, weights: np.ndarray, fold: int) -> None:
+        """Add sum of w r r' over the rows (n, d) with weights (n,) to ``fold``."""
+        weighted = residuals * weights[:, None]
+        self.scatter[fold] += weighted.T @ residuals if self.dense else (weighted * residuals).sum(axis=0)
+        self.weight[fold] += weights.sum()
 
     def fit(self, rank: int, *, start: np.ndarray | None = None) -> Covariance:
         return fit_covariance(self.scatter.sum(axis=0), float(self.weight.sum()), rank, start=start)
@@ -211,7 +224,7 @@ def select_rank(scatter: Scatter) -> int:
     """The rank of the correlation's factor part with the largest held-out log-likelihood (two folds, each fitted
     on the other); 0 (diagonal) while a fold has too little weight to fit anything."""
     d = scatter.scatter.shape[1]
-    if scatter.weight.min() < 4.0:
+    if scatter.weight.min() < 4.0 or not scatter.dense:
         return 0
     scores = np.zeros(len(candidate_ranks(d)))
     for f in (0, 1):

@@ -152,7 +152,6 @@ __all__ = [
     "SessionAttribution",
     "TargetModel",
     "attribute_failures",
-    "attribute_session",
     "attribute_state",
     "fit_target_model",
     "ledoit_wolf_covariance",
@@ -161,7 +160,6 @@ __all__ = [
     "separability",
     "separability_series",
     "session_arrays",
-    "session_performance",
 ]
 
 
@@ -1357,26 +1355,6 @@ def session_arrays(session: Session) -> tuple[np.ndarray, np.ndarray, np.ndarray
     )
 
 
-def attribute_session(
-    session: Session,
-    *,
-    min_states_per_target: int = MIN_STATES_PER_TARGET,
-    time_constant_trials: float = TIME_CONSTANT_TRIALS,
-) -> SessionAttribution:
-    """Hindsight and causal attribution of every failed trial of ``session`` (an ``Session``)."""
-    states, targets, success, numbers = session_arrays(session)
-    kwargs: dict[str, Any] = {
-        "trials": numbers,
-        "min_states_per_target": min_states_per_target,
-        "time_constant_trials": time_constant_trials,
-    }
-    return SessionAttribution(
-        trials=numbers,
-        hindsight={a.trial: a for a in attribute_failures(states, targets, success, form="hindsight", **kwargs)},
-        causal={a.trial: a for a in attribute_failures(states, targets, success, form="causal", **kwargs)},
-    )
-
-
 # --------------------------------------------------------------------------- performance over time
 def _lda_accuracy(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray) -> int:
     classes = np.unique(y_train)
@@ -1508,19 +1486,4 @@ def performance_series(
         decoder_success_recent=recent,
         user_failures=np.cumsum(blamed_user),
         decoder_failures=np.cumsum(blamed_decoder),
-    )
-
-
-def session_performance(
-    session: Session,
-    *,
-    attribution: SessionAttribution | None = None,
-    form: str = "causal",
-    window_trials: int = 10,
-) -> PerformanceSeries:
-    """``performance_series`` of an ``Session`` (its causal attribution unless one is given)."""
-    states, targets, success, numbers = session_arrays(session)
-    chosen = None if attribution is None else attribution.of(form)
-    return performance_series(
-        states, targets, success, attributions=chosen, form=form, trials=numbers, window_trials=window_trials
     )
