@@ -39,9 +39,9 @@ import numpy as np  # noqa: E402
 from app.analysis.attribution import (  # noqa: E402
     FORMS,
     METHODS,
-    CausalAttributor,
     attribute_failures,
     attribute_forms,
+    causal_attributor,
     session_arrays,
 )
 from app.experiment.loop import SessionCache, make_decoder, run_session  # noqa: E402
@@ -252,7 +252,7 @@ def main() -> None:
         print(f"attribution alone, per failure, long-session's states ({load()}):")
         for n in (1_000, 5_000, 10_000):
             window = slice(n - 1_000, n)  # the last thousand trials up to n: per-failure cost at that length
-            live = CausalAttributor()
+            live = causal_attributor()  # the default method, as a run judges as it goes
             for i in range(window.start):
                 live.observe(states[i], target=int(targets[i]), success=True, trial=int(numbers[i]))
             failures = int(np.count_nonzero(~success[window]))

@@ -38,7 +38,6 @@ itself T stays near 1 (tests).
 
 from __future__ import annotations
 
-import copy
 import math
 
 import numpy as np
@@ -336,15 +335,14 @@ class CausalMixture:
 
     def observe(self, x: np.ndarray, target: int, success: bool) -> Posterior | None:
         """The posterior of ``x`` from the trials before it (None while the model cannot judge it), as
-        ``causal_posteriors`` gives it: the state joins the pending block, which is judged by a copy of the model
-        until it is as long as ``block_size`` and then learnt (a row of ``observe_block`` depends only on the rows
+        ``causal_posteriors`` gives it: the state joins the pending block, which is judged without being learnt
+        until it is as long as ``block_size``, and then learnt (a row of ``observe_block`` depends only on the rows
         before it, so each state's posterior is the one the whole block gives it)."""
         self._pending.append((np.asarray(x, dtype=np.float64), int(target), bool(success)))
         states, targets, outcomes = (np.array(column) for column in zip(*self._pending, strict=True))
         full = len(self._pending) >= self.block_size()
-        judge = self if full else copy.deepcopy(self)
         post, log_likelihood, log_prior, enough, temperature = (
-            value[-1:] for value in judge.observe_block(states, targets, outcomes)
+            value[-1:] for value in self.observe_block(states, targets, outcomes, learn=full)
         )
         if full:
             self._pending = []
@@ -353,12 +351,14 @@ class CausalMixture:
         return Posterior(post, log_likelihood, log_prior, np.array([target]), enough, temperature=temperature)
 
     def observe_block(
-        self, x: np.ndarray, targets: np.ndarray, success: np.ndarray
+        self, x: np.ndarray, targets: np.ndarray, success: np.ndarray, *, learn: bool = True
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(posterior, log-likelihood, log prior, enough, temperature) of each state of a block from the trials before
-        it (a row without enough data: its label), then the block is learnt. The temperature of a state is the best
-        by the label scores of the states before it. Within the block, the class means of a state hold the block's
-        earlier successes, not its earlier judged failures (weighted by their posteriors once the block is learnt)."""
+        it (a row without enough data: its label), then the block is learnt (unless ``learn`` is False: the
+        statistics stay those before the block; only the covariance's refit due at the block's start is kept, the
+        one the block makes when learnt). The temperature of a state is the best by the label scores of the states
+        before it. Within the block, the class means of a state hold the block's earlier successes, not its earlier
+        judged failures (weighted by their posteriors once the block is learnt)."""
         if self.d is None:
             self._start(x.shape[1])
         self._grow(int(targets.max()) + 1)
@@ -399,6 +399,8 @@ class CausalMixture:
             scores[scored] = label_scores(log_likelihood[scored], targets[scored], success[scored], rates)
         earlier = self.label_scores + np.cumsum(scores, axis=0) - scores
         temperature = TEMPERATURES[earlier.argmax(axis=1)]
+        if not learn:
+            return post, log_likelihood, log_prior, enough, temperature
         self.label_scores += scores.sum(axis=0)
         if judged.any():
             self.none_maha += float(learnt[judged, k + 1] @ self.covariance.mahalanobis((x - none_mean)[judged]))
