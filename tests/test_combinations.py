@@ -500,13 +500,14 @@ def _live_pair(source: str, decoder: str, recordings: dict[str, Path], folder: P
 def live_pairs(
     request: pytest.FixtureRequest, recordings: dict[str, Path], tmp_path_factory: pytest.TempPathFactory
 ) -> dict[tuple[str, str], Future[LivePair]]:
-    """Every (source, decoder) pair the selected live tests need, started now, a few at a time."""
-    needed = sorted(
-        {
+    """Every (source, decoder) pair the selected live tests need, started now, a few at a time, in the order the
+    tests wait for them (so that each test waits for its own pair's run, not for the runs queued before it)."""
+    needed = list(
+        dict.fromkeys(
             (item.callspec.params["source"], item.callspec.params["decoder"])
             for item in request.session.items
             if getattr(item, "originalname", None) == "test_live_writes_every_output_it_promises"
-        }
+        )
     )
     env = _lsl_env(tmp_path_factory.mktemp("lsl"))
     pool = ThreadPoolExecutor(max_workers=LIVE_PAIRS_AT_ONCE)
