@@ -401,6 +401,28 @@ def test_the_rank_is_chosen_by_held_out_likelihood() -> None:
     assert select_rank(Scatter.of(shared, np.ones(400), folds)) >= 1
 
 
+def test_every_ranks_held_out_score_is_the_dense_fits() -> None:
+    """``rank_scores`` scores all candidate ranks at once; each equals the held-out Gaussian log-likelihood of one
+    fold's scatter under the other fold's rank-q covariance built dense (``fit_covariance``), up to a constant."""
+    from app.analysis.attribution.model import Scatter, candidate_ranks, fit_covariance, rank_scores
+
+    rng = np.random.default_rng(7)
+    residuals = rng.normal(size=(300, 12)) + rng.normal(size=(300, 1)) * rng.uniform(0.5, 1.5, 12)
+    scatter = Scatter.of(residuals, rng.uniform(0.5, 1.0, 300), np.arange(300) % 2)
+    ranks = np.array(candidate_ranks(12))
+    for fold in (0, 1):
+        got = rank_scores(scatter, fold, ranks)
+        for q, value in zip(ranks, got, strict=True):
+            c = fit_covariance(scatter.scatter[1 - fold], float(scatter.weight[1 - fold]), int(q))
+            dense = c.scale[:, None] * (c.basis * (c.noise / (1.0 - c.shrink)) @ c.basis.T + c.noise * (
+                np.eye(12) - c.basis @ c.basis.T)) * c.scale[None, :]  # fmt: skip
+            expected = -0.5 * (
+                scatter.weight[fold] * np.linalg.slogdet(dense)[1]
+                + np.trace(np.linalg.solve(dense, scatter.scatter[fold]))
+            )
+            assert value == pytest.approx(expected, rel=1e-9)
+
+
 def simulated_session(n: int = 400, d: int = 10, *, seed: int = 0):
     """A session drawn from the mixture itself: two targets, 15% lapses (half toward the other target, half toward
     a third mean), a lapse fails, an engaged trial fails 20% of the time. (states, targets, success, lapse)."""
@@ -511,6 +533,9 @@ def test_the_two_sided_time_weighted_sums_are_the_brute_force_ones() -> None:
         values = rng.normal(size=(n, 3, 2))
         kernel = 0.9 ** np.abs(np.arange(n)[:, None] - np.arange(n)[None, :]) - np.eye(n)
         np.testing.assert_allclose(_two_sided(values, 0.9), np.einsum("ts,skd->tkd", kernel, values), atol=1e-12)
+        single = _two_sided(values.astype(np.float32), 0.9)  # the hindsight's (n, K, d) sums: single precision
+        assert single.dtype == np.float32
+        np.testing.assert_allclose(single, np.einsum("ts,skd->tkd", kernel, values), rtol=1e-4, atol=1e-5)
 
 
 def test_a_warm_started_covariance_update_is_the_eigendecomposition() -> None:

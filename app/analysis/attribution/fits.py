@@ -133,20 +133,21 @@ def _two_sided(values: np.ndarray, decay: float, *, block: int = 32) -> np.ndarr
     n = len(values)
     flat = values.reshape(n, -1)
     nb = -(-n // block)
-    v = np.zeros((nb * block, flat.shape[1]))
+    v = np.zeros((nb * block, flat.shape[1]), dtype=flat.dtype)
     v[:n] = flat
     v = v.reshape(nb, block, -1)
     lag = np.arange(block)
     distance = np.abs(lag[:, None] - lag[None, :])
-    out = np.matmul(np.where(distance > 0, decay**distance, 0.0), v)
-    ends, starts = np.einsum("i,kim->km", decay ** (block - 1 - lag), v), np.einsum("i,kim->km", decay**lag, v)
+    powers = decay ** np.arange(block + 1, dtype=v.dtype)  # in the values' precision (float32 stays float32)
+    out = np.matmul(np.where(distance > 0, powers[distance], 0.0).astype(v.dtype), v)
+    ends, starts = np.einsum("i,kim->km", powers[::-1][1:], v), np.einsum("i,kim->km", powers[:-1], v)
     before, after = np.zeros_like(ends), np.zeros_like(ends)
-    carry = decay**block
+    carry = powers[block]
     for k in range(1, nb):
         before[k] = carry * before[k - 1] + ends[k - 1]
         after[nb - 1 - k] = carry * after[nb - k] + starts[nb - k]
-    out += (decay ** (lag + 1))[None, :, None] * before[:, None, :]
-    out += (decay ** (block - lag))[None, :, None] * after[:, None, :]
+    out += powers[1:][None, :, None] * before[:, None, :]
+    out += powers[1:][::-1][None, :, None] * after[:, None, :]
     return out.reshape(nb * block, -1)[:n].reshape(values.shape)
 
 
@@ -233,6 +234,7 @@ def hindsight_posteriors(
     post[started] = start.post[started]
     folds = np.arange(n) % 2
     grand = x.mean(axis=0)
+    x32 = x.astype(np.float32)  # the (n, K, d) arrays in single precision: half the memory traffic (LARGE_DTYPE)
     rates = _rates(post, targets, success)
     rank, covariance = 0, None
     robust = np.ones_like(post)  # the t precisions of each state in each class
@@ -240,10 +242,12 @@ def hindsight_posteriors(
         learnt = post * robust
         weights = learnt[:, :k]
         counts = _two_sided(weights, decay) + MEAN_PRIOR_STATES
-        sums = _two_sided(weights[:, :, None] * x[:, None, :], decay) + MEAN_PRIOR_STATES * grand
         squares = _two_sided(weights**2, decay**2) + MEAN_PRIOR_STATES**2
         inflation = 1.0 + squares / counts**2  # 1 + 1 / n_eff
-        residuals = x[:, None, :] - sums / counts[:, :, None]  # (n, K, d)
+        residuals = _two_sided(weights.astype(np.float32)[:, :, None] * x32[:, None, :], decay)  # (n, K, d) sums
+        residuals += (MEAN_PRIOR_STATES * grand).astype(np.float32)
+        residuals /= counts.astype(np.float32)[:, :, None]  # the class means
+        np.subtract(x32[:, None, :], residuals, out=residuals)
         used = weights > 1e-2
         scaled = residuals[used] / np.sqrt(inflation[used])[:, None]
         scatter = Scatter.of(scaled, weights[used], np.broadcast_to(folds[:, None], used.shape)[used])

@@ -76,9 +76,10 @@ class Covariance:
 
     def mahalanobis(self, residuals: np.ndarray) -> np.ndarray:
         """r' Sigma^-1 r of each row of ``residuals`` (..., d): O(d q) per row (Woodbury)."""
-        z = residuals / self.scale
-        p = z @ self.basis
-        return (np.einsum("...i,...i->...", z, z) - (p * p) @ self.shrink) / self.noise
+        z = residuals / self.scale.astype(residuals.dtype, copy=False)  # float32 rows stay float32
+        p = z @ self.basis.astype(z.dtype, copy=False)
+        squares = np.einsum("...i,...i->...", z, z).astype(np.float64)
+        return (squares - (p * p).astype(np.float64) @ self.shrink) / self.noise
 
     def trace_with(self, scatter: np.ndarray) -> float:
         """tr(Sigma^-1 M) of a scatter matrix M (d, d): the quadratic form summed over the rows behind M."""
@@ -143,22 +144,6 @@ def _spectrum(scatter: np.ndarray, weight: float) -> tuple[np.ndarray, np.ndarra
     return variance, values[::-1], vectors[:, ::-1]
 
 
-def _structured(
-    spectrum: tuple[np.ndarray, np.ndarray, np.ndarray], rank: int, *, vectors_needed: bool = True
-) -> Covariance:
-    """The rank-``rank`` covariance of a spectrum; without ``vectors_needed`` its basis is left empty (d, 0) and
-    ``rank`` is the length of ``shrink`` (what ``select_rank``'s scores need)."""
-    variance, values, vectors = spectrum
-    d = len(variance)
-    rank = min(rank, d - 1)
-    if vectors_needed:
-        return _covariance(variance, values[:rank], vectors[:, :rank], float(values.sum()))
-    noise = max(float(values[rank:].mean()), 1e-6)
-    top = np.maximum(values[:rank], noise)
-    logdet = float(np.log(variance).sum()) + float(np.log(top).sum()) + (d - rank) * math.log(noise)
-    return Covariance(np.sqrt(variance), np.zeros((d, 0)), 1.0 - noise / top, noise, logdet)
-
-
 def candidate_ranks(d: int) -> list[int]:
     """0 (diagonal), then 1, 2, 4, ... below d: the structures ``select_rank`` compares."""
     ranks, q = [0], 1
@@ -209,21 +194,33 @@ class Scatter:
 
 def select_rank(scatter: Scatter) -> int:
     """The rank of the correlation's factor part with the largest held-out log-likelihood (two folds, each fitted
-    on the other); 0 (diagonal) while a fold has too little weight to fit anything."""
+    on the other); 0 (diagonal) while a fold has too little weight to fit anything. Every candidate rank is scored
+    from one eigendecomposition per fold, all ranks in one array operation (``rank_scores``)."""
     d = scatter.scatter.shape[1]
     if scatter.weight.min() < 4.0:
         return 0
-    scores = np.zeros(len(candidate_ranks(d)))
-    for f in (0, 1):
-        variance, values, vectors = _spectrum(scatter.scatter[1 - f], float(scatter.weight[1 - f]))
-        z = scatter.scatter[f] / np.outer(np.sqrt(variance), np.sqrt(variance))
-        projected = ((z @ vectors) * vectors).sum(axis=0)  # u_i' Z u_i for every eigenvector: each rank's trace
-        for i, rank in enumerate(candidate_ranks(d)):
-            fit = _structured((variance, values, vectors[:, :0]), rank, vectors_needed=False)
-            trace = (np.trace(z) - projected[: fit.rank] @ fit.shrink) / fit.noise
-            scores[i] -= 0.5 * (scatter.weight[f] * fit.logdet + trace)
-    best = candidate_ranks(d)[int(scores.argmax())]
-    return best
+    ranks = np.array(candidate_ranks(d))
+    scores = sum(rank_scores(scatter, f, ranks) for f in (0, 1))
+    return int(ranks[int(np.argmax(scores))])
+
+
+def rank_scores(scatter: Scatter, fold: int, ranks: np.ndarray) -> np.ndarray:
+    """The log-likelihood of fold ``fold``'s residuals (up to a constant) under the rank-q fit of the other fold,
+    for each q of ``ranks``: -(w logdet Sigma_q + tr(Sigma_q^-1 M)) / 2, M the fold's scatter, w its weight (the
+    same covariance ``fit_covariance`` builds, rank by rank)."""
+    variance, values, vectors = _spectrum(scatter.scatter[1 - fold], float(scatter.weight[1 - fold]))
+    d = len(variance)
+    z = scatter.scatter[fold] / np.outer(np.sqrt(variance), np.sqrt(variance))
+    projected = ((z @ vectors) * vectors).sum(axis=0)  # u_i' Z u_i for every eigenvector
+    ranks = np.minimum(ranks, d - 1)
+    tail = np.concatenate([np.cumsum(values[::-1])[::-1], [0.0]])  # sum of values[q:]
+    noise = np.maximum(tail[ranks] / (d - ranks), 1e-6)
+    kept = np.arange(d)[None, :] < ranks[:, None]  # (R, d): the eigenvalues of the factor part
+    top = np.maximum(values[None, :], noise[:, None])
+    shrink = np.where(kept, 1.0 - noise[:, None] / top, 0.0)
+    logdet = float(np.log(variance).sum()) + np.where(kept, np.log(top), 0.0).sum(axis=1) + (d - ranks) * np.log(noise)
+    trace = (np.trace(z) - shrink @ projected) / noise
+    return -0.5 * (scatter.weight[fold] * logdet + trace)
 
 
 def component_logpdf(
