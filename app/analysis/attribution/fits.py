@@ -194,8 +194,15 @@ def label_scores(log_likelihood: np.ndarray, targets: np.ndarray, success: np.nd
     (the label-noise prior of the model docstring; targets assigned uniformly). The temperature is chosen by this
     score of the labels themselves, never by a lapse's ground truth (``TEMPERATURES``)."""
     eps_by_outcome, omega, rho = rates
+    return _label_scores(log_likelihood, targets, eps_by_outcome[success.astype(np.int64)], omega, rho)
+
+
+def _label_scores(
+    log_likelihood: np.ndarray, targets: np.ndarray, eps: np.ndarray, omega: np.ndarray | float, rho: np.ndarray | float
+) -> np.ndarray:
+    """``label_scores`` with each row's own rates (eps of its outcome, omega, rho: (n,) or scalars)."""
     k = log_likelihood.shape[1] - 2
-    eps = eps_by_outcome[success.astype(np.int64)][:, None, None]
+    eps, omega, rho = (np.asarray(v, dtype=np.float64)[..., None, None] for v in (eps, omega, rho))
     scaled = log_likelihood[:, None, :] / TEMPERATURES[None, :, None]
     like = np.exp(scaled - scaled.max(axis=2, keepdims=True))  # (n, T, K + 2), a common factor per (n, T)
     own = like[:, :, :k]
@@ -289,7 +296,8 @@ def causal_posteriors(
         stop = min(len(states), at + live.block_size())
         parts.append(live.observe_block(states[at:stop], targets[at:stop], success[at:stop]))
         at = stop
-    post, log_likelihood, log_prior, enough, temperature = (np.concatenate(p) for p in zip(*parts, strict=True))
+    post, log_likelihood, log_prior, enough, rate_rows = (np.concatenate(p) for p in zip(*parts, strict=True))
+    temperature = live.temperatures(log_likelihood, targets, success, enough, rate_rows)
     return Posterior(post, log_likelihood, log_prior, targets, enough, temperature=temperature)
 
 
@@ -337,9 +345,9 @@ class CausalMixture:
     def observe(self, x: np.ndarray, target: int, success: bool) -> Posterior | None:
         """The posterior of ``x`` from the trials before it (None while the model cannot judge it); then it is
         learnt."""
-        post, log_likelihood, log_prior, enough, temperature = self.observe_block(
-            np.asarray(x, dtype=np.float64)[None, :], np.array([target]), np.array([success])
-        )
+        x, targets, outcome = np.asarray(x, dtype=np.float64)[None, :], np.array([target]), np.array([success])
+        post, log_likelihood, log_prior, enough, rate_rows = self.observe_block(x, targets, outcome)
+        temperature = self.temperatures(log_likelihood, targets, outcome, enough, rate_rows)
         if not enough[0]:
             return None
         return Posterior(post, log_likelihood, log_prior, np.array([target]), enough, temperature=temperature)
@@ -347,10 +355,11 @@ class CausalMixture:
     def observe_block(
         self, x: np.ndarray, targets: np.ndarray, success: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(posterior, log-likelihood, log prior, enough, temperature) of each state of a block from the trials before
-        it (a row without enough data: its label), then the block is learnt. The temperature of a state is the best
-        by the label scores of the states before it. Within the block, the class means of a state hold the block's
-        earlier successes, not its earlier judged failures (weighted by their posteriors once the block is learnt)."""
+        """(posterior, log-likelihood, log prior, enough, rates) of each state of a block from the trials before it
+        (a row without enough data: its label), then the block is learnt; rates (b, 3): the eps of its outcome, omega
+        and rho it was judged with (what ``temperatures`` needs). Within the block, the class means of a state hold
+        the block's earlier successes, not its earlier judged failures (weighted by their posteriors once the block
+        is learnt)."""
         if self.d is None:
             self._start(x.shape[1])
         self._grow(int(targets.max()) + 1)
@@ -385,19 +394,32 @@ class CausalMixture:
             log_prior = _log_prior(targets, success, k, rates)
             post = np.where(enough[:, None], _normalize(log_likelihood + log_prior), onehot)
             learnt = np.where(judged[:, None], post * robust, onehot)  # (a success is its target's: docstring)
-        scores = np.zeros((b, len(TEMPERATURES)))
+        rate_rows = np.zeros((b, 3))
+        if enough.any():
+            rate_rows[:] = [rates[0][1], rates[1], rates[2]]  # eps(success): only successes' labels are scored
+        if judged.any():  # the t weight (dof + d) / (dof + m) of the baseline column gives back m (inflation 1)
+            baseline_maha = (DOF + self.d) / robust[judged, k] - DOF
+            self.none_maha += float(learnt[judged, k + 1] @ baseline_maha)
+            self.wide_weight += float(learnt[judged, k + 1].sum())
+        self._add_residuals(residuals, inflation, learnt[:, :k], before)
+        self._learn(x, targets, success, post, learnt)
+        return post, log_likelihood, log_prior, enough, rate_rows
+
+    def temperatures(
+        self, log_likelihood: np.ndarray, targets: np.ndarray, success: np.ndarray, enough: np.ndarray,
+        rate_rows: np.ndarray,
+    ) -> np.ndarray:  # fmt: skip
+        """The temperature of each of the states just observed (in order, after every earlier call's): the best by
+        the label scores of the successes before it (prequential, ``label_scores`` with the rates each was judged
+        with); the scores are then added to the running totals."""
+        scores = np.zeros((len(targets), len(TEMPERATURES)))
         scored = enough & success  # the labels the reward vouches for
         if scored.any():
-            scores[scored] = label_scores(log_likelihood[scored], targets[scored], success[scored], rates)
+            eps, omega, rho = rate_rows[scored].T
+            scores[scored] = _label_scores(log_likelihood[scored], targets[scored], eps, omega, rho)
         earlier = self.label_scores + np.cumsum(scores, axis=0) - scores
-        temperature = TEMPERATURES[earlier.argmax(axis=1)]
         self.label_scores += scores.sum(axis=0)
-        if judged.any():
-            self.none_maha += float(learnt[judged, k + 1] @ self.covariance.mahalanobis((x - none_mean)[judged]))
-            self.wide_weight += float(learnt[judged, k + 1].sum())
-        self._add_residuals(residuals / np.sqrt(inflation)[:, :, None], learnt[:, :k], before)
-        self._learn(x, targets, success, post, learnt)
-        return post, log_likelihood, log_prior, enough, temperature
+        return TEMPERATURES[earlier.argmax(axis=1)]
 
     def _lower(self, b: int) -> np.ndarray:
         """(b, b): decay^(i - 1 - s) for s < i, else 0 (the weights of a block's earlier states in a state's sums)."""
@@ -422,19 +444,23 @@ class CausalMixture:
     def _rates(self) -> Rates:
         return _bounded_rates(self.lapse, self.trials, self.wrong, self.baseline, self.none)
 
-    def _add_residuals(self, scaled: np.ndarray, weights: np.ndarray, before: np.ndarray) -> None:
-        """The block's residuals into the scatter (a state's weight decays with the states after it)."""
+    def _add_residuals(
+        self, residuals: np.ndarray, inflation: np.ndarray, weights: np.ndarray, before: np.ndarray
+    ) -> None:
+        """The block's residuals, each divided by sqrt(inflation), into the scatter (a state's weight decays with the
+        states after it; weights of 1e-2 and less are left out): one product per fold over the block's rows (the
+        folds alternate, so a fold's rows are every other state's)."""
+        b, _, d = residuals.shape
         seen = before > 0
         self.scatter.decay(self.cov_decay ** int(seen.sum()))
-        weights = weights * (self.cov_decay ** (len(before) - 1 - np.arange(len(before))))[:, None]
-        used = (weights > 1e-2) & seen[:, None]
-        folds = np.broadcast_to((before % 2)[:, None], used.shape)[used]
-        r, w = scaled[used], weights[used]
+        weights = weights * (self.cov_decay ** (b - 1 - np.arange(b)))[:, None]
+        weights = np.where((weights > 1e-2) & seen[:, None], weights, 0.0)
+        rows = residuals * np.sqrt(weights / inflation)[:, :, None]
         for f in (0, 1):
-            chosen = folds == f
-            if chosen.any():
-                self.scatter.scatter[f] += (r[chosen] * w[chosen, None]).T @ r[chosen]
-                self.scatter.weight[f] += w[chosen].sum()
+            first = (f - int(before[0])) % 2
+            chosen = rows[first::2].reshape(-1, d)
+            self.scatter.scatter[f] += chosen.T @ chosen
+            self.scatter.weight[f] += weights[first::2].sum()
 
     def _refit(self) -> None:
         if self.reselect or self.covariance is None:
