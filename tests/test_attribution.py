@@ -569,6 +569,16 @@ def test_the_causal_pass_in_blocks_agrees_with_the_trial_by_trial_fit() -> None:
     agree = [(single[i].p_user[0] > 0.5) == (blocks.p_user[i] > 0.5) for i in failed]
     close = [abs(single[i].p_user[0] - blocks.p_user[i]) < 0.1 for i in failed]
     assert np.mean(agree) >= 0.97 and np.mean(close) >= 0.9
+    # the trials before the first judged one form one block: exactly the blocks of one there
+    first = int(np.argmax([r is not None for r in single]))
+    early = CausalMixture(tau=30.0, min_states=3, n_targets=2)
+    for i in range(first):
+        early.observe(states[i], int(targets[i]), bool(success[i]))
+    merged = CausalMixture(tau=30.0, min_states=3, n_targets=2)
+    merged.observe_block(states[:first], targets[:first], success[:first])
+    np.testing.assert_allclose(merged.sums, early.sums, rtol=1e-12)
+    np.testing.assert_allclose(merged.scatter.scatter, early.scatter.scatter, rtol=1e-10, atol=1e-12)
+    assert blocks.enough[first] and not blocks.enough[:first].any()
 
 
 def test_the_temperature_is_the_one_that_best_predicts_the_labels() -> None:

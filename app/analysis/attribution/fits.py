@@ -292,13 +292,26 @@ def causal_posteriors(
     those of the trials before the block, the class means those of the trials before each state (exact)."""
     live = CausalMixture(tau=tau, min_states=min_states, n_targets=n_targets)
     parts, at = [], 0
+    judged = _enough(targets, min_states, n_targets)
     while at < len(states):
-        stop = min(len(states), at + live.block_size())
+        # the trials before the first one with enough data are one block: nothing in it is judged (exact)
+        leading = int(np.argmax(judged)) if judged.any() else len(states)
+        stop = min(len(states), max(at + live.block_size(), leading))
         parts.append(live.observe_block(states[at:stop], targets[at:stop], success[at:stop]))
         at = stop
     post, log_likelihood, log_prior, enough, rate_rows = (np.concatenate(p) for p in zip(*parts, strict=True))
     temperature = live.temperatures(log_likelihood, targets, success, enough, rate_rows)
     return Posterior(post, log_likelihood, log_prior, targets, enough, temperature=temperature)
+
+
+def _enough(targets: np.ndarray, min_states: int, n_targets: int) -> np.ndarray:
+    """Per trial: whether the trials before it hold ``min_states`` states of its target and of another (what the
+    causal form needs to judge it; ``CausalMixture.observe_block`` computes the same per block)."""
+    onehot = np.zeros((len(targets), max(n_targets, int(targets.max()) + 1)))
+    onehot[np.arange(len(targets)), targets] = 1.0
+    labels = np.cumsum(onehot, axis=0) - onehot
+    own = labels[np.arange(len(targets)), targets] >= min_states
+    return (np.arange(len(targets)) > 0) & own & ((labels >= min_states).sum(axis=1) >= 2)
 
 
 class CausalMixture:
