@@ -241,7 +241,7 @@ def hindsight_posteriors(
     post[started] = start.post[started]
     folds = np.arange(n) % 2
     grand = x.mean(axis=0)
-    x32 = x.astype(np.float32)  # the (n, K, d) arrays in single precision: half the memory traffic (LARGE_DTYPE)
+    x32 = x.astype(np.float32)  # the (n, K, d) arrays in single precision: half the memory traffic
     rates = _rates(post, targets, success)
     rank, covariance = 0, None
     robust = np.ones_like(post)  # the t precisions of each state in each class
@@ -251,7 +251,10 @@ def hindsight_posteriors(
         counts = _two_sided(weights, decay) + MEAN_PRIOR_STATES
         squares = _two_sided(weights**2, decay**2) + MEAN_PRIOR_STATES**2
         inflation = 1.0 + squares / counts**2  # 1 + 1 / n_eff
-        residuals = _two_sided(weights.astype(np.float32)[:, :, None] * x32[:, None, :], decay)  # (n, K, d) sums
+        # weights under 1e-8 are zeroed (below single precision beside a mean's pseudo-states): tiny products in
+        # float32 become denormal numbers, whose arithmetic is several times slower
+        single = np.where(weights > 1e-8, weights, 0.0).astype(np.float32)
+        residuals = _two_sided(single[:, :, None] * x32[:, None, :], decay)  # (n, K, d): the class sums
         residuals += (MEAN_PRIOR_STATES * grand).astype(np.float32)
         residuals /= counts.astype(np.float32)[:, :, None]  # the class means
         np.subtract(x32[:, None, :], residuals, out=residuals)
