@@ -106,13 +106,12 @@ def fit_covariance(scatter: np.ndarray, weight: float, rank: int, *, start: np.n
         values, vectors = np.linalg.eigh(scatter / weight / np.outer(scale, scale))
         return _covariance(variance, values[::-1][:rank], vectors[:, ::-1][:, :rank], trace)
 
-    def correlation_times(basis: np.ndarray) -> np.ndarray:  # C B without forming the d x d correlation C
-        return scatter @ (basis / scale[:, None]) / (weight * scale[:, None])
-
+    correlation = scatter / (weight * np.outer(scale, scale))
     basis = start
-    for _ in range(SUBSPACE_ITERATIONS):
-        basis = np.linalg.qr(correlation_times(basis))[0]
-    values, rotation = np.linalg.eigh(basis.T @ correlation_times(basis))
+    for _ in range(SUBSPACE_ITERATIONS):  # the span of C^k B: one orthonormalization at the end is enough
+        basis = correlation @ basis
+    basis = np.linalg.qr(basis)[0]
+    values, rotation = np.linalg.eigh(basis.T @ correlation @ basis)  # Rayleigh-Ritz on that span
     return _covariance(variance, values[::-1], basis @ rotation[:, ::-1], trace)
 
 
