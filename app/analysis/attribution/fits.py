@@ -292,7 +292,8 @@ def causal_posteriors(
 ) -> Posterior:
     """The online fit's posterior of every trial from the trials before it (``CausalMixture``), taken in blocks as
     long as the covariance's refit interval: within a block the covariance, the rates and the disengaged mean are
-    those of the trials before the block, the class means those of the trials before each state (exact)."""
+    those of the trials before the block, the class means those of the trials before each state (exact). The trials
+    before the first one with enough data are one block (none of them is judged: the same as blocks of one)."""
     live = CausalMixture(tau=tau, min_states=min_states, n_targets=n_targets)
     parts, at = [], 0
     judged = _enough(targets, min_states, n_targets)
