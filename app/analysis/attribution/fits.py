@@ -297,9 +297,9 @@ def causal_posteriors(
     live = CausalMixture(tau=tau, min_states=min_states, n_targets=n_targets)
     parts, at = [], 0
     judged = _enough(targets, min_states, n_targets)
+    # the trials before the first one with enough data are one block: nothing in it is judged (exact)
+    leading = int(np.argmax(judged)) if judged.any() else len(states)
     while at < len(states):
-        # the trials before the first one with enough data are one block: nothing in it is judged (exact)
-        leading = int(np.argmax(judged)) if judged.any() else len(states)
         stop = min(len(states), max(at + live.block_size(), leading))
         parts.append(live.observe_block(states[at:stop], targets[at:stop], success[at:stop]))
         at = stop
