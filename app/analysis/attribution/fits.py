@@ -497,20 +497,24 @@ class CausalMixture:
         b, k = len(x), len(self.counts)
         after = self.decay ** (b - 1 - np.arange(b))
         weights = learnt[:, :k] * after[:, None]
-        self.sums = self.decay**b * self.sums + weights.T @ x
-        self.counts = self.decay**b * self.counts + weights.sum(axis=0)
-        self.squares = self.decay ** (2 * b) * self.squares + ((learnt[:, :k] * after[:, None]) ** 2).sum(axis=0)
+        shrink = self.decay**b
+        self.sums = shrink * self.sums + weights.T @ x
+        self.counts = shrink * self.counts + weights.sum(axis=0)
+        self.squares = shrink**2 * self.squares + (weights * weights).sum(axis=0)
         self.labels += np.bincount(targets, minlength=k)
-        self.grand_sum += x.sum(axis=0)
         none = learnt[:, k:].sum(axis=1)
-        self.none_sum += none @ x
+        grand_and_none = np.stack([np.ones(b), none]) @ x  # the block's state sums: all, and by disengagement
+        self.grand_sum += grand_and_none[0]
+        self.none_sum += grand_and_none[1]
         self.none_weight += float(none.sum())
         lapse = 1.0 - post[np.arange(b), targets]
-        self.lapse += [lapse[~success].sum(), lapse[success].sum()]
-        self.trials += [np.count_nonzero(~success), np.count_nonzero(success)]
-        self.wrong += float((lapse - post[:, k:].sum(axis=1)).sum())
+        none_post = post[:, k:].sum(axis=1)
+        outcome = np.stack([~success, success]).astype(np.float64)  # (2, b): failure, success
+        self.lapse += outcome @ lapse
+        self.trials += outcome.sum(axis=1)
+        self.wrong += float(lapse.sum() - none_post.sum())
         self.baseline += float(post[:, k].sum())
-        self.none += float(post[:, k:].sum())
+        self.none += float(none_post.sum())
         first, self.n = self.n, self.n + b
         due = [m for m in range(first + 1, self.n + 1) if m >= 16 and (m & (m - 1) == 0 or m % 256 == 0)]
         if due:
