@@ -592,3 +592,28 @@ def test_the_temperature_is_the_one_that_best_predicts_the_labels() -> None:
     for t, value in zip(TEMPERATURES, got[0], strict=True):
         l0, l1 = math.exp(-1.0 / t), math.exp(-3.0 / t)
         assert value == pytest.approx(math.log((0.8 * l0 + 0.1 * l1) / (0.9 * l0 + 0.9 * l1)), rel=1e-9)
+
+
+def test_the_causal_temperature_is_chosen_by_the_earlier_successes_labels_only() -> None:
+    """The causal pass scores the labels once per session (``CausalMixture.temperatures``); each trial's temperature
+    is the best by the label scores of the judged successes before it, each under the rates it was judged with:
+    recomputed here trial by trial from the pass's own log-likelihoods and ``label_scores``."""
+    from app.analysis.attribution.fits import TEMPERATURES, CausalMixture, label_scores
+
+    states, targets, success, _ = simulated_session(300, seed=8)
+    live = CausalMixture(tau=30.0, min_states=3, n_targets=2)
+    parts, at = [], 0
+    while at < len(states):
+        stop = min(len(states), at + live.block_size())
+        parts.append(live.observe_block(states[at:stop], targets[at:stop], success[at:stop]))
+        at = stop
+    _, log_likelihood, _, enough, rate_rows = (np.concatenate(p) for p in zip(*parts, strict=True))
+    got = live.temperatures(log_likelihood, targets, success, enough, rate_rows)
+    total = np.zeros(len(TEMPERATURES))
+    for i in range(len(states)):
+        assert got[i] == TEMPERATURES[total.argmax()]
+        if enough[i] and success[i]:
+            eps, omega, rho = rate_rows[i]
+            rates = (np.array([0.0, eps]), float(omega), float(rho))
+            total += label_scores(log_likelihood[i : i + 1], targets[i : i + 1], success[i : i + 1], rates)[0]
+    assert enough.sum() > 250
