@@ -134,20 +134,21 @@ def _two_sided(values: np.ndarray, decay: float, *, block: int = 32) -> np.ndarr
     n = len(values)
     flat = values.reshape(n, -1)
     nb = -(-n // block)
-    v = np.zeros((nb * block, flat.shape[1]))
+    v = np.zeros((nb * block, flat.shape[1]), dtype=flat.dtype)
     v[:n] = flat
     v = v.reshape(nb, block, -1)
     lag = np.arange(block)
     distance = np.abs(lag[:, None] - lag[None, :])
-    out = np.matmul(np.where(distance > 0, decay**distance, 0.0), v)
-    ends, starts = np.einsum("i,kim->km", decay ** (block - 1 - lag), v), np.einsum("i,kim->km", decay**lag, v)
+    powers = decay ** np.arange(block + 1, dtype=v.dtype)  # in the values' precision (float32 stays float32)
+    out = np.matmul(np.where(distance > 0, powers[distance], 0.0).astype(v.dtype), v)
+    ends, starts = np.einsum("i,kim->km", powers[::-1][1:], v), np.einsum("i,kim->km", powers[:-1], v)
     before, after = np.zeros_like(ends), np.zeros_like(ends)
-    carry = decay**block
+    carry = powers[block]
     for k in range(1, nb):
         before[k] = carry * before[k - 1] + ends[k - 1]
         after[nb - 1 - k] = carry * after[nb - k] + starts[nb - k]
-    out += (decay ** (lag + 1))[None, :, None] * before[:, None, :]
-    out += (decay ** (block - lag))[None, :, None] * after[:, None, :]
+    out += powers[1:][None, :, None] * before[:, None, :]
+    out += powers[1:][::-1][None, :, None] * after[:, None, :]
     return out.reshape(nb * block, -1)[:n].reshape(values.shape)
 
 
@@ -194,8 +195,15 @@ def label_scores(log_likelihood: np.ndarray, targets: np.ndarray, success: np.nd
     (the label-noise prior of the model docstring; targets assigned uniformly). The temperature is chosen by this
     score of the labels themselves, never by a lapse's ground truth (``TEMPERATURES``)."""
     eps_by_outcome, omega, rho = rates
+    return _label_scores(log_likelihood, targets, eps_by_outcome[success.astype(np.int64)], omega, rho)
+
+
+def _label_scores(
+    log_likelihood: np.ndarray, targets: np.ndarray, eps: np.ndarray, omega: np.ndarray | float, rho: np.ndarray | float
+) -> np.ndarray:
+    """``label_scores`` with each row's own rates (eps of its outcome, omega, rho: (n,) or scalars)."""
     k = log_likelihood.shape[1] - 2
-    eps = eps_by_outcome[success.astype(np.int64)][:, None, None]
+    eps, omega, rho = (np.asarray(v, dtype=np.float64)[..., None, None] for v in (eps, omega, rho))
     scaled = log_likelihood[:, None, :] / TEMPERATURES[None, :, None]
     like = np.exp(scaled - scaled.max(axis=2, keepdims=True))  # (n, T, K + 2), a common factor per (n, T)
     own = like[:, :, :k]
@@ -234,6 +242,7 @@ def hindsight_posteriors(
     post[started] = start.post[started]
     folds = np.arange(n) % 2
     grand = x.mean(axis=0)
+    x32 = x.astype(np.float32)  # the (n, K, d) arrays in single precision: half the memory traffic
     rates = _rates(post, targets, success)
     rank, covariance = 0, None
     robust = np.ones_like(post)  # the t precisions of each state in each class
@@ -241,10 +250,15 @@ def hindsight_posteriors(
         learnt = post * robust
         weights = learnt[:, :k]
         counts = _two_sided(weights, decay) + MEAN_PRIOR_STATES
-        sums = _two_sided(weights[:, :, None] * x[:, None, :], decay) + MEAN_PRIOR_STATES * grand
         squares = _two_sided(weights**2, decay**2) + MEAN_PRIOR_STATES**2
         inflation = 1.0 + squares / counts**2  # 1 + 1 / n_eff
-        residuals = x[:, None, :] - sums / counts[:, :, None]  # (n, K, d)
+        # weights under 1e-8 are zeroed (below single precision beside a mean's pseudo-states): tiny products in
+        # float32 become denormal numbers, whose arithmetic is several times slower
+        single = np.where(weights > 1e-8, weights, 0.0).astype(np.float32)
+        residuals = _two_sided(single[:, :, None] * x32[:, None, :], decay)  # (n, K, d): the class sums
+        residuals += (MEAN_PRIOR_STATES * grand).astype(np.float32)
+        residuals /= counts.astype(np.float32)[:, :, None]  # the class means
+        np.subtract(x32[:, None, :], residuals, out=residuals)
         used = weights > 1e-2
         scaled = residuals[used] / np.sqrt(inflation[used])[:, None]
         scatter = Scatter.of(scaled, weights[used], np.broadcast_to(folds[:, None], used.shape)[used])
@@ -279,15 +293,34 @@ def causal_posteriors(
 ) -> Posterior:
     """The online fit's posterior of every trial from the trials before it (``CausalMixture``), taken in blocks as
     long as the covariance's refit interval: within a block the covariance, the rates and the disengaged mean are
-    those of the trials before the block, the class means those of the trials before each state (exact)."""
+    those of the trials before the block, the class means those of the trials before each state (exact). The trials
+    before the first one with enough data are one block (none of them is judged: the same as blocks of one)."""
     live = CausalMixture(tau=tau, min_states=min_states, n_targets=n_targets)
     parts, at = [], 0
+    judged = _enough(targets, min_states, n_targets)
+    # the trials before the first one with enough data are one block: nothing in it is judged (exact)
+    leading = int(np.argmax(judged)) if judged.any() else len(states)
     while at < len(states):
-        stop = min(len(states), at + live.block_size())
-        parts.append(live.observe_block(states[at:stop], targets[at:stop], success[at:stop]))
+        stop = min(len(states), max(at + live.block_size(), leading))
+        block = slice(at, stop)
+        post, log_likelihood, log_prior, enough, rate_rows = live.observe_block(
+            states[block], targets[block], success[block]
+        )
+        temperature = live.temperatures(log_likelihood, targets[block], success[block], enough, rate_rows)
+        parts.append((post, log_likelihood, log_prior, enough, temperature))
         at = stop
     post, log_likelihood, log_prior, enough, temperature = (np.concatenate(p) for p in zip(*parts, strict=True))
     return Posterior(post, log_likelihood, log_prior, targets, enough, temperature=temperature)
+
+
+def _enough(targets: np.ndarray, min_states: int, n_targets: int) -> np.ndarray:
+    """Per trial: whether the trials before it hold ``min_states`` states of its target and of another (what the
+    causal form needs to judge it; ``CausalMixture.observe_block`` computes the same per block)."""
+    onehot = np.zeros((len(targets), max(n_targets, int(targets.max()) + 1)))
+    onehot[np.arange(len(targets)), targets] = 1.0
+    labels = np.cumsum(onehot, axis=0) - onehot
+    own = labels[np.arange(len(targets)), targets] >= min_states
+    return (np.arange(len(targets)) > 0) & own & ((labels >= min_states).sum(axis=1) >= 2)
 
 
 class CausalMixture:
@@ -336,29 +369,51 @@ class CausalMixture:
     def observe(self, x: np.ndarray, target: int, success: bool) -> Posterior | None:
         """The posterior of ``x`` from the trials before it (None while the model cannot judge it), as
         ``causal_posteriors`` gives it: the state joins the pending block, which is judged without being learnt
-        until it is as long as ``block_size``, and then learnt (a row of ``observe_block`` depends only on the rows
-        before it, so each state's posterior is the one the whole block gives it)."""
+        (``learn=False``) until it is as long as ``block_size``, and then learnt (a row of ``observe_block`` depends
+        only on the rows before it, so each state's posterior is the one the whole block gives it). The leading
+        block (nothing learnt yet) grows until the first state with enough data, which starts the next block."""
+        leading = self.n == 0 and len(self._pending) >= self.block_size()
+        if leading and self._judgeable(np.array([*(t for _, t, _ in self._pending), int(target)]))[-1]:
+            self._judge_pending(learn=True)  # the trials before the first judgeable one: one block
         self._pending.append((np.asarray(x, dtype=np.float64), int(target), bool(success)))
-        states, targets, outcomes = (np.array(column) for column in zip(*self._pending, strict=True))
         full = len(self._pending) >= self.block_size()
-        post, log_likelihood, log_prior, enough, temperature = (
-            value[-1:] for value in self.observe_block(states, targets, outcomes, learn=full)
-        )
-        if full:
-            self._pending = []
+        if full and self.n == 0:  # the leading block ends only once a state in it can be judged
+            full = bool(self._judgeable(np.array([t for _, t, _ in self._pending])).any())
+        post, log_likelihood, log_prior, enough, temperature = (value[-1:] for value in self._judge_pending(learn=full))
         if not enough[0]:
             return None
         return Posterior(post, log_likelihood, log_prior, np.array([target]), enough, temperature=temperature)
 
+    def _judge_pending(self, *, learn: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(posterior, log-likelihood, log prior, enough, temperature) of each pending state (``observe_block`` and
+        ``temperatures``); learnt and emptied when ``learn``, otherwise nothing of the model changes."""
+        states, targets, outcomes = (np.array(column) for column in zip(*self._pending, strict=True))
+        post, log_likelihood, log_prior, enough, rate_rows = self.observe_block(states, targets, outcomes, learn=learn)
+        temperature = self.temperatures(log_likelihood, targets, outcomes, enough, rate_rows, learn=learn)
+        if learn:
+            self._pending = []
+        return post, log_likelihood, log_prior, enough, temperature
+
+    def _judgeable(self, targets: np.ndarray) -> np.ndarray:
+        """Per state of a block that follows the trials learnt so far: whether the trials before it hold
+        ``min_states`` states of its target and of another (``_enough``, from the running label counts)."""
+        k = max(self.n_targets, int(targets.max()) + 1, 0 if self.d is None else len(self.labels))
+        learnt = np.zeros(k, dtype=np.int64) if self.d is None else np.pad(self.labels, (0, k - len(self.labels)))
+        onehot = np.zeros((len(targets), k), dtype=np.int64)
+        onehot[np.arange(len(targets)), targets] = 1
+        labels = learnt + np.cumsum(onehot, axis=0) - onehot
+        own = labels[np.arange(len(targets)), targets] >= self.min_states
+        return (self.n + np.arange(len(targets)) > 0) & own & ((labels >= self.min_states).sum(axis=1) >= 2)
+
     def observe_block(
         self, x: np.ndarray, targets: np.ndarray, success: np.ndarray, *, learn: bool = True
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(posterior, log-likelihood, log prior, enough, temperature) of each state of a block from the trials before
-        it (a row without enough data: its label), then the block is learnt (unless ``learn`` is False: the
-        statistics stay those before the block; only the covariance's refit due at the block's start is kept, the
-        one the block makes when learnt). The temperature of a state is the best by the label scores of the states
-        before it. Within the block, the class means of a state hold the block's earlier successes, not its earlier
-        judged failures (weighted by their posteriors once the block is learnt)."""
+        """(posterior, log-likelihood, log prior, enough, rates) of each state of a block from the trials before it
+        (a row without enough data: its label), then the block is learnt (unless ``learn`` is False: the statistics
+        stay those before the block; only the covariance's refit due at the block's start is kept, the one the block
+        makes when learnt); rates (b, 3): the eps of its outcome, omega and rho it was judged with (what
+        ``temperatures`` needs). Within the block, the class means of a state hold the block's earlier successes,
+        not its earlier judged failures (weighted by their posteriors once the block is learnt)."""
         if self.d is None:
             self._start(x.shape[1])
         self._grow(int(targets.max()) + 1)
@@ -367,10 +422,7 @@ class CausalMixture:
         onehot = np.zeros((b, k + 2))
         onehot[rows, targets] = 1.0
         before = self.n + rows
-        labels = self.labels + np.cumsum(onehot[:, :k], axis=0) - onehot[:, :k]
-        enough = (
-            (before > 0) & (labels[rows, targets] >= self.min_states) & ((labels >= self.min_states).sum(axis=1) >= 2)
-        )
+        enough = self._judgeable(targets)
         grand = (self.grand_sum + np.cumsum(x, axis=0) - x) / np.maximum(before, 1)[:, None]
         lower = self._lower(b)
         judged = ~success & enough
@@ -393,21 +445,35 @@ class CausalMixture:
             log_prior = _log_prior(targets, success, k, rates)
             post = np.where(enough[:, None], _normalize(log_likelihood + log_prior), onehot)
             learnt = np.where(judged[:, None], post * robust, onehot)  # (a success is its target's: docstring)
-        scores = np.zeros((b, len(TEMPERATURES)))
+        rate_rows = np.zeros((b, 3))
+        if enough.any():
+            rate_rows[:] = [rates[0][1], rates[1], rates[2]]  # eps(success): only successes' labels are scored
+        if not learn:
+            return post, log_likelihood, log_prior, enough, rate_rows
+        if judged.any():  # the t weight (dof + d) / (dof + m) of the baseline column gives back m (inflation 1)
+            baseline_maha = (DOF + self.d) / robust[judged, k] - DOF
+            self.none_maha += float(learnt[judged, k + 1] @ baseline_maha)
+            self.wide_weight += float(learnt[judged, k + 1].sum())
+        self._add_residuals(residuals, inflation, learnt[:, :k], before)
+        self._learn(x, targets, success, post, learnt)
+        return post, log_likelihood, log_prior, enough, rate_rows
+
+    def temperatures(
+        self, log_likelihood: np.ndarray, targets: np.ndarray, success: np.ndarray, enough: np.ndarray,
+        rate_rows: np.ndarray, *, learn: bool = True,
+    ) -> np.ndarray:  # fmt: skip
+        """The temperature of each of the states just observed (in order, after every earlier call's): the best by
+        the label scores of the successes before it (prequential, ``label_scores`` with the rates each was judged
+        with); the scores are then added to the running totals (unless ``learn`` is False: the totals stay)."""
+        scores = np.zeros((len(targets), len(TEMPERATURES)))
         scored = enough & success  # the labels the reward vouches for
         if scored.any():
-            scores[scored] = label_scores(log_likelihood[scored], targets[scored], success[scored], rates)
+            eps, omega, rho = rate_rows[scored].T
+            scores[scored] = _label_scores(log_likelihood[scored], targets[scored], eps, omega, rho)
         earlier = self.label_scores + np.cumsum(scores, axis=0) - scores
-        temperature = TEMPERATURES[earlier.argmax(axis=1)]
-        if not learn:
-            return post, log_likelihood, log_prior, enough, temperature
-        self.label_scores += scores.sum(axis=0)
-        if judged.any():
-            self.none_maha += float(learnt[judged, k + 1] @ self.covariance.mahalanobis((x - none_mean)[judged]))
-            self.wide_weight += float(learnt[judged, k + 1].sum())
-        self._add_residuals(residuals / np.sqrt(inflation)[:, :, None], learnt[:, :k], before)
-        self._learn(x, targets, success, post, learnt)
-        return post, log_likelihood, log_prior, enough, temperature
+        if learn:
+            self.label_scores += scores.sum(axis=0)
+        return TEMPERATURES[earlier.argmax(axis=1)]
 
     def _lower(self, b: int) -> np.ndarray:
         """(b, b): decay^(i - 1 - s) for s < i, else 0 (the weights of a block's earlier states in a state's sums)."""
@@ -432,18 +498,21 @@ class CausalMixture:
     def _rates(self) -> Rates:
         return _bounded_rates(self.lapse, self.trials, self.wrong, self.baseline, self.none)
 
-    def _add_residuals(self, scaled: np.ndarray, weights: np.ndarray, before: np.ndarray) -> None:
-        """The block's residuals into the scatter (a state's weight decays with the states after it)."""
+    def _add_residuals(
+        self, residuals: np.ndarray, inflation: np.ndarray, weights: np.ndarray, before: np.ndarray
+    ) -> None:
+        """The block's residuals, each divided by sqrt(inflation), into the scatter (a state's weight decays with the
+        states after it; weights of 1e-2 and less are left out): one product per fold over the block's rows (the
+        folds alternate, so a fold's rows are every other state's)."""
+        b, _, d = residuals.shape
         seen = before > 0
         self.scatter.decay(self.cov_decay ** int(seen.sum()))
-        weights = weights * (self.cov_decay ** (len(before) - 1 - np.arange(len(before))))[:, None]
-        used = (weights > 1e-2) & seen[:, None]
-        folds = np.broadcast_to((before % 2)[:, None], used.shape)[used]
-        r, w = scaled[used], weights[used]
+        weights = weights * (self.cov_decay ** (b - 1 - np.arange(b)))[:, None]
+        weights = np.where((weights > 1e-2) & seen[:, None], weights, 0.0)
+        rows = residuals * np.sqrt(weights / inflation)[:, :, None]
         for f in (0, 1):
-            chosen = folds == f
-            if chosen.any():
-                self.scatter.add_rows(r[chosen], w[chosen], f)
+            first = (f - int(before[0])) % 2
+            self.scatter.add_scaled(rows[first::2].reshape(-1, d), float(weights[first::2].sum()), f)
 
     def _refit(self) -> None:
         if self.reselect or self.covariance is None:
@@ -463,20 +532,24 @@ class CausalMixture:
         b, k = len(x), len(self.counts)
         after = self.decay ** (b - 1 - np.arange(b))
         weights = learnt[:, :k] * after[:, None]
-        self.sums = self.decay**b * self.sums + weights.T @ x
-        self.counts = self.decay**b * self.counts + weights.sum(axis=0)
-        self.squares = self.decay ** (2 * b) * self.squares + ((learnt[:, :k] * after[:, None]) ** 2).sum(axis=0)
+        shrink = self.decay**b
+        self.sums = shrink * self.sums + weights.T @ x
+        self.counts = shrink * self.counts + weights.sum(axis=0)
+        self.squares = shrink**2 * self.squares + (weights * weights).sum(axis=0)
         self.labels += np.bincount(targets, minlength=k)
-        self.grand_sum += x.sum(axis=0)
         none = learnt[:, k:].sum(axis=1)
-        self.none_sum += none @ x
+        grand_and_none = np.stack([np.ones(b), none]) @ x  # the block's state sums: all, and by disengagement
+        self.grand_sum += grand_and_none[0]
+        self.none_sum += grand_and_none[1]
         self.none_weight += float(none.sum())
         lapse = 1.0 - post[np.arange(b), targets]
-        self.lapse += [lapse[~success].sum(), lapse[success].sum()]
-        self.trials += [np.count_nonzero(~success), np.count_nonzero(success)]
-        self.wrong += float((lapse - post[:, k:].sum(axis=1)).sum())
+        none_post = post[:, k:].sum(axis=1)
+        outcome = np.stack([~success, success]).astype(np.float64)  # (2, b): failure, success
+        self.lapse += outcome @ lapse
+        self.trials += outcome.sum(axis=1)
+        self.wrong += float(lapse.sum() - none_post.sum())
         self.baseline += float(post[:, k].sum())
-        self.none += float(post[:, k:].sum())
+        self.none += float(none_post.sum())
         first, self.n = self.n, self.n + b
         due = [m for m in range(first + 1, self.n + 1) if m >= 16 and (m & (m - 1) == 0 or m % 256 == 0)]
         if due:
