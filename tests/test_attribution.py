@@ -636,3 +636,27 @@ def test_the_causal_temperature_is_chosen_by_the_earlier_successes_labels_only()
             rates = (np.array([0.0, eps]), float(omega), float(rho))
             total += label_scores(log_likelihood[i : i + 1], targets[i : i + 1], success[i : i + 1], rates)[0]
     assert enough.sum() > 250
+
+
+def test_a_long_leading_block_is_capped_live_and_in_batch_alike() -> None:
+    """A session whose first half is of one target has no judgeable trial until the second target has enough
+    states: the leading block stops at ``LEADING_BLOCK_MAX_TRIALS`` in both paths (bounded work per trial, also for a
+    single-target session that never has enough data), and the live posteriors still equal the batch ones."""
+    from app.analysis.attribution.fits import LEADING_BLOCK_MAX_TRIALS, CausalMixture, causal_posteriors
+
+    states, targets, success, _ = simulated_session(700, seed=4)
+    order = np.argsort(targets != 0, kind="stable")  # target 0's trials first, then target 1's
+    states, targets, success = states[order], targets[order], success[order]
+    assert (targets[: LEADING_BLOCK_MAX_TRIALS + 1] == 0).all()
+    blocks = causal_posteriors(states, targets, success, tau=30.0, min_states=3, n_targets=2)
+    live = CausalMixture(tau=30.0, min_states=3, n_targets=2)
+    longest = 0
+    single = []
+    for i in range(len(states)):
+        single.append(live.observe(states[i], int(targets[i]), bool(success[i])))
+        longest = max(longest, len(live._pending))
+    assert longest <= LEADING_BLOCK_MAX_TRIALS
+    judged = [i for i in range(len(states)) if single[i] is not None]
+    assert judged and [bool(blocks.enough[i]) for i in range(len(states))] == [r is not None for r in single]
+    np.testing.assert_array_equal([single[i].p_user[0] for i in judged], blocks.p_user[judged])
+    np.testing.assert_array_equal([single[i].temperature[0] for i in judged], blocks.temperature[judged])

@@ -85,6 +85,9 @@ a long session (the blocks of ``causal_posteriors``); its rank is re-chosen at t
 256."""
 MIN_BLOCK_TRIALS = 1
 """Causal form: the fewest trials between two refits of the covariance (the block of ``causal_posteriors``)."""
+LEADING_BLOCK_MAX_TRIALS = 256
+"""Causal form: the trials before the first one with enough data are one block, of at most this many (a session
+that never has enough data, e.g. a single target, then costs a bounded amount per trial, live and in batch)."""
 TEMPERATURES = np.array([1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0])
 """The temperatures p_user may be reported at (log-likelihoods divided by T; the fit itself uses T = 1): the one
 whose predictive log-score of the successes' assigned targets (``label_scores``) is best, over the whole session
@@ -294,14 +297,15 @@ def causal_posteriors(
     """The online fit's posterior of every trial from the trials before it (``CausalMixture``), taken in blocks as
     long as the covariance's refit interval: within a block the covariance, the rates and the disengaged mean are
     those of the trials before the block, the class means those of the trials before each state (exact). The trials
-    before the first one with enough data are one block (none of them is judged: the same as blocks of one)."""
+    before the first one with enough data are one block (none of them is judged: the same as blocks of one), of at
+    most ``LEADING_BLOCK_MAX_TRIALS``."""
     live = CausalMixture(tau=tau, min_states=min_states, n_targets=n_targets)
     parts, at = [], 0
     judged = _enough(targets, min_states, n_targets)
     # the trials before the first one with enough data are one block: nothing in it is judged (exact)
-    leading = int(np.argmax(judged)) if judged.any() else len(states)
+    leading = min(int(np.argmax(judged)) if judged.any() else len(states), LEADING_BLOCK_MAX_TRIALS)
     while at < len(states):
-        stop = min(len(states), max(at + live.block_size(), leading))
+        stop = min(len(states), max(at + live.block_size(), leading if at == 0 else 0))
         block = slice(at, stop)
         post, log_likelihood, log_prior, enough, rate_rows = live.observe_block(
             states[block], targets[block], success[block]
@@ -371,10 +375,14 @@ class CausalMixture:
         ``causal_posteriors`` gives it: the state joins the pending block, which is judged without being learnt
         (``learn=False``) until it is as long as ``block_size``, and then learnt (a row of ``observe_block`` depends
         only on the rows before it, so each state's posterior is the one the whole block gives it). The leading
-        block (nothing learnt yet) grows until the first state with enough data, which starts the next block."""
+        block (nothing learnt yet) grows until the first state with enough data, which starts the next block, or to
+        ``LEADING_BLOCK_MAX_TRIALS``."""
         leading = self.n == 0 and len(self._pending) >= self.block_size()
-        if leading and self._judgeable(np.array([*(t for _, t, _ in self._pending), int(target)]))[-1]:
-            self._judge_pending(learn=True)  # the trials before the first judgeable one: one block
+        if leading and (
+            len(self._pending) >= LEADING_BLOCK_MAX_TRIALS
+            or self._judgeable(np.array([*(t for _, t, _ in self._pending), int(target)]))[-1]
+        ):
+            self._judge_pending(learn=True)  # the trials before the first judgeable one (at most the cap): one block
         self._pending.append((np.asarray(x, dtype=np.float64), int(target), bool(success)))
         full = len(self._pending) >= self.block_size()
         if full and self.n == 0:  # the leading block ends only once a state in it can be judged
