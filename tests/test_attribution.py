@@ -407,6 +407,28 @@ def test_the_rank_is_chosen_by_held_out_likelihood() -> None:
     assert select_rank(Scatter.of(shared, np.ones(400), folds)) >= 1
 
 
+def test_every_ranks_held_out_score_is_the_dense_fits() -> None:
+    """``rank_scores`` scores all candidate ranks at once; each equals the held-out Gaussian log-likelihood of one
+    fold's scatter under the other fold's rank-q covariance built dense (``fit_covariance``), up to a constant."""
+    from app.analysis.attribution.model import Scatter, candidate_ranks, fit_covariance, rank_scores
+
+    rng = np.random.default_rng(7)
+    residuals = rng.normal(size=(300, 12)) + rng.normal(size=(300, 1)) * rng.uniform(0.5, 1.5, 12)
+    scatter = Scatter.of(residuals, rng.uniform(0.5, 1.0, 300), np.arange(300) % 2)
+    ranks = np.array(candidate_ranks(12))
+    for fold in (0, 1):
+        got = rank_scores(scatter, fold, ranks)
+        for q, value in zip(ranks, got, strict=True):
+            c = fit_covariance(scatter.scatter[1 - fold], float(scatter.weight[1 - fold]), int(q))
+            dense = c.scale[:, None] * (c.basis * (c.noise / (1.0 - c.shrink)) @ c.basis.T + c.noise * (
+                np.eye(12) - c.basis @ c.basis.T)) * c.scale[None, :]  # fmt: skip
+            expected = -0.5 * (
+                scatter.weight[fold] * np.linalg.slogdet(dense)[1]
+                + np.trace(np.linalg.solve(dense, scatter.scatter[fold]))
+            )
+            assert value == pytest.approx(expected, rel=1e-9)
+
+
 def simulated_session(n: int = 400, d: int = 10, *, seed: int = 0):
     """A session drawn from the mixture itself: two targets, 15% lapses (half toward the other target, half toward
     a third mean), a lapse fails, an engaged trial fails 20% of the time. (states, targets, success, lapse)."""
@@ -517,6 +539,9 @@ def test_the_two_sided_time_weighted_sums_are_the_brute_force_ones() -> None:
         values = rng.normal(size=(n, 3, 2))
         kernel = 0.9 ** np.abs(np.arange(n)[:, None] - np.arange(n)[None, :]) - np.eye(n)
         np.testing.assert_allclose(_two_sided(values, 0.9), np.einsum("ts,skd->tkd", kernel, values), atol=1e-12)
+        single = _two_sided(values.astype(np.float32), 0.9)  # the hindsight's (n, K, d) sums: single precision
+        assert single.dtype == np.float32
+        np.testing.assert_allclose(single, np.einsum("ts,skd->tkd", kernel, values), rtol=1e-4, atol=1e-5)
 
 
 def test_a_warm_started_covariance_update_is_the_eigendecomposition() -> None:
@@ -552,7 +577,27 @@ def test_the_causal_pass_in_blocks_is_the_trial_by_trial_fit() -> None:
     np.testing.assert_array_equal(np.concatenate([single[i].post for i in judged]), blocks.post[judged])
     np.testing.assert_array_equal([single[i].p_user[0] for i in judged], blocks.p_user[judged])
     np.testing.assert_array_equal([single[i].temperature[0] for i in judged], blocks.temperature[judged])
-    assert live.block_size() > 1  # the blocks were longer than one trial: the pending block was judged by copies
+    assert live.block_size() > 1  # the blocks were longer than one trial: the pending block was judged unlearnt
+    # the trials before the first judged one form one block: exactly the blocks of one there
+    first = judged[0]
+    assert blocks.enough[first] and not blocks.enough[:first].any() and first > 1
+    early = CausalMixture(tau=30.0, min_states=3, n_targets=2)
+    for i in range(first):
+        early.observe_block(states[i : i + 1], targets[i : i + 1], success[i : i + 1])
+    merged = CausalMixture(tau=30.0, min_states=3, n_targets=2)
+    merged.observe_block(states[:first], targets[:first], success[:first])
+    np.testing.assert_allclose(merged.sums, early.sums, rtol=1e-12)
+    np.testing.assert_allclose(merged.scatter.scatter, early.scatter.scatter, rtol=1e-10, atol=1e-12)
+    # live, the leading block stays pending (nothing learnt) until the first judgeable trial, then is learnt whole
+    leading = CausalMixture(tau=30.0, min_states=3, n_targets=2)
+    for i in range(first):
+        assert leading.observe(states[i], int(targets[i]), bool(success[i])) is None
+    assert leading.n == 0 and not leading.label_scores.any()
+    assert merged.block_size() == 1  # so the first judged trial is then a block of its own, learnt at once
+    merged.observe_block(states[first : first + 1], targets[first : first + 1], success[first : first + 1])
+    leading.observe(states[first], int(targets[first]), bool(success[first]))
+    assert leading.n == first + 1
+    np.testing.assert_array_equal(leading.sums, merged.sums)
 
 
 def test_the_temperature_is_the_one_that_best_predicts_the_labels() -> None:
@@ -566,3 +611,52 @@ def test_the_temperature_is_the_one_that_best_predicts_the_labels() -> None:
     for t, value in zip(TEMPERATURES, got[0], strict=True):
         l0, l1 = math.exp(-1.0 / t), math.exp(-3.0 / t)
         assert value == pytest.approx(math.log((0.8 * l0 + 0.1 * l1) / (0.9 * l0 + 0.9 * l1)), rel=1e-9)
+
+
+def test_the_causal_temperature_is_chosen_by_the_earlier_successes_labels_only() -> None:
+    """The causal pass scores the labels once per session (``CausalMixture.temperatures``); each trial's temperature
+    is the best by the label scores of the judged successes before it, each under the rates it was judged with:
+    recomputed here trial by trial from the pass's own log-likelihoods and ``label_scores``."""
+    from app.analysis.attribution.fits import TEMPERATURES, CausalMixture, label_scores
+
+    states, targets, success, _ = simulated_session(300, seed=8)
+    live = CausalMixture(tau=30.0, min_states=3, n_targets=2)
+    parts, at = [], 0
+    while at < len(states):
+        stop = min(len(states), at + live.block_size())
+        parts.append(live.observe_block(states[at:stop], targets[at:stop], success[at:stop]))
+        at = stop
+    _, log_likelihood, _, enough, rate_rows = (np.concatenate(p) for p in zip(*parts, strict=True))
+    got = live.temperatures(log_likelihood, targets, success, enough, rate_rows)
+    total = np.zeros(len(TEMPERATURES))
+    for i in range(len(states)):
+        assert got[i] == TEMPERATURES[total.argmax()]
+        if enough[i] and success[i]:
+            eps, omega, rho = rate_rows[i]
+            rates = (np.array([0.0, eps]), float(omega), float(rho))
+            total += label_scores(log_likelihood[i : i + 1], targets[i : i + 1], success[i : i + 1], rates)[0]
+    assert enough.sum() > 250
+
+
+def test_a_long_leading_block_is_capped_live_and_in_batch_alike() -> None:
+    """A session whose first half is of one target has no judgeable trial until the second target has enough
+    states: the leading block stops at ``LEADING_BLOCK_MAX_TRIALS`` in both paths (bounded work per trial, also for a
+    single-target session that never has enough data), and the live posteriors still equal the batch ones."""
+    from app.analysis.attribution.fits import LEADING_BLOCK_MAX_TRIALS, CausalMixture, causal_posteriors
+
+    states, targets, success, _ = simulated_session(700, seed=4)
+    order = np.argsort(targets != 0, kind="stable")  # target 0's trials first, then target 1's
+    states, targets, success = states[order], targets[order], success[order]
+    assert (targets[: LEADING_BLOCK_MAX_TRIALS + 1] == 0).all()
+    blocks = causal_posteriors(states, targets, success, tau=30.0, min_states=3, n_targets=2)
+    live = CausalMixture(tau=30.0, min_states=3, n_targets=2)
+    longest = 0
+    single = []
+    for i in range(len(states)):
+        single.append(live.observe(states[i], int(targets[i]), bool(success[i])))
+        longest = max(longest, len(live._pending))
+    assert longest <= LEADING_BLOCK_MAX_TRIALS
+    judged = [i for i in range(len(states)) if single[i] is not None]
+    assert judged and [bool(blocks.enough[i]) for i in range(len(states))] == [r is not None for r in single]
+    np.testing.assert_array_equal([single[i].p_user[0] for i in judged], blocks.p_user[judged])
+    np.testing.assert_array_equal([single[i].temperature[0] for i in judged], blocks.temperature[judged])
