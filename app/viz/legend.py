@@ -20,8 +20,10 @@ from app.viz.series import guide_line
 
 COLUMN = 9.0
 """Legend units between the columns."""
-CHAR = 0.3
-"""A label character's width in legend units at the default layout."""
+CHAR = 0.25
+"""A label character's mean width in legend units at the default layout (the Legend view about 550 px wide at
+1920x1080): measured on the real viewer's screenshots, where 0.3 moved a label's start about 0.6 px right per
+character, so that longer texts started visibly right of shorter ones."""
 LABEL_DROP = 0.42
 """Rerun draws a point's label just below it: the label's point sits this far (in rows) above its swatch, so that
 text and swatch share a line."""

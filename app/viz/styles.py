@@ -10,7 +10,7 @@ of middle lightness so that it reads on the viewer's dark and light themes alike
 Marker styles follow the paper's Fig. 3 (red stars = missed A trials, green dots = missed B trials) and extend it:
 states of successful trials are outlined discs in their target's colour; with more than two targets every miss is
 a cross in its target's colour; a ring outside a failure's marker, with a
-glyph, says whom its causal attribution blames (lime U = the user, magenta D = the decoder, grey ? =
+glyph, says whom its causal attribution blames (lime U = the user, magenta D = the decoder, light grey ? =
 undetermined: ``VERDICTS``); a black centre dot marks a ground-truth lapse; the current trial is a black-and-white
 ring.
 """
@@ -55,8 +55,10 @@ viewer's dark theme and, outlined, on the report's white)."""
 DECODER: RGB = (255, 0, 255)
 """A failure the attribution blames on the decoder: a magenta ring and a "D" glyph (no target is magenta; the glyph
 tells it from reddish purple where colour vision does not)."""
-UNCERTAIN: RGB = (110, 110, 110)
-"""A failure whose attribution is undetermined: a dark grey ring and a "?" glyph."""
+UNCERTAIN: RGB = (215, 215, 215)
+"""A failure whose attribution is undetermined: a light grey ring and a "?" glyph. Light, not dark: a dark grey
+(110) ring and glyph all but vanished on the dark theme's planes and label chips; 215 stays clear of the 8th
+target's grey (153) and, over the ring's dark outline, reads on a light background too."""
 OUTLINE: RGB = (15, 15, 15)
 """Outline of the state discs and of the current-trial ring (reads on every target colour and on the images)."""
 STATE_OUTLINE: RGB = (235, 235, 235)
@@ -220,9 +222,7 @@ class VerdictStyle:
 VERDICTS: dict[str, VerdictStyle] = {
     "user": VerdictStyle("user", USER, GLYPHS["user"], "failed: the user's (not separable)"),
     "decoder": VerdictStyle("decoder", DECODER, GLYPHS["decoder"], "failed: the decoder's"),
-    "undetermined": VerdictStyle(
-        "undetermined", UNCERTAIN, GLYPHS["undetermined"], "failed: undetermined (p_user near 0.5, or too few states)"
-    ),
+    "undetermined": VerdictStyle("undetermined", UNCERTAIN, GLYPHS["undetermined"], "failed: undetermined"),
 }
 """The one mapping from an attribution verdict to its drawing (the recording's planes, its legend and guide)."""
 
