@@ -259,11 +259,12 @@ def _states_fill(m: PlaneMarks, k: int) -> Any:
     )
 
 
-def _ages_alpha(m: PlaneMarks, chosen: np.ndarray) -> np.ndarray:
-    """Opacity of the chosen states' failure marks: opaque for the last ``FADE_AFTER_TRIALS``, fading before."""
+def _ages_alpha(m: PlaneMarks, chosen: np.ndarray, *, floor: int = FADE_FLOOR) -> np.ndarray:
+    """Opacity of the chosen states' failure marks: opaque for the last ``FADE_AFTER_TRIALS``, fading before down
+    to ``floor``."""
     age = len(m.pixels) - 1 - chosen
-    fade = 255.0 - (age - FADE_AFTER_TRIALS).clip(0) * (255.0 - FADE_FLOOR) / max(FADE_AFTER_TRIALS, 1)
-    return fade.clip(FADE_FLOOR, 255).astype(np.uint8)
+    fade = 255.0 - (age - FADE_AFTER_TRIALS).clip(0) * (255.0 - floor) / max(FADE_AFTER_TRIALS, 1)
+    return fade.clip(floor, 255).astype(np.uint8)
 
 
 def _missed_a(m: PlaneMarks, k: int) -> Any:
@@ -317,14 +318,19 @@ _RING_RADIUS = 3.4
 
 def _attribution_rings(m: PlaneMarks, k: int) -> Any:
     chosen, drawn = _judged(m)
+    # Rings fade out entirely (the failure's own cross stays, faded): at 400-800 trials and 150-250 failures, rings
+    # kept at the crosses' floor covered the 8-target policy plane with a lime and magenta haze. Who failed over
+    # the whole session is the "Failures so far" series.
+    alpha = _ages_alpha(m, chosen, floor=0)
+    keep = alpha > 0
+    chosen, drawn, alpha = chosen[keep], [d for d, kept in zip(drawn, keep, strict=True) if kept], alpha[keep, None]
     rings = m.pixels[chosen][:, None, :] + styles.RING[None] * _RING_RADIUS * m.plane.u
-    alpha = _ages_alpha(m, chosen)[:, None]
     color = np.array([d.color for d in drawn], dtype=np.uint8).reshape(-1, 3)
     outline = np.broadcast_to(np.asarray(styles.OUTLINE, dtype=np.uint8), color.shape)
     return rr.LineStrips2D(
         np.concatenate([rings, rings]).reshape(-1, len(styles.RING), 2),
         colors=np.concatenate([np.concatenate([outline, alpha], 1), np.concatenate([color, alpha], 1)]),
-        radii=[-2.2] * len(drawn) + [-1.1] * len(drawn),
+        radii=[-1.7] * len(drawn) + [-0.85] * len(drawn),
         draw_order=3.15,  # above every failure's own mark; the successful states (3.2) above it, never buried
     )
 
@@ -406,6 +412,10 @@ def _swatch_lapse(at: np.ndarray, ctx: LegendContext) -> list[Any]:
     ]
 
 
+def _swatch_heldout(at: np.ndarray, ctx: LegendContext) -> Any:
+    return rr.Boxes2D(centers=at, half_sizes=[[0.3, 0.3]] * len(at), colors=[styles.LABEL], radii=[-1.2])
+
+
 def _swatch_current(at: np.ndarray, ctx: LegendContext) -> Any:
     ring = at[0] + styles.RING * 0.3
     return rr.LineStrips2D([ring, ring], colors=[styles.OUTLINE, styles.HIGHLIGHT], radii=[-2.5, -1.2])
@@ -425,7 +435,7 @@ def _missed_text(ctx: LegendContext) -> str:
             "trials (the paper's red stars and green dots)"
         )
     return (
-        "**crosses** in a target's colour are its missed trials, outlined; crosses (and rings) older than "
+        "**crosses** in a target's colour are its missed trials, outlined; crosses older than "
         f"{FADE_AFTER_TRIALS} trials fade, and the successful states are drawn above them, so that neither buries "
         "the other"
     )
@@ -439,9 +449,10 @@ def _guide_states(ctx: LegendContext) -> str:
 def _guide_rings(ctx: LegendContext) -> str:
     parts = ", ".join(f"{styles.verdict_style(w).glyph} = {styles.verdict_style(w).meaning}" for w in _VERDICT_ORDER)
     return (
-        "A **ring outside a failure's marker and its glyph**, drawn above every failure's mark (the states of "
-        "successful trials above them), say whom the causal "
-        f"attribution (data up to that trial) blames: {parts}. Their colours (lime, magenta, dark grey) are no "
+        "On the policy view, a **ring outside a failure's marker and its glyph**, drawn above every failure's mark "
+        f"(the states of successful trials above them; rings older than {FADE_AFTER_TRIALS} trials fade out over "
+        f"the next {FADE_AFTER_TRIALS}), say whom the causal "
+        f"attribution (data up to that trial) blames: {parts}. Their colours (lime, magenta, light grey) are no "
         f"target's; the glyphs are on the last {GLYPHS_SHOWN} failures; {UNDETERMINED_RULE}."
     )
 
@@ -485,6 +496,8 @@ PLANE_LAYERS: tuple[Layer, ...] = (
         "all",
         None,  # logged by the epochs recording at each epoch's end (``app.viz.epochs``), not per frame
         guide="**Hollow squares** in a target's colour are the held-out trials' states (never learned from).",
+        legend=lambda ctx: ("held-out trial (hollow square)",),
+        swatch=_swatch_heldout,
         when=lambda ctx: ctx.held_out,
     ),
     Layer("axes/values", "all", _axis_values),
@@ -531,13 +544,13 @@ PLANE_LAYERS: tuple[Layer, ...] = (
     ),
     Layer(
         "attribution/rings",
-        "all",
+        "policy",
         _attribution_rings,
         guide=_guide_rings,
         legend=lambda ctx: tuple(f"{styles.verdict_style(w).meaning}" for w in _VERDICT_ORDER),
         swatch=_swatch_rings,
     ),
-    Layer("attribution/glyphs", "all", _attribution_glyphs),
+    Layer("attribution/glyphs", "policy", _attribution_glyphs),
     Layer(
         "lapses",
         "all",
@@ -623,4 +636,5 @@ def log_colorbar(rec: rr.RecordingStream, root: str, plane: Plane) -> None:
 def plane_bounds(grid_size: int) -> tuple[list[float], list[float]]:
     """The x and y ranges of a plane view: the image with room for its axes, title and colour bar."""
     u = grid_size / 128.0
-    return [-16.0 * u, grid_size + 24.0 * u], [-21.0 * u, grid_size + 22.0 * u]
+    # Below: x's name (at +12) is a label of fixed point size; in a 2x2 or 4x2 grid of Q views +22 cut it in half.
+    return [-16.0 * u, grid_size + 24.0 * u], [-21.0 * u, grid_size + 28.0 * u]
