@@ -278,6 +278,7 @@ class SessionRecorder:
             )
         self.rec.set_time(TRIAL, sequence=trial)
         self.rec.log("summary", rr.TextDocument(markdown, media_type=rr.MediaType.MARKDOWN))
+        self._data.log()  # the data view up to the last trial (it is otherwise redrawn every few trials)
 
     def _log_events_and_arm(self, record: TrialRecord, *, motion_stride: int) -> None:
         rec = self.rec

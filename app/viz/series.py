@@ -263,13 +263,19 @@ SERIES_ROWS: tuple[SeriesRow, ...] = (
         "failures",
         _line(styles.USER, "failures: the user's"),
         _attr(lambda a: a.user_failures),
-        guide="failures so far called the user's and the decoder's",
+        guide="failures so far called the user's, the decoder's and undetermined (the three add up to the failures)",
     ),
     SeriesRow(
         "attribution/failures/decoder",
         "failures",
         _line(styles.DECODER, "failures: the decoder's"),
         _attr(lambda a: a.decoder_failures),
+    ),
+    SeriesRow(
+        "attribution/failures/undetermined",
+        "failures",
+        _line(styles.UNCERTAIN, "failures: undetermined"),
+        _attr(lambda a: a.undetermined_failures),
     ),
     SeriesRow(
         "attribution/performance/separability",
