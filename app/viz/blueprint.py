@@ -39,9 +39,14 @@ def plane_views(
     *,
     grid_size: int,
     title: str = "",
+    tall: bool = False,
 ) -> Any:
     """The Fig. 3 views of one plane root: every action's Q view in a grid (one shared colour scale), the policy
-    larger beside them. Their contents come from the layer table (``app.viz.layers``)."""
+    larger beside them. Their contents come from the layer table (``app.viz.layers``).
+
+    ``tall``: the views fill an area taller than wide (the epochs recording's first tab), where a 4 x 2 grid of 5-8
+    Q views made each view three times taller than wide and its map 130 px wide; there the grid is 2 x 4.
+    """
     x_range, y_range = plane_bounds(grid_size)
     bounds = rrb.VisualBounds2D(x_range=x_range, y_range=y_range)
     axes = AXIS_NAMES.get(ctx.projection, AXIS_NAMES["pca"])
@@ -63,11 +68,12 @@ def plane_views(
     n = len(q_views)
     if n > MAX_GRID_ACTIONS:
         return rrb.Horizontal(policy, rrb.Tabs(*q_views), column_shares=[1, 1])
-    columns = _grid_columns(n)
+    columns = min(_grid_columns(n), 2) if tall else _grid_columns(n)
     rows = -(-n // columns)
     grid = rrb.Grid(*q_views, grid_columns=columns)
-    # The policy as tall as the grid and about 1.4 times a Q view's width.
-    return rrb.Horizontal(grid, policy, column_shares=[columns, 1.4 * rows if rows > 1 else 1.3])
+    # The policy as tall as the grid and about 1.4 times a Q view's width (in a tall area: 1.3 times the grid's).
+    policy_share = 1.3 * columns if tall else 1.4 * rows if rows > 1 else 1.3
+    return rrb.Horizontal(grid, policy, column_shares=[columns, policy_share])
 
 
 def _series_view(ctx: LegendContext, key: str) -> Any:

@@ -30,7 +30,7 @@ from app.analysis.projection import AnalysisFrame
 from app.viz import styles
 from app.viz.blueprint import build_blueprint, plane_views
 from app.viz.layers import LegendContext, Plane
-from app.viz.palette import MEAN_COLOR, line_color
+from app.viz.palette import MEAN_COLOR, RANGE_COLOR, line_color
 from app.viz.paths import TRIAL
 from app.viz.recording import SessionRecorder
 
@@ -48,7 +48,7 @@ SPLIT_TITLES = {"train": "Success per epoch: training trials", "test": "Success 
 def _curve_view(split: str) -> rrb.TimeSeriesView:
     """A split's success per epoch: y fixed to [0, 1] (a rate; automatic ranges made 0.97-1.00 look like a fall)."""
     return rrb.TimeSeriesView(
-        name=f"{SPLIT_TITLES[split]} (a line per run; grey: mean, min, max over runs)",
+        name=f"{SPLIT_TITLES[split]} (a line per run; grey: the mean over runs, dark grey: min and max)",
         origin=f"epochs/success/{split}",
         axis_y=rrb.ScalarAxis(range=(0.0, 1.05), zoom_lock=True),
         plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=True),  # rising curves leave it free
@@ -73,7 +73,9 @@ def epoch_blueprint(
     )
     first = rrb.Horizontal(
         rrb.Vertical(_curve_view("train"), test, rrb.TextDocumentView(name="About", origin="description")),
-        plane_views("projection", _context(action_names, projection, held_out=held_out), grid_size=grid_size),
+        plane_views(
+            "projection", _context(action_names, projection, held_out=held_out), grid_size=grid_size, tall=True
+        ),
         column_shares=[2, 3],
         name="Learning curves and Fig. 3 per epoch",
     )
@@ -109,7 +111,7 @@ class EpochRecorder:
             for split in SPLITS:
                 self._style(f"epochs/success/{split}/mean", MEAN_COLOR, "mean over runs", 3.0)
                 for stat in ("min", "max"):
-                    self._style(f"epochs/success/{split}/{stat}", MEAN_COLOR, f"{stat} over runs", 1.0)
+                    self._style(f"epochs/success/{split}/{stat}", RANGE_COLOR, f"{stat} over runs", 1.0)
 
     def _style(self, path: str, color: tuple[int, ...], name: str, width: float) -> None:
         if path not in self._styled:
@@ -156,7 +158,9 @@ class EpochRecorder:
             HELDOUT,
             rr.Boxes2D(
                 centers=pixels,
-                half_sizes=np.full((len(pixels), 2), 6.0 * plane.u),  # the archetype's count: one per box
+                # Just outside a state's disc: 6 grid pixels (at 128) made squares as large as a target's cluster,
+                # which buried the 8-target policy plane. The sizes' count is the archetype's: one per box.
+                half_sizes=np.full((len(pixels), 2), 3.0 * plane.u),
                 class_ids=np.array([t.target for t in end.test_trials]) + 1,
                 radii=[0.8 * plane.u],
                 draw_order=3.5,

@@ -8,7 +8,7 @@ mean over runs) are drawn in ``MEAN_COLOR``, a middle grey that reads on both ba
 
 from __future__ import annotations
 
-__all__ = ["LINE_COLORS", "MEAN_COLOR", "line_color", "matplotlib_color"]
+__all__ = ["LINE_COLORS", "MEAN_COLOR", "RANGE_COLOR", "line_color", "matplotlib_color"]
 
 RGB = tuple[int, int, int]
 
@@ -24,7 +24,10 @@ LINE_COLORS: tuple[RGB, ...] = (
 """Okabe-Ito minus black, in the order lines get them."""
 
 MEAN_COLOR: RGB = (128, 128, 128)
-"""A mean over lines (and its min / max): grey, contrast about 4:1 on white and 5:1 on black."""
+"""A mean over lines: grey, contrast about 4:1 on white and 5:1 on black."""
+RANGE_COLOR: RGB = (85, 85, 85)
+"""The min and max over runs, thin and darker than the mean, so that the three grey swatches of a plot legend are
+told apart (in one grey they read as three copies of one line)."""
 
 
 def line_color(k: int) -> RGB:
