@@ -28,7 +28,7 @@ from app.runs.sources import ScenarioSource
 from app.viz import styles
 from app.viz.blueprint import build_blueprint
 from app.viz.data import DataView
-from app.viz.layers import LegendContext, layers_for
+from app.viz.layers import LegendContext, layers_for, view_contents
 from app.viz.paths import COLLISION_MESHES
 from app.viz.recorder import rerun_binary
 from app.viz.recording import SessionRecorder, policy_classes, scenario_events, verdicts_of
@@ -149,6 +149,17 @@ def test_the_recording_holds_the_views_and_the_metrics(recorded) -> None:
     users = rrd_series(rrd, "/attribution/failures/user")
     assert users[n] == [[float(sum(r["attribution_causal"] == "user" for r in rows))]]
     assert sorted(rrd_series(rrd, "/summary")) == [n]
+    # The three "who failed" series add up to the failures at every trial (undetermined ones are not left out).
+    kinds = ("user", "decoder", "undetermined")
+    counts = {kind: rrd_series(rrd, f"/attribution/failures/{kind}") for kind in kinds}
+    for k in counts["user"]:
+        failed = sum(r["success"] != "1" for r in rows[:k])
+        assert sum(counts[kind][k][0][0] for kind in kinds) == failed, k
+    undetermined = sum(r["attribution_causal"] == "undetermined" for r in rows)
+    assert counts["undetermined"][n] == [[float(undetermined)]]
+    # The data view reaches the last trial (it is redrawn every few trials, and at the end).
+    (buffer,) = dict(rows_on(rrd, "/data/rates/image", "trial", "DepthImage:buffer"))[n]
+    assert np.frombuffer(bytes(buffer), dtype=np.float32).size == n * 14  # 14 units x every trial
 
 
 def test_rrd_verify_accepts_the_recording(recorded) -> None:
@@ -417,6 +428,19 @@ def test_the_legend_and_the_guide_are_made_from_the_layer_table(recorded, eight_
         )
 
 
+def test_who_failed_is_drawn_on_the_policy_view_and_the_held_out_trials_have_a_legend_row() -> None:
+    names = tuple(f"deg{45 * k:03d}" for k in range(8))
+    ctx = LegendContext(names, names, styles.target_colors(names), held_out=True)
+    policy = view_contents("projection", ctx, view="policy")
+    q_views = [view_contents("projection", ctx, view="q", action=k) for k in range(8)]
+    for path in ("attribution/rings", "attribution/glyphs"):
+        # In a 2x2 or 4x2 grid of small Q maps the rings buried the maps: the policy carries who failed.
+        assert f"+ projection/{path}/**" in policy and not any(f"+ projection/{path}/**" in q for q in q_views)
+    assert all("+ projection/failures/missed/**" in q for q in q_views)
+    texts = [text for layer in layers_for(ctx) if layer.legend is not None for text in layer.legend(ctx)]
+    assert "held-out trial (hollow square)" in texts and "failed: undetermined" in texts
+
+
 def test_adding_a_view_is_one_row_of_the_layer_table(tmp_path, monkeypatch) -> None:
     import app.viz.layers as layers
 
@@ -495,6 +519,11 @@ def test_verdicts_come_from_the_snapshot_and_are_drawn_in_colours_no_target_uses
     assert okabe_ito <= set(eight) and len(set(eight)) == 8
     drawn = {v.color for v in styles.VERDICTS.values()}
     assert len(drawn) == 3 and not drawn & set(eight)
+    # Not only different: far from every target colour (the undetermined dark grey 110 sat 43 levels from the
+    # eighth target's grey 153 and all but vanished on the dark theme).
+    distance = min(float(np.abs(np.subtract(v, t)).max()) for v in drawn for t in eight)
+    assert distance >= 60, distance
+    assert min(styles.UNCERTAIN) >= 200  # light: it reads on the dark planes and label chips
     assert [v.glyph for v in styles.VERDICTS.values()] == ["U", "D", "?"]
     assert [styles.verdict_color(w) for w in ("user", "decoder", "undetermined")] == [
         styles.USER,
