@@ -52,7 +52,9 @@ def _color(name: str) -> tuple[int, int, int]:
 
 
 def build_compare_blueprint(comparison: Comparison) -> rrb.Blueprint:
-    """A column per decoder (its Q views and policy), the overlaid Fig. 2 series and the summary below."""
+    """Each decoder's Q views and policy (two decoders a row beyond two, so that each view is about square: four
+    decoders one above the other made 12 views of 1920 x 150 px, maps of 90 px whose axis names and ticks overlapped),
+    the overlaid Fig. 2 series and the summary below."""
     ctx = _context(comparison)
     grid = int(next((f.policy.shape[1] for run in comparison.runs for f in run.frames.values() if f.ready), 128))
     columns = [
@@ -61,7 +63,7 @@ def build_compare_blueprint(comparison: Comparison) -> rrb.Blueprint:
     ]
     return rrb.Blueprint(
         rrb.Vertical(
-            rrb.Vertical(*columns) if len(columns) > 1 else columns[0],
+            rrb.Grid(*columns, grid_columns=2) if len(columns) > 2 else rrb.Vertical(*columns),
             rrb.Horizontal(
                 _series_blueprint(comparison),
                 rrb.Tabs(

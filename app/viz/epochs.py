@@ -158,11 +158,11 @@ class EpochRecorder:
             HELDOUT,
             rr.Boxes2D(
                 centers=pixels,
-                # Just outside a state's disc: 6 grid pixels (at 128) made squares as large as a target's cluster,
+                # Just outside a state's disc, thin: 6 grid pixels (at 128) made squares as large as a cluster,
                 # which buried the 8-target policy plane. The sizes' count is the archetype's: one per box.
-                half_sizes=np.full((len(pixels), 2), 3.0 * plane.u),
+                half_sizes=np.full((len(pixels), 2), 2.2 * plane.u),
                 class_ids=np.array([t.target for t in end.test_trials]) + 1,
-                radii=[0.8 * plane.u],
+                radii=[-1.0],
                 draw_order=3.5,
                 show_labels=False,
             ),

@@ -240,7 +240,8 @@ def _title(m: PlaneMarks, k: int) -> Any:
     if agreement is None:
         return rr.Clear(recursive=False)
     text = f"agreement {agreement:.2f}"
-    return _label_points([[m.plane.gx / 2.0, -16.0 * m.plane.u]], [text], styles.HIGHLIGHT)
+    # Above y's name (at -7) by more than a label's height in a small view (compare's 2 x 6 grid: at -16 they touched).
+    return _label_points([[m.plane.gx / 2.0, -20.0 * m.plane.u]], [text], styles.HIGHLIGHT)
 
 
 def _state_radius(m: PlaneMarks) -> float:
@@ -637,4 +638,4 @@ def plane_bounds(grid_size: int) -> tuple[list[float], list[float]]:
     """The x and y ranges of a plane view: the image with room for its axes, title and colour bar."""
     u = grid_size / 128.0
     # Below: x's name (at +12) is a label of fixed point size; in a 2x2 or 4x2 grid of Q views +22 cut it in half.
-    return [-16.0 * u, grid_size + 24.0 * u], [-21.0 * u, grid_size + 28.0 * u]
+    return [-16.0 * u, grid_size + 24.0 * u], [-25.0 * u, grid_size + 28.0 * u]
