@@ -3,7 +3,8 @@
 The native viewer runs headless (``rerun.experimental.ViewerClient``, Vulkan on the CPU through lavapipe): each
 recording (a run with 2 and with 8 targets, a replay, an epochs replay with and without held-out trials, a
 comparison, a study, a live session) is opened in one viewer shared by the module, shot at 1920x1080 at its last
-trial, and every view's own error reports are asserted empty. The web viewer is opened in headless Chromium driven
+trial, and every view's own error reports are asserted empty; every tab of a run is made active in turn
+(through the blueprint's ``active_tab``) and shot too. The web viewer is opened in headless Chromium driven
 over its DevTools protocol, with ``prefers-color-scheme`` emulated light and dark, and the URL ``--serve`` prints
 (its theme pinned to dark): the page must hold the app's full-size canvas, not an error text, and the shot must
 show the dark theme's background in both browsers.
@@ -14,6 +15,7 @@ reason, where Vulkan or Chromium is missing (``.ci/run`` installs both).
 
 from __future__ import annotations
 
+import copy
 import os
 import subprocess
 import time
@@ -176,6 +178,47 @@ def test_the_real_viewer_opens_every_kind_of_recording_without_view_errors(kind,
     assert reports == []
     assert len(state.views) >= min_views, [v.name for v in state.views]
     assert_picture(shot)
+
+
+@pytest.mark.slow
+@needs_viewer
+def test_every_tab_of_a_run_shows_without_view_errors(recordings, viewer) -> None:
+    """Each tab of each Tabs container (Summary, About, Q readout, Events, the series tabs) made active in turn, by
+    writing the container's ``active_tab`` into the recording's blueprint, and shot: the tabs behind the first are
+    looked at too."""
+    path, timeline, at, _, own_view = recordings["run2"]
+    viewer.close("all")
+    viewer.open(str(path.resolve()))
+    viewer.run_command("recording.reset_blueprint_to_default")
+    deadline = time.monotonic() + 60
+    state = viewer.get_state()
+    while time.monotonic() < deadline and (state.loading or not any(own_view in v.name for v in state.views)):
+        time.sleep(0.5)
+        state = viewer.get_state()
+    viewer.set_time(timeline, sequence=at, play_state="paused")
+    names = {str(v.view_id): v.name for v in state.views}
+    blueprint = viewer.get_blueprint().blueprint
+    tabs = {
+        container: parts["ContainerBlueprint"]["contents"]
+        for container, parts in blueprint.items()
+        if parts.get("ContainerBlueprint", {}).get("container_kind") == "Tabs"
+    }
+    shown, reports = [], []
+    ARTIFACTS.mkdir(exist_ok=True)
+    for container, children in tabs.items():
+        for child in children:
+            changed = copy.deepcopy(blueprint)
+            changed[container]["ContainerBlueprint"]["active_tab"] = child
+            viewer.set_blueprint(changed, of="recording")
+            time.sleep(2.0)
+            name = names.get(child.rsplit("/", 1)[-1], child)
+            shot = ARTIFACTS / f"viewer-tab-{''.join(c if c.isalnum() else '_' for c in name)[:40]}.png"
+            viewer.save_screenshot(str(shot))
+            assert_picture(shot)
+            shown.append(name)
+            reports += [(name, v.name, r.summary) for v in viewer.get_state().views for r in v.reports]
+    assert {"Summary", "About", "Q readout", "Events"} <= set(shown), shown
+    assert reports == []
 
 
 def _web_viewer(rrd: Path):

@@ -84,7 +84,7 @@ def _series_view(ctx: LegendContext, key: str) -> Any:
         origin="/",
         contents=view_paths(ctx, key),
         axis_y=axis,
-        plot_legend=rrb.PlotLegend(corner=view.legend_corner, visible=True),
+        plot_legend=rrb.PlotLegend(corner=view.legend_corner, visible=view.legend_visible),
     )
 
 

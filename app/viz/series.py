@@ -65,13 +65,18 @@ class SeriesView:
     """A fixed y range (rates in [0, 1], the success index in +-1), None: automatic."""
     legend_corner: str = "LeftTop"
     """Where its plot legend sits: the corner its data leaves most free."""
+    legend_visible: bool = True
+    """False where the lines are the targets' colours of the Legend view: a plot legend of 8 actions was cut after
+    3 rows in the view's height and covered the lines."""
 
 
 SERIES_VIEWS: dict[str, SeriesView] = {
     "success": SeriesView("Success (y: +1 / -1) and success rate (y: 0-1) by trial", (-1.3, 1.3), "RightBottom"),
     "td_error": SeriesView("TD error (y) by trial", None, "LeftBottom"),
     "q": SeriesView("Q of the decoded state (y) by trial", None, "LeftBottom"),
-    "q_all": SeriesView("Q of the decoded state per action (y) by trial", None, "LeftBottom"),
+    "q_all": SeriesView(
+        "Q of the decoded state per action (y) by trial; colours: the targets' (Legend)", None, legend_visible=False
+    ),
     "performance": SeriesView("Separability, decoder success (y: 0-1) by trial", (0.0, 1.05), "RightBottom"),
     "failures": SeriesView("Failures so far (y: count) by who failed, by trial"),
     "agreement": SeriesView("Agreement of the policy plane (y: 0-1) by trial", (0.0, 1.05), "RightBottom"),
