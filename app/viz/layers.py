@@ -357,16 +357,20 @@ def _lapses(m: PlaneMarks, k: int) -> Any:
     return rr.Points2D(m.pixels[lapsed], radii=[-styles.LAPSE.size_points], colors=[styles.OUTLINE], draw_order=3.5)
 
 
+_CURRENT_RADIUS = 6.0
+"""The selected trial's ring radius in grid pixels at a 128 grid."""
+
+
 def _current(m: PlaneMarks, k: int) -> Any:
-    ring = m.pixels[-1] + styles.RING * 6.0 * m.plane.u
-    return rr.LineStrips2D(
-        [ring, ring],
-        colors=[styles.OUTLINE, styles.HIGHLIGHT],
-        radii=[-2.4, -1.1],
-        labels=["", f"trial {m.trial}"],
-        show_labels=True,
-        draw_order=4.0,
-    )
+    ring = m.pixels[-1] + styles.RING * _CURRENT_RADIUS * m.plane.u
+    return rr.LineStrips2D([ring, ring], colors=[styles.OUTLINE, styles.HIGHLIGHT], radii=[-2.4, -1.1], draw_order=4.0)
+
+
+def _current_label(m: PlaneMarks, k: int) -> Any:
+    # Below the ring, on the policy view only: in a grid of 4-8 small Q maps the same label, 8 times over, covered
+    # the states around the selected one.
+    at = m.pixels[-1] + np.array([0.0, _CURRENT_RADIUS * m.plane.u])
+    return rr.Points2D([at], radii=[0.0], labels=[f"trial {m.trial}"], show_labels=True, colors=[styles.HIGHLIGHT])
 
 
 # ------------------------------------------------------------------ legend swatches
@@ -564,10 +568,11 @@ PLANE_LAYERS: tuple[Layer, ...] = (
         "current",
         "all",
         _current,
-        guide="The **black-and-white ring** is the selected trial.",
+        guide="The **black-and-white ring** is the selected trial (its number below it on the policy view).",
         legend=lambda ctx: ("selected trial (ring)",),
         swatch=_swatch_current,
     ),
+    Layer("labels/current", "policy", _current_label),
     Layer(
         "status",
         "all",
