@@ -68,6 +68,15 @@ __all__ = [
 _VERDICT_COLORS = {word: styles.hex_color(styles.verdict_color(word)) for word in GLYPHS}
 _FAILED = tuple(GLYPHS)  # the verdicts of a failure: user, decoder, undetermined
 _OUTLINE = [patheffects.withStroke(linewidth=2.0, foreground="white")]  # labels stay legible on any Q colour
+_DARK_OUTLINE = [patheffects.withStroke(linewidth=2.0, foreground="0.15")]
+
+
+def _glyph_outline(word: str) -> list[Any]:
+    """A glyph's stroke: white under a dark or middle colour, dark under a light one (the undetermined grey, light
+    so that it reads on the viewer's dark theme, vanished on white with a white stroke)."""
+    return _DARK_OUTLINE if min(styles.verdict_color(word)) >= 200 else _OUTLINE
+
+
 _PROJECTION_NAMES = {"pca": "PCA", "kernel_pca": "kernel PCA", "lda": "LDA"}
 FIGURE3_NEEDS_SESSION = (
     "Figure 3 not drawn: a metrics table holds no states and no decoder; "
@@ -273,7 +282,14 @@ def figure2(series: TrialSeries, *, title: str | None = None) -> Figure:
             chosen = failed & (np.asarray(series.attribution) == word)
             if chosen.any():
                 ax_success.scatter(
-                    t[chosen], index[chosen], s=26, color=_VERDICT_COLORS[word], zorder=3, label=f"failed: {word}"
+                    t[chosen],
+                    index[chosen],
+                    s=26,
+                    color=_VERDICT_COLORS[word],
+                    zorder=3,
+                    label=f"failed: {word}",
+                    edgecolors="0.2",
+                    linewidths=0.5,  # the light undetermined grey reads on white
                 )
     else:
         ax_success.scatter(t[failed], index[failed], s=22, color="#c00000", zorder=3, label="failed")
@@ -342,7 +358,7 @@ def _draw_states(
             if word in GLYPHS:
                 ax.annotate(
                     GLYPHS[word], points[i], xytext=(4, 4), textcoords="offset points", fontsize=7,
-                    fontweight="bold", color=_VERDICT_COLORS[word], zorder=5, path_effects=_OUTLINE,
+                    fontweight="bold", color=_VERDICT_COLORS[word], zorder=5, path_effects=_glyph_outline(word),
                     gid=f"verdict-trial-{first_trial + int(i)}",
                 )  # fmt: skip
 
@@ -453,7 +469,8 @@ def figure3(
         or f"Fig. 3 at trial {frame.trial} ({_PROJECTION_NAMES[frame.projection]}): {frame.n_states} states, "
         + (f"{frame.n_centers} centres, h = {frame.kernel_size:.3g}, " if frame.n_centers is not None else "")
         + f"plane holds {variance:.0%} of the {kind}variance{separates}"
-        + ("; U / D / ? = failure attributed to the user / the decoder / undetermined" if attribution else ""),
+        # On a line of its own: on one line the title ran out of the figure at both ends (3 views, 15 inches).
+        + ("\nU / D / ? = failure attributed to the user / the decoder / undetermined" if attribution else ""),
         fontsize=10,
     )
     if attribution:
