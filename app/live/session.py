@@ -44,9 +44,9 @@ from app.live.observer import ObserverProcess
 from app.recordings.session import one_line
 from app.runs.describe import decoder_description
 from app.runs.options import RunOptions
+from app.runs.pipeline import session_blueprint
 from app.runs.plan import OutputPlan, plan_outputs
 from app.runs.signals import StopOnSignal
-from app.viz.blueprint import build_blueprint
 from app.viz.recorder import Stream
 from decoder import Decoder
 
@@ -190,7 +190,7 @@ def plan_recording(config: LiveConfig, options: RunOptions, labels: tuple[str, .
         options=dataclasses.replace(options, frame_every=options.frame_every or 1),
         n_trials=config.trials or 1,
         n_actions=len(labels),
-        blueprint=lambda: build_blueprint(labels, arm=False),
+        blueprint=lambda: session_blueprint(labels, arm=False, options=options),
         atomic=False,
     )
 

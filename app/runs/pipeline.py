@@ -160,11 +160,15 @@ def run_recorded(source: Source, *, options: RunOptions, extra: Iterable[Observe
 
 
 def _blueprint(source: Source, options: RunOptions) -> object:
+    return session_blueprint(source.action_names, arm=source.arm, options=options)
+
+
+def session_blueprint(action_names: Sequence[str], *, arm: bool, options: RunOptions) -> object:
+    """The recording's layout for a session with these actions, on the options' projection and grid (run, replay
+    and live alike: a live session's planes are laid out for its own grid size)."""
     from app.viz.blueprint import build_blueprint  # Rerun: only when something is recorded
 
-    return build_blueprint(
-        source.action_names, arm=source.arm, projection=options.projection, grid_size=options.grid_size
-    )
+    return build_blueprint(action_names, arm=arm, projection=options.projection, grid_size=options.grid_size)
 
 
 def _say_outputs(plan: OutputPlan, options: RunOptions, session: Session, errors: list[str]) -> None:

@@ -240,7 +240,8 @@ def _title(m: PlaneMarks, k: int) -> Any:
     if agreement is None:
         return rr.Clear(recursive=False)
     text = f"agreement {agreement:.2f}"
-    return _label_points([[m.plane.gx / 2.0, -16.0 * m.plane.u]], [text], styles.HIGHLIGHT)
+    # Above y's name (at -7) by more than a label's height in a small view (compare's 2 x 6 grid: at -16 they touched).
+    return _label_points([[m.plane.gx / 2.0, -20.0 * m.plane.u]], [text], styles.HIGHLIGHT)
 
 
 def _state_radius(m: PlaneMarks) -> float:
@@ -259,11 +260,12 @@ def _states_fill(m: PlaneMarks, k: int) -> Any:
     )
 
 
-def _ages_alpha(m: PlaneMarks, chosen: np.ndarray) -> np.ndarray:
-    """Opacity of the chosen states' failure marks: opaque for the last ``FADE_AFTER_TRIALS``, fading before."""
+def _ages_alpha(m: PlaneMarks, chosen: np.ndarray, *, floor: int = FADE_FLOOR) -> np.ndarray:
+    """Opacity of the chosen states' failure marks: opaque for the last ``FADE_AFTER_TRIALS``, fading before down
+    to ``floor``."""
     age = len(m.pixels) - 1 - chosen
-    fade = 255.0 - (age - FADE_AFTER_TRIALS).clip(0) * (255.0 - FADE_FLOOR) / max(FADE_AFTER_TRIALS, 1)
-    return fade.clip(FADE_FLOOR, 255).astype(np.uint8)
+    fade = 255.0 - (age - FADE_AFTER_TRIALS).clip(0) * (255.0 - floor) / max(FADE_AFTER_TRIALS, 1)
+    return fade.clip(floor, 255).astype(np.uint8)
 
 
 def _missed_a(m: PlaneMarks, k: int) -> Any:
@@ -317,14 +319,19 @@ _RING_RADIUS = 3.4
 
 def _attribution_rings(m: PlaneMarks, k: int) -> Any:
     chosen, drawn = _judged(m)
+    # Rings fade out entirely (the failure's own cross stays, faded): at 400-800 trials and 150-250 failures, rings
+    # kept at the crosses' floor covered the 8-target policy plane with a lime and magenta haze. Who failed over
+    # the whole session is the "Failures so far" series.
+    alpha = _ages_alpha(m, chosen, floor=0)
+    keep = alpha > 0
+    chosen, drawn, alpha = chosen[keep], [d for d, kept in zip(drawn, keep, strict=True) if kept], alpha[keep, None]
     rings = m.pixels[chosen][:, None, :] + styles.RING[None] * _RING_RADIUS * m.plane.u
-    alpha = _ages_alpha(m, chosen)[:, None]
     color = np.array([d.color for d in drawn], dtype=np.uint8).reshape(-1, 3)
     outline = np.broadcast_to(np.asarray(styles.OUTLINE, dtype=np.uint8), color.shape)
     return rr.LineStrips2D(
         np.concatenate([rings, rings]).reshape(-1, len(styles.RING), 2),
         colors=np.concatenate([np.concatenate([outline, alpha], 1), np.concatenate([color, alpha], 1)]),
-        radii=[-2.2] * len(drawn) + [-1.1] * len(drawn),
+        radii=[-1.7] * len(drawn) + [-0.85] * len(drawn),
         draw_order=3.15,  # above every failure's own mark; the successful states (3.2) above it, never buried
     )
 
@@ -350,16 +357,20 @@ def _lapses(m: PlaneMarks, k: int) -> Any:
     return rr.Points2D(m.pixels[lapsed], radii=[-styles.LAPSE.size_points], colors=[styles.OUTLINE], draw_order=3.5)
 
 
+_CURRENT_RADIUS = 6.0
+"""The selected trial's ring radius in grid pixels at a 128 grid."""
+
+
 def _current(m: PlaneMarks, k: int) -> Any:
-    ring = m.pixels[-1] + styles.RING * 6.0 * m.plane.u
-    return rr.LineStrips2D(
-        [ring, ring],
-        colors=[styles.OUTLINE, styles.HIGHLIGHT],
-        radii=[-2.4, -1.1],
-        labels=["", f"trial {m.trial}"],
-        show_labels=True,
-        draw_order=4.0,
-    )
+    ring = m.pixels[-1] + styles.RING * _CURRENT_RADIUS * m.plane.u
+    return rr.LineStrips2D([ring, ring], colors=[styles.OUTLINE, styles.HIGHLIGHT], radii=[-2.4, -1.1], draw_order=4.0)
+
+
+def _current_label(m: PlaneMarks, k: int) -> Any:
+    # Below the ring, on the policy view only: in a grid of 4-8 small Q maps the same label, 8 times over, covered
+    # the states around the selected one.
+    at = m.pixels[-1] + np.array([0.0, _CURRENT_RADIUS * m.plane.u])
+    return rr.Points2D([at], radii=[0.0], labels=[f"trial {m.trial}"], show_labels=True, colors=[styles.HIGHLIGHT])
 
 
 # ------------------------------------------------------------------ legend swatches
@@ -406,6 +417,10 @@ def _swatch_lapse(at: np.ndarray, ctx: LegendContext) -> list[Any]:
     ]
 
 
+def _swatch_heldout(at: np.ndarray, ctx: LegendContext) -> Any:
+    return rr.Boxes2D(centers=at, half_sizes=[[0.3, 0.3]] * len(at), colors=[styles.LABEL], radii=[-1.2])
+
+
 def _swatch_current(at: np.ndarray, ctx: LegendContext) -> Any:
     ring = at[0] + styles.RING * 0.3
     return rr.LineStrips2D([ring, ring], colors=[styles.OUTLINE, styles.HIGHLIGHT], radii=[-2.5, -1.2])
@@ -425,7 +440,7 @@ def _missed_text(ctx: LegendContext) -> str:
             "trials (the paper's red stars and green dots)"
         )
     return (
-        "**crosses** in a target's colour are its missed trials, outlined; crosses (and rings) older than "
+        "**crosses** in a target's colour are its missed trials, outlined; crosses older than "
         f"{FADE_AFTER_TRIALS} trials fade, and the successful states are drawn above them, so that neither buries "
         "the other"
     )
@@ -439,9 +454,10 @@ def _guide_states(ctx: LegendContext) -> str:
 def _guide_rings(ctx: LegendContext) -> str:
     parts = ", ".join(f"{styles.verdict_style(w).glyph} = {styles.verdict_style(w).meaning}" for w in _VERDICT_ORDER)
     return (
-        "A **ring outside a failure's marker and its glyph**, drawn above every failure's mark (the states of "
-        "successful trials above them), say whom the causal "
-        f"attribution (data up to that trial) blames: {parts}. Their colours (lime, magenta, dark grey) are no "
+        "On the policy view, a **ring outside a failure's marker and its glyph**, drawn above every failure's mark "
+        f"(the states of successful trials above them; rings older than {FADE_AFTER_TRIALS} trials fade out over "
+        f"the next {FADE_AFTER_TRIALS}), say whom the causal "
+        f"attribution (data up to that trial) blames: {parts}. Their colours (lime, magenta, light grey) are no "
         f"target's; the glyphs are on the last {GLYPHS_SHOWN} failures; {UNDETERMINED_RULE}."
     )
 
@@ -502,6 +518,8 @@ PLANE_LAYERS: tuple[Layer, ...] = (
         "all",
         None,  # logged by the epochs recording at each epoch's end (``app.viz.epochs``), not per frame
         guide="**Hollow squares** in a target's colour are the held-out trials' states (never learned from).",
+        legend=lambda ctx: ("held-out trial (hollow square)",),
+        swatch=_swatch_heldout,
         when=lambda ctx: ctx.held_out,
     ),
     Layer(
@@ -531,13 +549,13 @@ PLANE_LAYERS: tuple[Layer, ...] = (
     ),
     Layer(
         "attribution/rings",
-        "all",
+        "policy",
         _attribution_rings,
         guide=_guide_rings,
         legend=lambda ctx: tuple(f"{styles.verdict_style(w).meaning}" for w in _VERDICT_ORDER),
         swatch=_swatch_rings,
     ),
-    Layer("attribution/glyphs", "all", _attribution_glyphs),
+    Layer("attribution/glyphs", "policy", _attribution_glyphs),
     Layer(
         "lapses",
         "all",
@@ -550,10 +568,11 @@ PLANE_LAYERS: tuple[Layer, ...] = (
         "current",
         "all",
         _current,
-        guide="The **black-and-white ring** is the selected trial.",
+        guide="The **black-and-white ring** is the selected trial (its number below it on the policy view).",
         legend=lambda ctx: ("selected trial (ring)",),
         swatch=_swatch_current,
     ),
+    Layer("labels/current", "policy", _current_label),
     Layer(
         "status",
         "all",
@@ -623,4 +642,5 @@ def log_colorbar(rec: rr.RecordingStream, root: str, plane: Plane) -> None:
 def plane_bounds(grid_size: int) -> tuple[list[float], list[float]]:
     """The x and y ranges of a plane view: the image with room for its axes, title and colour bar."""
     u = grid_size / 128.0
-    return [-16.0 * u, grid_size + 24.0 * u], [-21.0 * u, grid_size + 22.0 * u]
+    # Below: x's name (at +12) is a label of fixed point size; in a 2x2 or 4x2 grid of Q views +22 cut it in half.
+    return [-16.0 * u, grid_size + 24.0 * u], [-25.0 * u, grid_size + 28.0 * u]
