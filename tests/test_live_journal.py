@@ -91,8 +91,10 @@ def _kill_once(zygote: subprocess.Popen, folder: Path, k: int, delay: float) -> 
     if delay < 0:
         time.sleep(-delay)
     else:
-        deadline = time.monotonic() + 60
-        while not any(line.startswith("streaming") for line in lines) and time.monotonic() < deadline:
+        # From the session's first decided trial on (its journal says so), however long a loaded machine took to
+        # find the streams: the kill lands while trials are being decided.
+        deadline, journal = time.monotonic() + 60, journal_path(nwb)
+        while time.monotonic() < deadline and not (journal.exists() and '"decided"' in journal.read_text()):
             time.sleep(0.01)
         assert any(line.startswith("streaming") for line in lines), (folder / f"s{k}.log").read_text()
         time.sleep(delay)
