@@ -149,7 +149,8 @@ class Result(_Recorded):
     trials: pd.DataFrame
     """One row per trial: the columns of ``rlbmi run --metrics`` (``app.experiment.table``)."""
     summary: dict[str, Any]
-    """Trials, successes, success rate, failures per cause (hindsight), trials to 80% success, the command's line."""
+    """Trials, successes, success rate, failures per cause (hindsight), trials to criterion (``CRITERION``), the
+    command's line."""
     curves: pd.DataFrame | None = None
     """A multi-epoch replay's ``run, epoch, split, success, n`` (``--summary``); None for a single pass."""
     stop_signal: int | None = None
@@ -163,7 +164,7 @@ class ComparisonResult(_Recorded):
     trials: pd.DataFrame
     """Every decoder's per-trial table, a ``decoder`` column first."""
     summary: pd.DataFrame
-    """One row per decoder: the command's summary table (success, failures per cause, trials to 80%)."""
+    """One row per decoder: the command's summary table (success, failures per cause, trials to criterion)."""
     handling: str
     """How the decoders were put on the same trials (one sentence)."""
 
@@ -232,7 +233,7 @@ def _read_table(path: Path, leading: Mapping[str, str] | None = None) -> pd.Data
 
 def _table_summary(trials: pd.DataFrame) -> dict[str, Any]:
     """The summary of a per-trial table: the comparison's numbers (``app.experiment.compare.SummaryRow``)."""
-    from app.experiment.compare import trials_to_success
+    from app.experiment.compare import CRITERION
 
     success = [bool(v) for v in trials["success"]]
     n = len(success)
@@ -243,7 +244,8 @@ def _table_summary(trials: pd.DataFrame) -> dict[str, Any]:
         "success_rate": sum(success) / n if n else float("nan"),
         "user_failures": int((who == "user").sum()),
         "decoder_failures": int((who == "decoder").sum()),
-        "trials_to_80": trials_to_success(success),
+        "undetermined_failures": int((who == "undetermined").sum()),
+        "trials_to_criterion": CRITERION.first_trial(success),
     }
 
 

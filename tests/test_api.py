@@ -72,9 +72,17 @@ def test_run_is_the_command_bit_for_bit(tmp_path: Path) -> None:
     _rrd_equal(saved, tmp_path / "cli.rrd")
     assert result.summary["trials"] == 25
     assert result.summary["successes"] == int(result.trials["success"].sum())
+    words = list(result.trials["attribution"].dropna())
+    assert [result.summary[f"{w}_failures"] for w in ("user", "decoder", "undetermined")] == [
+        words.count(w) for w in ("user", "decoder", "undetermined")
+    ]
+    success = [bool(v) for v in result.trials["success"]]
+    running = [sum(success[max(0, t - 20) : t]) / 20 for t in range(1, 26)]  # the criterion worked by hand
+    reached = [t for t in range(20, 26) if running[t - 1] >= 0.8]
+    assert result.summary["trials_to_criterion"] == (reached[0] if reached else None)
     who = api.attribute(result)
     assert who.summary["failures"] == 25 - result.summary["successes"]
-    assert set(who.trials["attribution"].dropna()) <= {"user", "decoder"}
+    assert set(who.trials["attribution"].dropna()) <= {"user", "decoder", "undetermined"}
 
 
 def test_replay_over_epochs_is_the_command(tmp_path: Path) -> None:
