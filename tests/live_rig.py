@@ -8,11 +8,13 @@ subprocesses they start). Import this module before anything that loads pylsl.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +34,7 @@ from app.live.lsl import local_clock, marker_outlet, neural_outlet, resolve
 from app.live.session import LiveConfig, LiveSession, run_live
 from app.runs.options import RunOptions
 
-__all__ = ["Collector", "LiveThread", "Rig", "pylsl"]
+__all__ = ["Collector", "LiveThread", "Rig", "pylsl", "scenario_session"]
 
 
 class Collector:
@@ -78,6 +80,38 @@ class LiveThread(threading.Thread):
             raise self.error
         assert self.result is not None
         return self.result
+
+
+@contextlib.contextmanager
+def scenario_session(
+    options: RunOptions, *, speed: float, scenario: str = "paper-exp2", seed: int = 0
+) -> Iterator[tuple[LiveThread, threading.Thread]]:
+    """A live session (in a thread) decoding ``scenario``'s simulated subject, streamed over LSL by a rig thread at
+    ``speed`` times real time: yields (the session, the rig) once both run; on exit the rig is stopped, then the
+    session, which is finished (``live.result``; an error of the session is raised)."""
+    from app.experiment.scenarios import get_scenario
+    from app.live.stream import ScenarioSubject, StreamConfig, run_stream
+
+    tag = uuid.uuid4().hex[:8]
+    stream = StreamConfig(neural=f"neural-{tag}", markers=f"markers-{tag}", actions=f"actions-{tag}", speed=speed)
+    live = LiveThread(LiveConfig(neural=stream.neural, markers=stream.markers, actions_out=stream.actions), options)
+    stop = threading.Event()
+    rig = threading.Thread(
+        target=run_stream,
+        args=(ScenarioSubject(get_scenario(scenario), seed), stream),
+        kwargs={"stop": stop, "log": lambda _: None},
+        daemon=True,
+    )
+    try:
+        live.start()
+        live.log.wait_for("waiting for the LSL streams")
+        rig.start()
+        yield live, rig
+    finally:
+        stop.set()
+        rig.join(30)
+        live.stop.set()
+        live.finish()
 
 
 class Rig:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import rrd_verify
-from live_rig import LiveThread, Rig  # first: it names LSLAPICFG before pylsl loads
+from live_rig import LiveThread, Rig, scenario_session  # first: it names LSLAPICFG before pylsl loads
 
 from app.experiment.loop import run_session
 from app.experiment.replay import replay_session
@@ -461,40 +461,26 @@ def test_the_real_viewer_shows_a_live_session_as_it_runs(tmp_path, monkeypatch) 
     from app.viz.recorder import rerun_binary
 
     monkeypatch.setenv("PATH", os.pathsep.join([str(Path(rerun_binary()).parent), os.environ.get("PATH", "")]))
-    tag = uuid.uuid4().hex[:8]
-    stream = StreamConfig(neural=f"neural-{tag}", markers=f"markers-{tag}", actions=f"actions-{tag}", speed=10.0)
     port = _free_port()
     viewer = ViewerClient.spawn(headless=True, port=port, hide_welcome_screen=True)
     metrics = tmp_path / "live.csv"
     options = RunOptions(connect=f"rerun+http://127.0.0.1:{port}/proxy", metrics=metrics, grid_size=64)
-    live = LiveThread(LiveConfig(neural=stream.neural, markers=stream.markers, actions_out=stream.actions), options)
-    stop = threading.Event()
-    rig = threading.Thread(
-        target=run_stream,
-        args=(ScenarioSubject(get_scenario("paper-exp2"), 0), stream),
-        kwargs={"stop": stop, "log": lambda _: None},
-        daemon=True,
-    )
     try:
-        live.start()
-        live.log.wait_for("waiting for the LSL streams")
-        rig.start()
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and (not metrics.exists() or len(_rows(metrics)) < 20):
-            time.sleep(0.2)
-        assert len(_rows(metrics)) >= 20
-        time.sleep(3.0)  # the viewer draws what has come so far; the session goes on
-        (ROOT / "artifacts").mkdir(exist_ok=True)
-        shot = ROOT / "artifacts" / "viewer-live-session.png"
-        viewer.save_screenshot(str(shot))
-        state = viewer.get_state()
-        reports = [(v, r.summary) for v in state.views for r in v.reports]
-        assert live.is_alive() and rig.is_alive(), "the session should still be running at the screenshot"
+        with scenario_session(options, speed=10.0) as (live, rig):
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and (not metrics.exists() or len(_rows(metrics)) < 20):
+                time.sleep(0.2)
+            assert len(_rows(metrics)) >= 20
+            time.sleep(3.0)  # the viewer draws what has come so far; the session goes on
+            (ROOT / "artifacts").mkdir(exist_ok=True)
+            shot = ROOT / "artifacts" / "viewer-live-session.png"
+            viewer.save_screenshot(str(shot))
+            state = viewer.get_state()
+            reports = [(v, r.summary) for v in state.views for r in v.reports]
+            assert live.is_alive() and rig.is_alive(), "the session should still be running at the screenshot"
+        result = live.result  # finished as the block ended
+        assert result is not None
     finally:
-        stop.set()
-        rig.join(30)
-        live.stop.set()
-        result = live.finish()
         viewer.quit()
     assert reports == []
     assert len(state.views) >= 6

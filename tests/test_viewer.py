@@ -19,7 +19,6 @@ import copy
 import os
 import subprocess
 import time
-import uuid
 from pathlib import Path
 
 import matplotlib.image
@@ -27,12 +26,9 @@ import numpy as np
 import pytest
 from browser import CANVAS_PROBE, Browser, chromium_binary
 from conftest import free_port, read_table, vulkan_available, write_eight_target_npz
-from live_rig import LiveThread  # first: it names LSLAPICFG before pylsl loads
+from live_rig import scenario_session  # first: it names LSLAPICFG before pylsl loads
 
 from app.cli.main import main
-from app.experiment.scenarios import get_scenario
-from app.live.session import LiveConfig
-from app.live.stream import ScenarioSubject, StreamConfig, run_stream
 from app.runs.options import RunOptions
 from app.study.summary import LearningCurve
 from app.viz.recorder import rerun_binary, web_viewer_url
@@ -56,33 +52,13 @@ def _run(*args: str | Path) -> None:
 
 def _live(path: Path) -> None:
     """A live session over LSL (paper-exp2's subject streamed at 20x), saved as it runs, ended after 12 trials."""
-    import threading
-
-    tag = uuid.uuid4().hex[:8]
-    stream = StreamConfig(neural=f"neural-{tag}", markers=f"markers-{tag}", actions=f"actions-{tag}", speed=20.0)
     metrics = path.with_suffix(".csv")
     options = RunOptions(save=path, metrics=metrics, grid_size=24, headless=True)
-    live = LiveThread(LiveConfig(neural=stream.neural, markers=stream.markers, actions_out=stream.actions), options)
-    stop = threading.Event()
-    rig = threading.Thread(
-        target=run_stream,
-        args=(ScenarioSubject(get_scenario("paper-exp2"), 0), stream),
-        kwargs={"stop": stop, "log": lambda _: None},
-        daemon=True,
-    )
-    try:
-        live.start()
-        live.log.wait_for("waiting for the LSL streams")
-        rig.start()
+    with scenario_session(options, speed=20.0):
         deadline = time.monotonic() + 120  # the table grows a row per trial as the session runs
         while time.monotonic() < deadline and (not metrics.exists() or len(read_table(metrics)) < 12):
             time.sleep(0.2)
         assert len(read_table(metrics)) >= 12
-    finally:
-        stop.set()
-        rig.join(30)
-        live.stop.set()
-        live.finish()
 
 
 def _study(path: Path) -> None:

@@ -128,14 +128,8 @@ def attribute_failures(
     ``states`` (n, d), ``targets`` (n,) assigned target indices, ``success`` (n,) bools, ``trials`` (n,) trial
     numbers (default 1..n). Hindsight: the references of trial t are all other trials; causal: trials before t.
     """
-    _check_method(method)
-    kwargs = {"min_states_per_target": min_states_per_target, "time_constant_trials": time_constant_trials}
-    if method == "reference":
-        return reference.attribute_failures(states, targets, success, form=form, trials=trials, **kwargs)
-    x, y, ok, form, numbers = reference._session_inputs(states, targets, success, form, trials)
-    min_states = reference._check_min_states(min_states_per_target)
-    tau = reference._check_positive("time_constant_trials", time_constant_trials)
-    return mixture_forms(x, y, ok, numbers, forms=(form,), tau=tau, min_states=min_states)[form]
+    settings = {"min_states_per_target": min_states_per_target, "time_constant_trials": time_constant_trials}
+    return _attribute(states, targets, success, (form,), trials=trials, method=method, **settings)[form]
 
 
 def attribute_forms(
@@ -150,17 +144,41 @@ def attribute_forms(
 ) -> dict[str, list[TrialAttribution]]:
     """Both forms' attributions of every failed trial ({form: list in trial order}), as ``attribute_failures``
     gives each; the mixture's one causal pass serves the causal form and starts the hindsight EM."""
+    settings = {"min_states_per_target": min_states_per_target, "time_constant_trials": time_constant_trials}
+    return _attribute(states, targets, success, FORMS, trials=trials, method=method, **settings)
+
+
+def _attribute(
+    states: Any,
+    targets: Any,
+    success: Any,
+    forms: tuple[str, ...],
+    *,
+    trials: Any,
+    min_states_per_target: int,
+    time_constant_trials: float,
+    method: str,
+) -> dict[str, list[TrialAttribution]]:
+    """``forms``' attributions by ``method`` (``forms``: one form, or ``FORMS``), the inputs checked once
+    (``reference._session_inputs``)."""
     _check_method(method)
-    kwargs = {"min_states_per_target": min_states_per_target, "time_constant_trials": time_constant_trials}
     if method == "reference":
         return {
-            form: reference.attribute_failures(states, targets, success, form=form, trials=trials, **kwargs)
-            for form in FORMS
+            form: reference.attribute_failures(
+                states,
+                targets,
+                success,
+                form=form,
+                trials=trials,
+                min_states_per_target=min_states_per_target,
+                time_constant_trials=time_constant_trials,
+            )
+            for form in forms
         }
-    x, y, ok, _, numbers = reference._session_inputs(states, targets, success, "hindsight", trials)
+    x, y, ok, _, numbers = reference._session_inputs(states, targets, success, forms[0], trials)
     min_states = reference._check_min_states(min_states_per_target)
     tau = reference._check_positive("time_constant_trials", time_constant_trials)
-    return mixture_forms(x, y, ok, numbers, forms=FORMS, tau=tau, min_states=min_states)
+    return mixture_forms(x, y, ok, numbers, forms=forms, tau=tau, min_states=min_states)
 
 
 def attribute_session(
