@@ -30,8 +30,8 @@ from app.experiment.epochs import (
 )
 from app.experiment.replay import replay_session
 from app.recordings.examples import synthetic_recording, write_example_nwb
-from app.viz.palette import line_color
 from app.viz.recorder import rerun_binary
+from app.viz.styles import line_color
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "artifacts"
 

@@ -39,7 +39,6 @@ from app.experiment.verdicts import UNDETERMINED_RULE, verdict_words
 from app.viz import styles
 from app.viz.blueprint import plane_views
 from app.viz.layers import LegendContext, Plane, PlaneMarks, Verdicts, log_colorbar, log_plane, plane_agreement, q_range
-from app.viz.palette import MEAN_COLOR
 from app.viz.paths import TRIAL, part
 from app.viz.recorder import Stream
 from app.viz.report import figure3, save_figure
@@ -176,7 +175,7 @@ def log_comparison(rec: rr.RecordingStream, comparison: Comparison) -> None:
             )
     rec.log(
         "series/running_success/criterion",
-        rr.SeriesLines(colors=[MEAN_COLOR], names=["criterion"], widths=[1.0]),
+        rr.SeriesLines(colors=[styles.MEAN_COLOR], names=["criterion"], widths=[1.0]),
         static=True,
     )
     ctx = _context(comparison)
@@ -262,7 +261,7 @@ def figure2_overlay(comparison: Comparison) -> Figure:
         records = run.session.trials
         trials = np.array([r.trial for r in records])
         success = np.array([r.success for r in records], dtype=np.float64)
-        color = np.array(_color(run.name)) / 255.0
+        color = styles.hex_color(_color(run.name))
         reached = run.summary().trials_to_criterion
         label = f"{run.label}: {'not reached' if reached is None else f'trial {reached}'}"
         ax_rate.plot(trials, run.running_success(), color=color, label=label)

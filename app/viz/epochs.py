@@ -6,7 +6,7 @@ Timelines: ``trial`` (the drawn run's learning step, continuous over the runs wh
 Entities beside those of ``app.viz.recording`` (which draws the trials frame by frame):
 
 - ``epochs/success/<split>/run_<r>``: success per epoch of run r, ``split`` = train or test (Fig. 2 per epoch),
-  run r in ``app.viz.palette.line_color(r - 1)`` in both splits;
+  run r in ``app.viz.styles.line_color(r - 1)`` in both splits;
 - ``epochs/success/<split>/mean``, ``.../min``, ``.../max``: over the runs, logged at the end on ``epoch``, grey;
 - ``epochs/note/<split>``: why a split's panel is empty (no held-out trials in this replay);
 - ``projection/states/heldout``: the epoch's held-out trials on the plane, hollow squares by target (decoded after
@@ -30,7 +30,6 @@ from app.analysis.projection import AnalysisFrame
 from app.viz import styles
 from app.viz.blueprint import build_blueprint, plane_views
 from app.viz.layers import LegendContext, Plane
-from app.viz.palette import MEAN_COLOR, RANGE_COLOR, line_color
 from app.viz.paths import TRIAL
 from app.viz.recording import SessionRecorder
 
@@ -109,9 +108,9 @@ class EpochRecorder:
             if not held_out:  # the test panel of ``epoch_blueprint(held_out=False)`` says why it is empty
                 rec.log("epochs/note/test", rr.TextDocument(NO_HELDOUT, media_type=rr.MediaType.MARKDOWN), static=True)
             for split in SPLITS:
-                self._style(f"epochs/success/{split}/mean", MEAN_COLOR, "mean over runs", 3.0)
+                self._style(f"epochs/success/{split}/mean", styles.MEAN_COLOR, "mean over runs", 3.0)
                 for stat in ("min", "max"):
-                    self._style(f"epochs/success/{split}/{stat}", RANGE_COLOR, f"{stat} over runs", 1.0)
+                    self._style(f"epochs/success/{split}/{stat}", styles.RANGE_COLOR, f"{stat} over runs", 1.0)
 
     def _style(self, path: str, color: tuple[int, ...], name: str, width: float) -> None:
         if path not in self._styled:
@@ -138,7 +137,7 @@ class EpochRecorder:
         self._times(run=end.run, epoch=end.epoch, trial=end.trial + offset)
         for score in end.scores:
             path = f"epochs/success/{score.split}/run_{end.run}"
-            self._style(path, line_color(end.run - 1), f"run {end.run}", 2.0)
+            self._style(path, styles.line_color(end.run - 1), f"run {end.run}", 2.0)
             if not np.isnan(score.success):
                 self.rec.log(path, rr.Scalars(score.success))
 

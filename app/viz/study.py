@@ -7,7 +7,7 @@
   three series named after the condition: its mean, and its interval's low and high as thin lines) and the
   summary table as a document (every column of ``rlbmi study show``).
 
-Condition k of a source has ``app.viz.palette.line_color(k)`` in every figure and in the recording, so the
+Condition k of a source has ``app.viz.styles.line_color(k)`` in every figure and in the recording, so the
 recording's legend reads like the PNGs'.
 
 Every file is written under a temporary name and renamed (``app.experiment.outputs``), so a reader never sees
@@ -29,7 +29,7 @@ from matplotlib.figure import Figure
 from app.experiment.outputs import atomic_path
 from app.study.spec import StudySpec, format_value
 from app.study.summary import ConditionSummary, LearningCurve
-from app.viz.palette import line_color, matplotlib_color
+from app.viz import styles
 
 TRIAL_TIMELINE = "trial"
 FIGURES_DIR = "figures"
@@ -53,11 +53,11 @@ def _sources(summaries: Sequence[ConditionSummary | LearningCurve]) -> list[str]
 
 def condition_colors(spec: StudySpec) -> dict[str, tuple[int, int, int]]:
     """Condition label -> its colour: condition k of the spec gets ``line_color(k)`` (the PNGs and the recording)."""
-    return {condition.label: line_color(k) for k, condition in enumerate(spec.conditions)}
+    return {condition.label: styles.line_color(k) for k, condition in enumerate(spec.conditions)}
 
 
 def _color_of(colors: dict[str, tuple[int, int, int]], condition: str) -> tuple[int, int, int]:
-    return colors.get(condition, line_color(len(colors)))
+    return colors.get(condition, styles.line_color(len(colors)))
 
 
 def success_figure(summaries: Sequence[ConditionSummary], colors: dict[str, tuple[int, int, int]]) -> Figure:
@@ -72,7 +72,7 @@ def success_figure(summaries: Sequence[ConditionSummary], colors: dict[str, tupl
             [[s.success_rate - s.success_low for s in mine], [s.success_high - s.success_rate for s in mine]]
         )
         for k, summary in enumerate(mine):  # each condition in its own colour, as in the curves and the recording
-            color = matplotlib_color(_color_of(colors, summary.condition))
+            color = styles.hex_color(_color_of(colors, summary.condition))
             ax.errorbar(x[k], mean[k], yerr=np.nan_to_num(err[:, k : k + 1]), fmt="o", capsize=4, color=color)
         ax.set_xticks(x, [s.condition for s in mine], rotation=30, ha="right", fontsize=8)
         ax.set_ylim(0, 1.02)
@@ -89,7 +89,7 @@ def curves_figure(curves: Sequence[LearningCurve], colors: dict[str, tuple[int, 
     for row, source in enumerate(sources):
         ax = fig.add_subplot(len(sources), 1, row + 1)
         for curve in (c for c in curves if c.source == source):
-            color = matplotlib_color(_color_of(colors, curve.condition))
+            color = styles.hex_color(_color_of(colors, curve.condition))
             ax.plot(curve.trials, curve.mean, label=curve.condition, linewidth=1.5, color=color)
             ax.fill_between(curve.trials, curve.low, curve.high, color=color, alpha=0.15, linewidth=0)
         ax.set_ylim(0, 1.02)
@@ -157,9 +157,9 @@ def write_recording(
 ) -> Path | None:
     """The learning curves on the ``trial`` timeline, one entity per condition, and the summary document
     (None, nothing written, where ``RERUN=off`` disables recording). ``colors``: ``condition_colors`` of the spec
-    (the PNGs' colours); by default condition k of the curves gets ``line_color(k)``."""
+    (the PNGs' colours); by default condition k of the curves gets ``styles.line_color(k)``."""
     sources = _sources(curves)
-    colors = colors or {c: line_color(k) for k, c in enumerate(dict.fromkeys(c.condition for c in curves))}
+    colors = colors or {c: styles.line_color(k) for k, c in enumerate(dict.fromkeys(c.condition for c in curves))}
     curve_views = [
         rrb.TimeSeriesView(
             origin=f"curves/{rr.escape_entity_path_part(_source_name(s))}",

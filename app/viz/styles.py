@@ -30,16 +30,26 @@ from app.experiment.verdicts import GLYPHS
 RGB = tuple[int, int, int]
 RGBA = tuple[int, int, int, int]
 
-RED: RGB = (213, 94, 0)
+# Okabe & Ito's colour-blind-safe palette (https://jfly.uni-koeln.de/color/), by name: the targets' colours and the
+# lines of runs and conditions are drawn from it, here only.
+ORANGE: RGB = (230, 159, 0)
+SKY_BLUE: RGB = (86, 180, 233)
+BLUISH_GREEN: RGB = (0, 158, 115)
+YELLOW: RGB = (240, 228, 66)
+BLUE: RGB = (0, 114, 178)
+VERMILLION: RGB = (213, 94, 0)
+REDDISH_PURPLE: RGB = (204, 121, 167)
+
+RED: RGB = VERMILLION
 """Target A, left: the red LED (Okabe-Ito vermillion)."""
-GREEN: RGB = (0, 158, 115)
+GREEN: RGB = BLUISH_GREEN
 """Target B, right: the green LED (Okabe-Ito bluish green)."""
 _OTHERS: tuple[RGB, ...] = (
-    (86, 180, 233),  # sky blue
-    (230, 159, 0),  # orange
-    (0, 114, 178),  # blue
-    (204, 121, 167),  # reddish purple
-    (240, 228, 66),  # yellow
+    SKY_BLUE,
+    ORANGE,
+    BLUE,
+    REDDISH_PURPLE,
+    YELLOW,
     (153, 153, 153),  # grey (Okabe-Ito's black, which vanishes on the dark theme, as grey 60%)
 )
 """Colours of targets beyond A and B, in order (center-out: counter-clockwise from the right, skipping left): with
@@ -47,6 +57,22 @@ red and green, the 8 colours of Okabe & Ito's colour-blind-safe palette (https:/
 replaced by grey. Beyond 8 targets, evenly spread hues follow."""
 
 _DIRECTION_COLOR = {"left": RED, "right": GREEN}
+
+LINE_COLORS: tuple[RGB, ...] = (ORANGE, SKY_BLUE, BLUISH_GREEN, VERMILLION, REDDISH_PURPLE, BLUE, YELLOW)
+"""Lines that stand for runs or conditions (epochs' runs, a study's conditions), in the recordings and the PNGs
+alike: Okabe-Ito without its black (invisible on the dark theme), yellow last (the weakest on white)."""
+MEAN_COLOR: RGB = (128, 128, 128)
+"""A statistic over those lines (a mean over runs): grey, contrast about 4:1 on white and 5:1 on black."""
+RANGE_COLOR: RGB = (85, 85, 85)
+"""The min and max over runs, thin and darker than the mean, so that the three grey swatches of a plot legend are
+told apart (in one grey they read as three copies of one line)."""
+
+
+def line_color(k: int) -> RGB:
+    """The colour of line k (from 0); the palette repeats past its seven colours."""
+    return LINE_COLORS[k % len(LINE_COLORS)]
+
+
 _DEGREES = re.compile(r"^deg(\d{3})$")
 
 USER: RGB = (160, 240, 0)
@@ -89,15 +115,15 @@ RECORDED_OUTCOME: RGB = (150, 150, 150)
 TD_ERROR: RGB = (110, 110, 230)
 KERNEL_SIZE: RGB = (165, 95, 215)
 DICTIONARY_SIZE: RGB = (190, 130, 50)
-SEPARABILITY: RGB = (230, 159, 0)
+SEPARABILITY: RGB = ORANGE
 """The subject's separability series (orange)."""
-DECODER_SUCCESS: RGB = (86, 180, 233)
+DECODER_SUCCESS: RGB = SKY_BLUE
 """The decoder's success on the trials not blamed on the user (sky blue)."""
-MOVING: RGB = (240, 228, 66)
+MOVING: RGB = YELLOW
 """A moving average drawn beside its raw series (yellow)."""
-Q_DECODED: RGB = (86, 180, 233)
+Q_DECODED: RGB = SKY_BLUE
 """More than two actions: Q of the decoded action."""
-Q_BEST_OTHER: RGB = (230, 159, 0)
+Q_BEST_OTHER: RGB = ORANGE
 """More than two actions: the best Q among the other actions."""
 EVENT: RGB = (235, 150, 20)
 """Session events (a reorganization) marked on the series."""
