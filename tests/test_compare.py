@@ -13,7 +13,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from app.cli.main import main
-from app.experiment.compare import CRITERION, Criterion, parse_decoders, trials_to_success
+from app.experiment.compare import CRITERION, Criterion, parse_decoders
 from app.experiment.scenarios import get_scenario
 from app.recordings import load_recording
 from app.runs.compare import run_comparison
@@ -35,11 +35,11 @@ def write_npz(path: Path, *, n: int = 16, seed: int = 0) -> Path:
 
 def test_trials_to_criterion_by_hand() -> None:
     # Windows of 4: trials 1-4 -> 0.5, 2-5 -> 0.75, 3-6 -> 0.75, 4-7 -> 1.0: 0.8 is first reached at trial 7.
-    assert trials_to_success([0, 1, 0, 1, 1, 1, 1], window=4) == 7
-    assert trials_to_success([1, 1, 1, 1], window=4) == 4
-    assert trials_to_success([1, 0, 1, 0, 1, 0], window=4) is None
-    assert trials_to_success([1, 1, 1, 1, 0], window=10) is None  # fewer trials than the window: not reached
-    assert trials_to_success([]) is None
+    assert Criterion(0.8, 4).first_trial([0, 1, 0, 1, 1, 1, 1]) == 7
+    assert Criterion(0.8, 4).first_trial([1, 1, 1, 1]) == 4
+    assert Criterion(0.8, 4).first_trial([1, 0, 1, 0, 1, 0]) is None
+    assert Criterion(0.8, 10).first_trial([1, 1, 1, 1, 0]) is None  # fewer trials than the window: not reached
+    assert CRITERION.first_trial([]) is None
     # The default criterion: 16 of the last 20. A decoder that learns late is told from one that learns early.
     early = [True] * 30
     late = [False] * 10 + [True] * 20

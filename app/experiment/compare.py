@@ -34,7 +34,6 @@ __all__ = [
     "DecoderRun",
     "SummaryRow",
     "parse_decoders",
-    "trials_to_success",
 ]
 
 
@@ -96,12 +95,6 @@ def parse_decoders(text: str) -> tuple[str, ...]:
     if repeated:
         raise ValueError(f"decoder {', '.join(repeated)} named twice")
     return names
-
-
-def trials_to_success(success: Sequence[bool], *, level: float = 0.8, window: int = 20) -> int | None:
-    """``Criterion(level, window).first_trial(success)``: the first trial whose running success rate over the last
-    ``window`` trials is >= ``level`` (None: never, or fewer trials than the window)."""
-    return Criterion(level, window).first_trial(success)
 
 
 @dataclass(frozen=True)

@@ -211,8 +211,9 @@ def policy_classes(policy: np.ndarray, n_actions: int) -> np.ndarray:
 def _axis_ticks(m: PlaneMarks, k: int) -> Any:
     x0, x1, y0, y1 = m.plane.extent
     gy, u = m.plane.gy, m.plane.u
-    xs = m.plane.to_pixels(np.stack([nice_ticks(x0, x1), np.full(len(nice_ticks(x0, x1)), y0)], axis=1))[:, 0]
-    ys = m.plane.to_pixels(np.stack([np.full(len(nice_ticks(y0, y1)), x0), nice_ticks(y0, y1)], axis=1))[:, 1]
+    tx, ty = nice_ticks(x0, x1), nice_ticks(y0, y1)
+    xs = m.plane.to_pixels(np.stack([tx, np.full(len(tx), y0)], axis=1))[:, 0]
+    ys = m.plane.to_pixels(np.stack([np.full(len(ty), x0), ty], axis=1))[:, 1]
     strips = [[[x, gy], [x, gy + 2.0 * u]] for x in xs] + [[[0.0, y], [-2.0 * u, y]] for y in ys]
     return rr.LineStrips2D(strips, colors=[styles.LABEL], radii=[-1.0], draw_order=1.0)
 
