@@ -8,8 +8,9 @@ engaged (the decoder's), the confusion counts and balanced accuracy of ``user`` 
 calibration error of ``p_user`` (10 bins) and the Brier score, and writes a reliability diagram per scenario and
 method (``--figures``, PNG: matplotlib Figure on an Agg canvas). Targets (issue 22, seeds 10-29, not tuned on):
 ECE <= 0.05 everywhere; the cortex family >= 0.95 hindsight / >= 0.90 causal balanced accuracy; no loss against
-the reference on ``lapses``, ``near-targets`` and ``reorganization``. ``--compare`` also scores the batch form the
-incremental reference replaced (``reference_attribute_failures``).
+the reference on ``lapses``, ``near-targets`` and ``reorganization``. The reference is the method the app used before
+the mixture, kept with the tests (``tests/reference_attribution.py``); ``--compare`` also scores the batch form its
+incremental form replaced (``reference_attribute_failures``).
 """
 
 from __future__ import annotations
@@ -20,14 +21,22 @@ import sys
 import time
 from pathlib import Path
 
-# Run as a script, this folder is sys.path[0] and benchmarks/app.py would hide the app package.
+# Run as a script, this folder is sys.path[0] and benchmarks/app.py would hide the app package; the reference method
+# lives with the tests (tests/reference_attribution.py).
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+sys.path.append(str(Path(__file__).resolve().parents[1] / "tests"))
 import numpy as np  # noqa: E402
+import reference_attribution as reference  # noqa: E402
 
-from app.analysis.attribution import FORMS, METHODS, AttributionScore, reliability_figure  # noqa: E402
+from app.analysis.attribution import FORMS, attribute_failures, attribute_forms, session_arrays  # noqa: E402
 from app.experiment.scenarios import SCENARIOS  # noqa: E402
+from app.experiment.scoring import AttributionScore, reliability_figure  # noqa: E402
 from app.experiment.threads import apply_thread_policy  # noqa: E402
 from app.experiment.validation import VALIDATION_SCENARIOS, validate  # noqa: E402
+
+METHODS = {"reference": reference.attribute_forms, "mixture": attribute_forms}
+"""Each method's both-forms attribution of a session: the tests' reference (the app's method before the mixture)
+and the app's."""
 
 _BINS = (0.5, 0.7, 0.9, 0.99, 1.0)
 
@@ -79,7 +88,6 @@ def changes_table(names: list[str], seeds: range) -> str:
     first seed only (10,000 trials)."""
     from collections import Counter
 
-    from app.analysis.attribution import attribute_failures, session_arrays
     from app.experiment.loop import SessionCache, run_session
 
     rows = [
@@ -98,8 +106,8 @@ def changes_table(names: list[str], seeds: range) -> str:
                 truth = {r.trial: r.lapse_kind for r in session.trials}
                 for form in FORMS:
                     old, new = (
-                        attribute_failures(states, targets, success, form=form, trials=numbers, method=method)
-                        for method in ("reference", "mixture")
+                        attribute(states, targets, success, form=form, trials=numbers)
+                        for attribute in (reference.attribute_failures, attribute_failures)
                     )
                     for a, b in zip(old, new, strict=True):
                         totals[form]["failures"] += 1
@@ -120,11 +128,20 @@ def changes_table(names: list[str], seeds: range) -> str:
     return "\n".join(rows)
 
 
+def batch_forms(states, targets, success, *, trials) -> dict:
+    """Both forms of the reference's batch form (``reference_attribute_failures``), the one its incremental form
+    replaced."""
+    return {
+        form: reference.reference_attribute_failures(states, targets, success, form=form, trials=trials)
+        for form in FORMS
+    }
+
+
 def report(name: str, method: str, args: argparse.Namespace) -> str:
     """Print one scenario's validation by ``method``, write its reliability diagram; return its one-line summary."""
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     start = time.perf_counter()
-    result = validate(SCENARIOS[name], seeds, method=method)
+    result = validate(SCENARIOS[name], seeds, attribute=METHODS[method])
     elapsed = time.perf_counter() - start
     print(f"method {method}: " + result.table())
     for form in FORMS:
@@ -146,7 +163,7 @@ def report(name: str, method: str, args: argparse.Namespace) -> str:
         f"{result.pooled[form].balanced_accuracy:.3f} ({result.pooled[form].ece:.3f})" for form in FORMS
     )
     if args.compare:
-        batch = validate(SCENARIOS[name], seeds, reference=True)
+        batch = validate(SCENARIOS[name], seeds, attribute=batch_forms)
         line += " (batch form: " + " / ".join(f"{batch.pooled[form].balanced_accuracy:.3f}" for form in FORMS) + ")"
     return line
 

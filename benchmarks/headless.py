@@ -32,13 +32,15 @@ import tempfile
 import time
 from pathlib import Path
 
-# Run as a script, this folder is sys.path[0] and benchmarks/app.py would hide the app package.
+# Run as a script, this folder is sys.path[0] and benchmarks/app.py would hide the app package; the reference method
+# lives with the tests (tests/reference_attribution.py).
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+sys.path.append(str(Path(__file__).resolve().parents[1] / "tests"))
 import numpy as np  # noqa: E402
+import reference_attribution as reference  # noqa: E402
 
 from app.analysis.attribution import (  # noqa: E402
     FORMS,
-    METHODS,
     attribute_failures,
     attribute_forms,
     causal_attributor,
@@ -53,6 +55,9 @@ from app.recordings import load_recording  # noqa: E402
 from app.runs.options import RunOptions  # noqa: E402
 from app.runs.pipeline import run_recorded  # noqa: E402
 from app.runs.sources import ReplaySource  # noqa: E402
+
+METHODS = {"reference": reference.attribute_forms, "mixture": attribute_forms}
+"""Each method's both-forms attribution: the tests' reference (the app's method before the mixture) and the app's."""
 
 
 def write_synthetic_recording(
@@ -141,8 +146,8 @@ def attribution_beside_floor(path: Path) -> None:
         success = rng.random(len(recording.states)) >= share
         for method in METHODS:
             wall, cpu = best_of(
-                3, lambda success=success, method=method: attribute_forms(
-                    recording.states, recording.targets, success, method=method
+                3, lambda success=success, method=method: METHODS[method](
+                    recording.states, recording.targets, success
                 )
             )  # fmt: skip
             ratio, cpu_ratio = (floor[0] + wall) / floor[0], (floor[1] + cpu) / floor[1]
@@ -177,7 +182,7 @@ def per_failure_to_huge() -> None:
         cells = []
         for n in (1_000, 10_000, 100_000):
             start = time.perf_counter()
-            attribute_forms(states[:n], targets[:n], success[:n], method=method)
+            METHODS[method](states[:n], targets[:n], success[:n])
             cells.append(f"{n:>7} trials {(time.perf_counter() - start) / np.count_nonzero(~success[:n]) * 1e3:.2f} ms")
         print(f"  {method}: " + ", ".join(cells))
 
@@ -252,7 +257,7 @@ def main() -> None:
         print(f"attribution alone, per failure, long-session's states ({load()}):")
         for n in (1_000, 5_000, 10_000):
             window = slice(n - 1_000, n)  # the last thousand trials up to n: per-failure cost at that length
-            live = causal_attributor()  # the default method, as a run judges as it goes
+            live = causal_attributor()  # the app's method, as a run judges as it goes
             for i in range(window.start):
                 live.observe(states[i], target=int(targets[i]), success=True, trial=int(numbers[i]))
             failures = int(np.count_nonzero(~success[window]))

@@ -11,7 +11,6 @@ import torch
 from scipy.ndimage import map_coordinates
 from sklearn.decomposition import PCA, KernelPCA
 
-from app.analysis.attribution import separability
 from app.analysis.projection import (
     PREIMAGE_FLOOR,
     TARGET_A,
@@ -24,6 +23,7 @@ from app.analysis.projection import (
     failure_markers,
 )
 from app.analysis.qimage import contour_lines, gaussian_q_image, grid_points, policy_image, q_image, q_image_preimage
+from app.analysis.separability import separability
 from decoder import QKTD
 
 D = 14

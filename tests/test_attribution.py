@@ -1,5 +1,6 @@
 """Tests of app.analysis.attribution: who failed, the subject or the decoder (constructed cases and the simulator's
-truth)."""
+truth). The constructed cases of the pointing scores judge the reference method (``tests/reference_attribution.py``,
+the app's method before the mixture); the mixture's have their own section."""
 
 from __future__ import annotations
 
@@ -7,27 +8,28 @@ import math
 
 import numpy as np
 import pytest
+import reference_attribution as reference
+from reference_attribution import attribute_state, fit_target_model
 from sklearn.covariance import ledoit_wolf
 
 from app.analysis.attribution import (
-    DECODER,
-    METHODS,
-    USER,
     attribute_failures,
+    attribute_forms,
     attribute_session,
-    attribute_state,
     causal_attributor,
-    fit_target_model,
+    session_arrays,
+)
+from app.analysis.attribution.verdict import DECODER, USER
+from app.analysis.separability import (
     ledoit_wolf_covariance,
     performance_series,
-    score_attributions,
     separability,
     separability_series,
-    session_arrays,
     session_performance,
 )
 from app.experiment.loop import run_session
 from app.experiment.scenarios import PAPER_DECODER, SCENARIOS
+from app.experiment.scoring import score_attributions
 from app.experiment.validation import validate
 
 D = 8
@@ -158,7 +160,7 @@ def test_hindsight_is_leave_one_out_and_causal_uses_only_the_past() -> None:
     success[[1, 10, 25]] = False
     states[25] = means[1 - targets[25]]
     for form in ("hindsight", "causal"):
-        results = attribute_failures(states, targets, success, form=form, method="reference")
+        results = reference.attribute_failures(states, targets, success, form=form)
         assert [r.trial for r in results] == [2, 11, 26] and all(r.form == form for r in results)
         for r in results:
             i = r.trial - 1
@@ -176,23 +178,29 @@ def test_hindsight_is_leave_one_out_and_causal_uses_only_the_past() -> None:
                 r.determined,
             )
             assert abs(again.p_user - r.p_user) < 0.05
-    hindsight = {r.trial: r for r in attribute_failures(states, targets, success, method="reference")}
-    causal = {r.trial: r for r in attribute_failures(states, targets, success, form="causal", method="reference")}
+    hindsight = {r.trial: r for r in reference.attribute_failures(states, targets, success)}
+    causal = {r.trial: r for r in reference.attribute_failures(states, targets, success, form="causal")}
     assert hindsight[26].is_user and causal[26].is_user
     assert not causal[2].determined and hindsight[2].determined  # 1 state before trial 2, 29 others in hindsight
     # The future does not change a causal attribution.
     later = states.copy()
     later[20:] += 50.0
-    assert attribute_failures(later, targets, success, form="causal", method="reference")[1] == causal[11]
+    assert reference.attribute_failures(later, targets, success, form="causal")[1] == causal[11]
 
 
-@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("method", ["reference", "mixture"])
 def test_the_live_attributor_equals_the_causal_form(method: str) -> None:
     """What a run logs as it goes (``causal_attributor``, one trial at a time) is, verdict for verdict and bit for
-    bit, the causal form of the whole session (``attribute_session``), for each method."""
+    bit, the causal form of the whole session (``attribute_session``); the same holds for the reference's."""
     session = run_session(SCENARIOS["lapses"], seed=1)
-    expected = attribute_session(session, method=method).causal
-    live = causal_attributor(n_targets=len(session.target_labels), method=method)
+    if method == "reference":
+        states, targets, success, numbers = session_arrays(session)
+        causal = reference.attribute_failures(states, targets, success, form="causal", trials=numbers)
+        expected = {a.trial: a for a in causal}
+        live = reference.CausalAttributor()
+    else:
+        expected = attribute_session(session).causal
+        live = causal_attributor(n_targets=len(session.target_labels))
     got = {}
     for record in session.trials:
         result = live.observe(record.state, target=record.target, success=record.success, trial=record.trial)
@@ -332,7 +340,7 @@ def test_bad_input_is_a_value_error_naming_the_problem() -> None:
         validate(SCENARIOS["lapses"], seeds=())
 
 
-# ------------------------------------------------------------------ the label-noise mixture (method="mixture")
+# ------------------------------------------------------------------ the label-noise mixture (the app's method)
 def test_the_posterior_of_a_1d_two_class_example_is_the_hand_computed_one() -> None:
     """One unit, targets at 0 and 2, unit variance, eps = 0.2 split evenly (omega = 0.5) between the other target
     and no target (whose densities are 0 here): a state at 0.5 assigned target 0 has
@@ -446,7 +454,8 @@ def test_the_mixture_is_calibrated_on_sessions_of_its_own_model() -> None:
     """On sessions drawn from the model, both forms' posteriors are calibrated (ECE <= 0.05) and accurate, at the
     temperature the labels' predictive score chooses (``fits.label_scores``); here, where the model is right, that
     is T = 1 or near it."""
-    from app.analysis.attribution import expected_calibration_error, fits
+    from app.analysis.attribution import fits
+    from app.experiment.scoring import expected_calibration_error
 
     states, targets, success, _ = simulated_session(seed=0)
     causal = fits.causal_posteriors(states, targets, success, tau=30.0, min_states=3, n_targets=2)
@@ -456,7 +465,7 @@ def test_the_mixture_is_calibrated_on_sessions_of_its_own_model() -> None:
         p, truth = [], []
         for seed in range(3):
             states, targets, success, lapse = simulated_session(seed=seed)
-            results = attribute_failures(states, targets, success, form=form, method="mixture")
+            results = attribute_failures(states, targets, success, form=form)
             p += [r.p_user for r in results if r.determined]
             truth += [bool(lapse[r.trial - 1]) for r in results if r.determined]
         p, truth = np.array(p), np.array(truth)
@@ -489,16 +498,16 @@ def test_the_causal_mixture_is_a_fit_of_the_trials_before_t_within_its_bound() -
 
 def test_the_causal_mixture_uses_only_the_past() -> None:
     states, targets, success, _ = simulated_session(120, seed=5)
-    first = attribute_failures(states, targets, success, form="causal", method="mixture")
+    first = attribute_failures(states, targets, success, form="causal")
     later = states.copy()
     later[80:] += 20.0
-    again = attribute_failures(later, targets, success, form="causal", method="mixture")
+    again = attribute_failures(later, targets, success, form="causal")
     assert [a for a in first if a.trial <= 80] == [a for a in again if a.trial <= 80]
 
 
 def test_the_undetermined_rule_and_the_calibration_error() -> None:
-    from app.analysis.attribution import expected_calibration_error, is_undetermined, reliability_figure
-    from app.analysis.attribution.verdict import PRIOR_P_USER, verdict
+    from app.analysis.attribution.verdict import PRIOR_P_USER, is_undetermined, verdict
+    from app.experiment.scoring import expected_calibration_error, reliability_figure
 
     assert is_undetermined(0.55, enough_data=True) and is_undetermined(0.99, enough_data=False)
     assert not is_undetermined(0.7, enough_data=True)
@@ -522,13 +531,15 @@ def test_the_mixture_through_the_public_api_on_a_simulated_session() -> None:
     states, targets, success, numbers = session_arrays(session)
     lapse = {r.trial: r.lapse for r in session.trials}
     for form in ("hindsight", "causal"):
-        results = attribute_failures(states, targets, success, form=form, trials=numbers, method="mixture")
+        results = attribute_failures(states, targets, success, form=form, trials=numbers)
         assert [r.trial for r in results] == [int(t) for t in numbers[~success]]
         assert all(r.form == form and 0.0 <= r.p_user <= 1.0 for r in results)
         assert all(r.evidence in ("own_target", "no_target", "other_target", "too_few_states") for r in results)
         assert score_attributions(results, lapse, form=form).balanced_accuracy >= 0.9
-    with pytest.raises(ValueError, match="method"):
-        attribute_failures(states, targets, success, method="later")
+    with pytest.raises(ValueError, match="forms"):
+        attribute_forms(states, targets, success, forms=("later",))
+    with pytest.raises(ValueError, match="forms"):
+        attribute_forms(states, targets, success, forms=())
 
 
 def test_the_two_sided_time_weighted_sums_are_the_brute_force_ones() -> None:

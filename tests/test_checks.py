@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from app.analysis.attribution import CausalAttributor
+from app.analysis.attribution import causal_attributor
 from app.cli.main import main
 from app.experiment.scenarios import Scenario
 from app.recordings import NWBOptions
@@ -68,7 +68,7 @@ def test_the_same_bad_value_gets_the_same_message_everywhere(tmp_path, capsys) -
     with pytest.raises(ValueError, match=r"^window_secs must be > 0, got 0$"):
         NWBOptions(window_secs=0.0)
     with pytest.raises(ValueError, match=r"^time_constant_trials must be > 0, got -1$"):
-        CausalAttributor(time_constant_trials=-1.0)
+        causal_attributor(time_constant_trials=-1.0)
     with pytest.raises(ValueError, match=r"^n_trials must be > 0, got 0$"):
         Scenario(name="x", summary="", purpose="", n_trials=0)
     with pytest.raises(ValueError, match=r"^target_counts must be one count per target \(2 targets\)"):

@@ -10,22 +10,17 @@ import tracemalloc
 
 import numpy as np
 import pytest
+import reference_attribution as reference
 import torch
+from reference_attribution import REFERENCE_WINDOW_TRIALS, CausalAttributor, reference_attribute_failures
 from threadpoolctl import threadpool_info
 
-from app.analysis.attribution import (
-    DENSE_MAX_UNITS,
-    FORMS,
-    REFERENCE_WINDOW_TRIALS,
-    CausalAttributor,
-    attribute_failures,
-    reference_attribute_failures,
-    score_attributions,
-    separability,
-    session_arrays,
-)
+from app.analysis.attribution import FORMS, attribute_failures, session_arrays
+from app.analysis.attribution.inputs import DENSE_MAX_UNITS
+from app.analysis.separability import separability
 from app.experiment.loop import SessionCache, make_decoder, run_session, trials
 from app.experiment.scenarios import SCENARIOS
+from app.experiment.scoring import score_attributions
 from app.experiment.threads import PARALLEL_WORK, apply_thread_policy, available_cores, choose_thread_policy
 from app.experiment.validation import validate
 from decoder import QKTD
@@ -45,7 +40,7 @@ def test_incremental_attribution_keeps_the_batch_forms_verdicts(name: str) -> No
         states, targets, success, numbers = session_arrays(session)
         lapse = {r.trial: r.lapse for r in session.trials}
         for form in FORMS:
-            new = attribute_failures(states, targets, success, form=form, trials=numbers, method="reference")
+            new = reference.attribute_failures(states, targets, success, form=form, trials=numbers)
             old = reference_attribute_failures(states, targets, success, form=form, trials=numbers)
             assert [a.trial for a in new] == [a.trial for a in old]
             same += sum(a.attribution == b.attribution for a, b in zip(new, old, strict=True))
@@ -75,7 +70,7 @@ def test_the_live_attributor_holds_only_its_window() -> None:
     assert max(held) == REFERENCE_WINDOW_TRIALS + 1  # the window: trials t-300..t
     assert live.n_states == n
     assert live._engine.states.shape[0] <= 4 * (REFERENCE_WINDOW_TRIALS + 1)  # the buffer does not grow with n
-    hindsight = attribute_failures(states, targets, success, form="hindsight", method="reference")
+    hindsight = reference.attribute_failures(states, targets, success, form="hindsight")
     assert max(a.n_references for a in hindsight) == 2 * REFERENCE_WINDOW_TRIALS
     assert all(a.determined for a in hindsight)
 

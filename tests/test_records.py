@@ -11,14 +11,8 @@ import pytest
 from conftest import read_table, verdict_cells
 
 import sim
-from app.analysis.attribution import (
-    DECODER,
-    DEFAULT_METHOD,
-    USER,
-    Attribution,
-    SessionAttribution,
-    attribute_session,
-)
+from app.analysis.attribution import SessionAttribution, attribute_session
+from app.analysis.attribution.verdict import DECODER, USER, Attribution
 from app.experiment.live_attribution import LiveAttribution, summary_markdown
 from app.experiment.loop import run_session
 from app.experiment.metrics import metrics_columns, metrics_row, write_metrics, write_table
@@ -115,14 +109,14 @@ def test_the_live_snapshot_labels_every_trial_as_the_causal_attribution_does() -
 
 def test_a_runs_causal_verdicts_are_the_sessions_causal_form() -> None:
     """What a run shows as it goes (the ``AttributionObserver`` every command uses, one trial at a time) is the causal
-    form ``attribute_session`` gives the whole session, verdict for verdict: one method for the session (eight
+    form ``attribute_session`` gives the whole session, verdict for verdict (eight
     targets: the mixture's classes are the task's from the first trial)."""
     session = run_session(get_scenario("cortex-center-out").with_overrides(n_trials=150), seed=2)
     who = AttributionObserver()
     for record in session.trials:
         who.observe(Step(record, session.decoder, session))
     expected = attribute_session(session)
-    assert who.who.causal == expected.causal and who.who.method == DEFAULT_METHOD == "mixture"
+    assert who.who.causal == expected.causal
     assert sum(a.determined for a in expected.causal.values()) >= 40  # judged verdicts, not the undetermined start
     final = who.final(session)
     assert final.causal == expected.causal and final.hindsight == expected.hindsight

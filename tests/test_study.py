@@ -228,8 +228,9 @@ def test_an_mlp_run_row_equals_rlbmi_run_with_that_decoder(tmp_path: Path) -> No
 
 
 def test_attribution_accuracy_is_the_validation_score() -> None:
-    from app.analysis.attribution import attribute_session, score_attributions
+    from app.analysis.attribution import attribute_session
     from app.experiment.loop import run_session
+    from app.experiment.scoring import score_attributions
 
     spec = spec_from_args(scenarios=["lapses"], recordings=[], seeds="1", grid=["trials=40"])
     (task,) = spec.tasks()

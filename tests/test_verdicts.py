@@ -11,8 +11,7 @@ import pytest
 from conftest import read_table, rrd_series
 from rerun.chunk import RrdReader
 
-from app.analysis.attribution import DECODER, USER, TrialAttribution
-from app.analysis.attribution.verdict import verdict
+from app.analysis.attribution.verdict import DECODER, USER, TrialAttribution, verdict
 from app.cli.main import main
 from app.experiment.records import TrialLabel
 from app.experiment.scenarios import get_scenario

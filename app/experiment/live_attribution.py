@@ -10,14 +10,13 @@ import math
 import numpy as np
 
 from app.analysis.attribution import (
-    DEFAULT_METHOD,
     SessionAttribution,
     TrialAttribution,
     attribute_failures,
     causal_attributor,
-    separability,
     session_arrays,
 )
+from app.analysis.separability import separability
 from app.experiment.records import NO_GROUND_TRUTH, AttributionSnapshot, Session, TrialLabel, TrialRecord
 from app.experiment.verdicts import UNDETERMINED_RULE, Verdict, count_verdicts, label_of, verdict_of
 
@@ -31,13 +30,11 @@ SEPARABILITY_WINDOW_TRIALS = 1000
 class LiveAttribution:
     """Who failed, as the run goes: the causal attribution of each failed trial and the performance series.
 
-    One ``method`` for the session: the causal verdicts made as it goes are those ``attribute_forms`` gives the
-    whole session in the causal form (``n_targets``: the session's number of targets), the hindsight ones at the
-    end are the same method's."""
+    The causal verdicts made as it goes are those ``attribute_forms`` gives the whole session in the causal form
+    (``n_targets``: the session's number of targets); the hindsight ones are made at the end."""
 
-    def __init__(self, *, n_targets: int = 0, method: str = DEFAULT_METHOD) -> None:
-        self.method = method
-        self._attributor = causal_attributor(n_targets=n_targets, method=method)
+    def __init__(self, *, n_targets: int = 0) -> None:
+        self._attributor = causal_attributor(n_targets=n_targets)
         self.causal: dict[int, TrialAttribution] = {}
         self._labels: list[TrialLabel] = []
         self._confidence: list[float] = []  # per trial: the verdict's confidence (1 on success, 0 undetermined)
@@ -88,7 +85,7 @@ class LiveAttribution:
     def session_attribution(self, session: Session) -> SessionAttribution:
         """Both forms for the whole session: the causal ones kept from the run, the hindsight ones now."""
         states, targets, success, numbers = session_arrays(session)
-        hindsight = attribute_failures(states, targets, success, form="hindsight", trials=numbers, method=self.method)
+        hindsight = attribute_failures(states, targets, success, form="hindsight", trials=numbers)
         return SessionAttribution(trials=numbers, hindsight={a.trial: a for a in hindsight}, causal=dict(self.causal))
 
     def causal_only(self, session: Session) -> SessionAttribution:

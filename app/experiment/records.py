@@ -41,9 +41,9 @@ class TrialLabel(IntEnum):
     SUCCESS = 0
     """The trial succeeded: nobody to blame."""
     USER = 1
-    """Failed, called the user's (``app.analysis.attribution.USER``)."""
+    """Failed, called the user's (``app.analysis.attribution.verdict.USER``)."""
     DECODER = 2
-    """Failed, called the decoder's (``app.analysis.attribution.DECODER``)."""
+    """Failed, called the decoder's (``app.analysis.attribution.verdict.DECODER``)."""
     UNDETERMINED = 3
     """Failed, and too little data or a posterior too near 0.5 to say whose (``app.experiment.verdicts``)."""
 

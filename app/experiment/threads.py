@@ -8,7 +8,7 @@ cores the other needs (measured on 2 cores: a 98-unit, 800-centre kernel sum too
 (``rlbmi run`` / ``rlbmi replay``, ``app.experiment.loop.trials`` / ``run_session``, ``replay_loop``):
 
 - numpy's BLAS pool (threadpoolctl): 1 thread. The loop's numpy work per call is at most a
-  d x d factorisation (d <= ``app.analysis.attribution.DENSE_MAX_UNITS`` = 256), too small to repay a parallel
+  d x d factorisation (d <= ``app.analysis.attribution.inputs.DENSE_MAX_UNITS`` = 256), too small to repay a parallel
   region.
 - torch: 1 thread while a kernel sum (units x dictionary size, multiply-adds) is below ``PARALLEL_WORK``
   (4 million: below it a parallel region's start-up, tens of microseconds, costs more than it saves);

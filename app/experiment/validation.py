@@ -2,21 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
-from app.analysis.attribution import (
-    FORMS,
-    METHODS,
-    AttributionScore,
-    attribute_failures,
-    attribute_session,
-    reference_attribute_failures,
-    score_attributions,
-    session_arrays,
-)
+from app.analysis.attribution import FORMS, TrialAttribution, attribute_forms, session_arrays
 from app.experiment.loop import SessionCache, run_session
 from app.experiment.scenarios import Scenario
+from app.experiment.scoring import AttributionScore, score_attributions
 
 VALIDATION_SCENARIOS = ("lapses", "near-targets", "reorganization", "cortex-two-target", "cortex-center-out")
 """The scenarios the attribution is validated on (``benchmarks/attribution.py``): lapses of both kinds on the
@@ -64,39 +56,28 @@ class Validation:
 
 
 def validate(
-    scenario: Scenario, seeds: Iterable[int], *, reference: bool = False, method: str | None = None
+    scenario: Scenario,
+    seeds: Iterable[int],
+    *,
+    attribute: Callable[..., dict[str, list[TrialAttribution]]] = attribute_forms,
 ) -> Validation:
     """Run ``scenario`` for each seed and score both forms of the attribution against the lapses.
 
-    ``reference``: score the batch form (``reference_attribute_failures``) instead of the incremental one.
-    ``method``: one of ``METHODS`` (None: the app's default).
+    ``attribute(states, targets, success, trials=)`` gives both forms' attributions of a session ({form: list}):
+    by default the app's (``attribute_forms``); the benchmark passes another method's to compare them.
     """
-    if method is not None and method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-
     seeds = tuple(int(s) for s in seeds)
     if not seeds:
         raise ValueError("validate needs at least one seed")
+    if not callable(attribute):
+        raise ValueError(f"attribute must be a function of a session's arrays, got {attribute!r}")
     per_seed: dict[str, list[AttributionScore]] = {form: [] for form in FORMS}
     with SessionCache() as cache:
         for seed in seeds:
             session = run_session(scenario, seed=seed, cache=cache)
             lapse = {r.trial: r.lapse for r in session.trials}
-            if reference:
-                states, targets, success, numbers = session_arrays(session)
-                chosen = {
-                    form: reference_attribute_failures(states, targets, success, form=form, trials=numbers)
-                    for form in FORMS
-                }
-            elif method is not None:
-                states, targets, success, numbers = session_arrays(session)
-                chosen = {
-                    form: attribute_failures(states, targets, success, form=form, trials=numbers, method=method)
-                    for form in FORMS
-                }
-            else:
-                attribution = attribute_session(session)
-                chosen = {form: list(attribution.of(form).values()) for form in FORMS}
+            states, targets, success, numbers = session_arrays(session)
+            chosen = attribute(states, targets, success, trials=numbers)
             for form in FORMS:
                 per_seed[form].append(score_attributions(chosen[form], lapse, form=form))
     pooled = {form: _pool(scores) for form, scores in per_seed.items()}

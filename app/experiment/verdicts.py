@@ -20,8 +20,13 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
 
-from app.analysis.attribution import MIN_STATES_PER_TARGET, USER, TrialAttribution, is_undetermined
-from app.analysis.attribution.verdict import UNDETERMINED_MARGIN
+from app.analysis.attribution.verdict import (
+    MIN_STATES_PER_TARGET,
+    UNDETERMINED_MARGIN,
+    USER,
+    TrialAttribution,
+    is_undetermined,
+)
 from app.experiment.records import TrialLabel
 
 __all__ = [

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from app.analysis.attribution import session_performance
 from app.analysis.projection import PREIMAGES, PROJECTIONS
+from app.analysis.separability import session_performance
 from app.experiment.scenarios import Scenario
 from app.runs.observers import FrameObserver
 from app.runs.pipeline import drive

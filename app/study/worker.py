@@ -20,9 +20,10 @@ from typing import Any
 
 import torch
 
-from app.analysis.attribution import SessionAttribution, attribute_session, score_attributions
+from app.analysis.attribution import SessionAttribution, attribute_session
 from app.experiment.loop import SessionCache
 from app.experiment.records import NO_GROUND_TRUTH, Session, TrialRecord
+from app.experiment.scoring import score_attributions
 from app.experiment.table import Attributions, typed_row
 from app.experiment.verdicts import form_pair
 from app.recordings import NWBOptions, ReadOptions, RecordedSession, load_recording

@@ -40,8 +40,8 @@ import numpy as np
 import rerun as rr
 import rerun.urdf as rru
 
-from app.analysis.attribution import separability
 from app.analysis.projection import AnalysisFrame
+from app.analysis.separability import separability
 from app.experiment.records import ArmScene, AttributionSnapshot, TrialRecord
 from app.experiment.scenarios import Scenario
 from app.experiment.verdicts import word_of

@@ -38,18 +38,12 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from app.analysis.attribution import (
-    FORMS,
-    PerformanceSeries,
-    SessionAttribution,
-    TrialAttribution,
-    attribute_session,
-    score_attributions,
-    separability,
-)
+from app.analysis.attribution import FORMS, SessionAttribution, TrialAttribution, attribute_session
 from app.analysis.projection import TARGET_A, TARGET_B, AnalysisFrame
+from app.analysis.separability import PerformanceSeries, separability
 from app.experiment.outputs import atomic_path
 from app.experiment.records import NO_GROUND_TRUTH
+from app.experiment.scoring import score_attributions
 from app.experiment.table import ACTION, COLUMN, CellError, actions_of
 from app.experiment.verdicts import GLYPHS, UNDETERMINED_RULE, Verdict, verdict_of, verdict_words
 from app.viz import styles

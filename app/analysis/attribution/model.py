@@ -49,7 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.analysis.attribution.reference import DENSE_MAX_UNITS
+from app.analysis.attribution.inputs import DENSE_MAX_UNITS
 
 __all__ = ["Covariance", "Scatter", "component_logpdf", "select_rank"]
 

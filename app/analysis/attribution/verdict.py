@@ -1,4 +1,4 @@
-"""The verdict on one failed trial: its record (``TrialAttribution``), the rule that makes it, and its calibration.
+"""The verdict on one failed trial: its record (``TrialAttribution``) and the rule that makes it.
 
 ``verdict`` turns a posterior ``p_user`` into the attribution: ``user`` when p_user > 0.5. It is *undetermined*
 (one rule, ``is_undetermined``) when the model has too little data (fewer than ``MIN_STATES_PER_TARGET`` states of
@@ -7,9 +7,6 @@ first case has no posterior to give: ``p_user`` is then ``PRIOR_P_USER``, the sh
 user's before the model has seen anything, and the call is ``decoder`` (early failures are mostly the decoder's:
 it has not learned yet, as the paper's experiment 1 shows). In the second the posterior stands as computed and the
 call follows it; ``determined`` only flags it.
-
-Calibration (``expected_calibration_error``, ``reliability_figure``): p_user against the simulator's ground-truth
-lapse, 10 equal-width bins; the figure is a matplotlib ``Figure`` drawn on an Agg canvas (no pyplot).
 """
 
 from __future__ import annotations
@@ -17,9 +14,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Any
-
-import numpy as np
 
 __all__ = [
     "ATTRIBUTIONS",
@@ -30,9 +24,7 @@ __all__ = [
     "USER",
     "Attribution",
     "TrialAttribution",
-    "expected_calibration_error",
     "is_undetermined",
-    "reliability_figure",
     "verdict",
 ]
 
@@ -132,44 +124,3 @@ def verdict(
         competitor=int(competitor),
         n_references=int(n_references),
     )
-
-
-def _bins(p_user: np.ndarray, n_bins: int) -> np.ndarray:
-    return np.minimum((np.asarray(p_user) * n_bins).astype(np.int64), n_bins - 1)
-
-
-def expected_calibration_error(p_user: Any, lapse: Any, *, n_bins: int = 10) -> float:
-    """sum over bins of (share of failures in the bin) x |mean p_user - share of lapses| (NaN with none)."""
-    p, truth = np.asarray(p_user, dtype=np.float64), np.asarray(lapse, dtype=np.float64)
-    if p.size == 0:
-        return math.nan
-    bins = _bins(p, n_bins)
-    total = 0.0
-    for b in np.unique(bins):
-        chosen = bins == b
-        total += chosen.sum() * abs(p[chosen].mean() - truth[chosen].mean())
-    return float(total / p.size)
-
-
-def reliability_figure(curves: dict[str, tuple[Any, Any]], *, title: str, n_bins: int = 10) -> Any:
-    """A reliability diagram (share of lapses against mean p_user per bin, one line per form), as a matplotlib
-    ``Figure`` on an Agg canvas: ``figure.savefig(path)`` writes the PNG."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    figure = Figure(figsize=(4.5, 4.5))
-    FigureCanvasAgg(figure)
-    axes = figure.add_subplot()
-    axes.plot([0, 1], [0, 1], color="grey", linestyle=":", label="calibrated")
-    for name, (p_user, lapse) in curves.items():
-        p, truth = np.asarray(p_user, dtype=np.float64), np.asarray(lapse, dtype=np.float64)
-        bins = _bins(p, n_bins)
-        used = np.unique(bins)
-        x = [p[bins == b].mean() for b in used]
-        y = [truth[bins == b].mean() for b in used]
-        ece = expected_calibration_error(p, truth, n_bins=n_bins)
-        axes.plot(x, y, marker="o", label=f"{name} (ECE {ece:.3f}, n={p.size})")
-    axes.set(xlabel="p_user (bin mean)", ylabel="share of lapses", xlim=(0, 1), ylim=(0, 1), title=title)
-    axes.legend(loc="upper left", fontsize="small")
-    figure.tight_layout()
-    return figure

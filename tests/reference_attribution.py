@@ -1,5 +1,7 @@
-"""The reference method of the attribution (trimmed LDA class model, pointing scores, off-axis test): the app's
-default until the mixture (``model``, ``fits``) matches it on every validation scenario (docs/attribution.md).
+"""The attribution method the app used before the label-noise mixture (trimmed LDA class model, pointing scores,
+off-axis test), kept as the reference the tests and ``benchmarks/attribution.py`` (``--method reference``,
+``--changes``, ``--compare``) compare the app's method (``app.analysis.attribution``) against; its history is in
+docs/attribution.md ("The reference method's history").
 
 Who failed, the subject or the decoder: a measured attribution of every failed trial.
 
@@ -32,9 +34,7 @@ know whether the subject attended), never the decoder, and never trial t itself 
    between them (no preference) at 0; with several targets, the smallest z over the competitors j (the state
    must point to k against every other target). Deviations orthogonal to the discriminant directions do not
    count: they do not make the state point elsewhere, and a full Mahalanobis outlier test is unreliable with
-   14 channels and a few dozen states (on 20 seeds of a ``lapses``-like session, a chi-square test at
-   p < 0.001 of the orthogonal part flagged 8 of the 33 engaged failures in the causal form; 0 of 76 in
-   hindsight, where it added nothing the pointing score did not already find).
+   14 channels and a few dozen states (docs/attribution.md, "The reference method's history").
 3. Typical pointing: the subject co-adapts (its modulation grows over tens of trials) and drifts, so how
    strongly a target's states point to it changes during a session. z is divided by m(t), the median pointing
    of the kept reference states, weighted by exp(-|t' - t| / tau) with ``time_constant_trials`` tau = 30
@@ -49,10 +49,8 @@ know whether the subject attended), never the decoder, and never trial t itself 
    scale s * sqrt(1 + 1/n_eff), n_eff the weights' effective sample size): with few references it is wide
    and the probability stays moderate. ``p_user`` is the posterior probability of the user hypothesis;
    the attribution is ``user`` when ``p_user > 0.5``; ``confidence`` is the posterior probability of the
-   attribution given, max(p_user, 1 - p_user), in [0.5, 1]. Its calibration is measured by
-   ``benchmarks/attribution.py``: on seeds 10-39 of the ``lapses`` scenario, failures given a confidence of
-   0.99 or more were right 99.7% (hindsight) and 100% (causal) of the time; the undetermined ones (0.5, below)
-   were right 91% of the time, because early failures are mostly the decoder's.
+   attribution given, max(p_user, 1 - p_user), in [0.5, 1]; its calibration is measured by
+   ``benchmarks/attribution.py --method reference``.
 
 5. Off the axes (the incremental form): a state can point to no target without lying between the targets,
    e.g. a subject reaching in another direction when two targets are close (scenario ``near-targets``): along
@@ -103,67 +101,45 @@ learned yet, which is what the paper's experiment 1 shows: only the first trial 
 ``p_user = 0.5``, ``confidence = 0.5`` and ``determined = False``; the table column is always filled on
 failed trials. Targets with fewer reference states than that are left out of the competitors.
 
-Performance over time (``performance_series``): the subject's separability is the cross-validated accuracy
-(stratified 5-fold) of a shrinkage LDA on the states seen up to t against their assigned targets; the decoder's
-success is its success rate on the trials not blamed on the user (successes and ``decoder`` failures), both
-cumulative and over the last ``window_trials`` trials.
-
-Pure numpy / scikit-learn / scipy; knows nothing of Rerun or of the loop's internals (a ``Session`` is read
-through its ``trials`` records).
+Pure numpy / scipy; it reads the app's inputs (``app.analysis.attribution.inputs``) and the shrinkage of the
+separability (``app.analysis.separability``).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
 from statistics import NormalDist
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
+from app.analysis.attribution.inputs import (
+    DENSE_MAX_UNITS,
+    TIME_CONSTANT_TRIALS,
+    _as_states,
+    _as_targets,
+    _check_form,
+    _check_min_states,
+    _check_positive,
+    _session_inputs,
+)
 from app.analysis.attribution.verdict import DECODER, FORMS, MIN_STATES_PER_TARGET, USER, TrialAttribution
-from checks import check_choice, check_int, check_real
-
-
-class Trial(Protocol):
-    """What the attribution reads of one trial (``app.experiment.records.TrialRecord`` has it)."""
-
-    trial: int
-    target: int
-    success: bool
-
-    @property
-    def state(self) -> Any: ...
-
-
-class Session(Protocol):
-    """What the attribution reads of a session: its trials, in order."""
-
-    @property
-    def trials(self) -> Sequence[Trial]: ...
-
+from app.analysis.separability import _pooled_covariance, shrunk_precision
 
 __all__ = [
     "REFERENCE_WINDOW_TRIALS",
     "CausalAttributor",
-    "PerformanceSeries",
-    "SessionAttribution",
     "TargetModel",
     "attribute_failures",
+    "attribute_forms",
     "attribute_state",
     "fit_target_model",
-    "ledoit_wolf_covariance",
-    "performance_series",
     "reference_attribute_failures",
-    "separability",
-    "separability_series",
-    "session_arrays",
 ]
 
 
-TIME_CONSTANT_TRIALS = 30.0
 TRIM_ITERATIONS = 3
 MIN_SPREAD = 0.05
 _MAD_TO_SD = 1.4826  # the median absolute deviation of a Gaussian is 0.6745 SD
@@ -172,46 +148,6 @@ REFERENCE_WINDOW_TRIALS = 300
 Ten time constants: the time weights beyond it are below e^-10, so a session up to this long is judged exactly
 as with every trial; a long session costs O(window^2) per failure instead of O(n^2), and the target model
 follows a drifting subject."""
-
-
-# --------------------------------------------------------------------------- validation helpers
-def _as_states(states: Any, name: str = "states") -> np.ndarray:
-    array = np.asarray(states, dtype=np.float64)
-    if array.ndim != 2 or array.shape[1] == 0:
-        raise ValueError(f"{name} must be an (n, d) array with d >= 1, got shape {array.shape}")
-    if not np.isfinite(array).all():
-        raise ValueError(f"{name} contain NaN or infinite values")
-    return array
-
-
-def _as_targets(targets: Any, n: int, name: str = "targets") -> np.ndarray:
-    array = np.asarray(targets)
-    if array.shape != (n,):
-        raise ValueError(f"{name} must have one entry per state ({n}), got shape {array.shape}")
-    if array.size and (not np.issubdtype(array.dtype, np.integer) or array.min() < 0):
-        raise ValueError(f"{name} must be target indices (integers >= 0), got {array[:5]!r}...")
-    return array.astype(np.int64)
-
-
-def _as_success(success: Any, n: int) -> np.ndarray:
-    array = np.asarray(success)
-    if array.shape != (n,):
-        raise ValueError(f"success must have one entry per state ({n}), got shape {array.shape}")
-    if array.dtype != bool and not np.isin(array, (0, 1)).all():
-        raise ValueError("success must be booleans (or 0/1)")
-    return array.astype(bool)
-
-
-def _check_form(form: str) -> str:
-    return check_choice("form", form, FORMS)
-
-
-def _check_positive(name: str, value: float) -> float:
-    return check_real(name, value, low=0.0, low_open=True)
-
-
-def _check_min_states(value: int) -> int:
-    return check_int("min_states_per_target", value, low=2)
 
 
 # --------------------------------------------------------------------------- the target model
@@ -367,30 +303,6 @@ def _time_weighted_medians(values: np.ndarray, trials: np.ndarray, at: np.ndarra
     (m,): the weights are made directly in the values' sorted order (no (m, n) reordering copy)."""
     order = values.argsort(kind="stable")
     return _reaching_half(values[order], _time_weights(at, trials[order], tau).cumsum(axis=1))
-
-
-def ledoit_wolf_covariance(residuals: np.ndarray) -> np.ndarray:
-    """Ledoit-Wolf shrinkage of the covariance of centred ``residuals`` (n, d) toward a scaled identity.
-
-    The same estimate as ``sklearn.covariance.ledoit_wolf(residuals, assume_centered=True)`` (tested equal),
-    written out because scikit-learn spends ~2 ms per call validating its input, and a session's attribution
-    and separability series fit several hundred.
-    """
-    n, d = residuals.shape
-    empirical = residuals.T @ residuals / n
-    mu = float(np.trace(empirical)) / d
-    squared = residuals**2
-    beta = (float(np.sum(squared.T @ squared)) / n - float(np.sum(empirical**2))) / n
-    delta = float(np.sum((empirical - mu * np.eye(d)) ** 2))
-    shrinkage = 0.0 if delta == 0.0 else min(beta, delta) / delta
-    return (1.0 - shrinkage) * empirical + shrinkage * mu * np.eye(d)
-
-
-def _pooled_covariance(residuals: np.ndarray) -> np.ndarray:
-    covariance = ledoit_wolf_covariance(residuals)
-    # A tiny ridge keeps the precision finite when a channel never varies (a silent electrode).
-    ridge = 1e-9 * max(float(np.trace(covariance)) / covariance.shape[0], 1e-12)
-    return covariance + ridge * np.eye(covariance.shape[0])
 
 
 def fit_target_model(
@@ -575,11 +487,6 @@ def _undetermined(trial: int, target: int, form: str, n_references: int) -> Tria
 
 
 # --------------------------------------------------------------------------- the incremental model
-DENSE_MAX_UNITS = 256
-"""Widest state modelled with a full pooled covariance (d x d, Ledoit-Wolf). Wider states (many units: its
-O(d^2) memory and O(d^3) factorisation per failure would not be bounded) use the diagonal model: per-unit pooled
-within-target variances, shrunk toward their mean by the diagonal form of the same Ledoit-Wolf estimate (memory
-O(d) besides the reference states, O(n d) per failure)."""
 REJUDGE_TRIALS = 60
 """Each failure re-judges (trims) the kept flags of the reference states within this many trials of it (two time
 constants: the states that dominate its typical pointing and its off-axis calibration) and of those never judged
@@ -758,35 +665,6 @@ def _reference_pointing(
         rows = modelled_rows
         z[rows] = fit.pointing_left_out(states.compress(rows, axis=0), columns[rows], kept[rows])
     return z
-
-
-def shrunk_precision(residuals: np.ndarray, *, dense: bool) -> tuple[np.ndarray, float]:
-    """(precision, shrinkage) of the Ledoit-Wolf pooled covariance of centred ``residuals`` (n, d), plus a
-    1e-9 relative ridge (a silent unit): dense, the (d, d) inverse of (1 - s) S + s mu I; diagonal (many units),
-    the (d,) inverse of the per-unit variances shrunk toward their mean by the diagonal form of the same estimate
-    (O(n d): no d x d matrix)."""
-    n, d = residuals.shape
-    if dense:
-        empirical = residuals.T @ residuals / n
-        trace = float(empirical.trace())
-        frobenius = float(np.vdot(empirical, empirical))
-        fourth = float((np.einsum("ij,ij->i", residuals, residuals) ** 2).sum())
-    else:
-        squares = residuals * residuals
-        empirical = squares.sum(axis=0) / n
-        trace = float(empirical.sum())
-        frobenius = float(empirical @ empirical)
-        fourth = float(np.vdot(squares, squares))
-    mu = trace / d
-    delta = frobenius - 2.0 * mu * trace + d * mu * mu
-    beta = (fourth / n - frobenius) / n
-    shrinkage = 0.0 if delta <= 0.0 else min(max(beta, 0.0), delta) / delta
-    ridge = 1e-9 * max(trace / d, 1e-12)
-    if dense:
-        covariance = (1.0 - shrinkage) * empirical
-        covariance.flat[:: d + 1] += shrinkage * mu + ridge  # the diagonal
-        return np.linalg.inv(covariance), shrinkage
-    return 1.0 / ((1.0 - shrinkage) * empirical + shrinkage * mu + ridge), shrinkage
 
 
 class _Window:
@@ -1166,20 +1044,6 @@ def _none_share(u: np.ndarray, weights: np.ndarray, spread: float, n_eff: float,
 
 
 # --------------------------------------------------------------------------- a whole session
-def _session_inputs(
-    states: Any, targets: Any, success: Any, form: str, trials: Any
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, np.ndarray]:
-    """A session's arrays checked: (states (n, d), targets (n,), success (n,), form, trial numbers (n,), 1..n by
-    default)."""
-    x = _as_states(states)
-    y = _as_targets(targets, len(x))
-    ok = _as_success(success, len(x))
-    numbers = np.arange(1, len(x) + 1) if trials is None else np.asarray(trials, dtype=np.int64)
-    if numbers.shape != (len(x),):
-        raise ValueError(f"trials must have one entry per state ({len(x)}), got shape {numbers.shape}")
-    return x, y, ok, _check_form(form), numbers
-
-
 def attribute_failures(
     states: Any,
     targets: Any,
@@ -1307,183 +1171,8 @@ class CausalAttributor:
         return result
 
 
-@dataclass(frozen=True, eq=False)
-class SessionAttribution:
-    """Both forms of the attribution of one session's failed trials, keyed by trial number."""
-
-    trials: np.ndarray
-    """(n,) trial numbers of the session, in order."""
-    hindsight: dict[int, TrialAttribution]
-    causal: dict[int, TrialAttribution]
-
-    def of(self, form: str) -> dict[int, TrialAttribution]:
-        return self.hindsight if _check_form(form) == "hindsight" else self.causal
-
-    def cells(self, trial: int) -> tuple[str, str]:
-        """The metrics table's (``attribution``, ``attribution_causal``) cells: "" on a successful trial."""
-        hindsight, causal = self.hindsight.get(trial), self.causal.get(trial)
-        return (hindsight.attribution if hindsight else "", causal.attribution if causal else "")
-
-    def labels(self, form: str) -> list[str]:
-        """Per trial of the session: "user", "decoder", or "" (successful)."""
-        chosen = self.of(form)
-        return [chosen[t].attribution if t in chosen else "" for t in self.trials.tolist()]
-
-    def p_user(self, form: str) -> np.ndarray:
-        """(n,) per trial: p_user of failed trials, NaN on successful ones."""
-        chosen = self.of(form)
-        return np.array([chosen[t].p_user if t in chosen else math.nan for t in self.trials.tolist()])
-
-    def counts(self, form: str) -> tuple[int, int]:
-        """(user failures, decoder failures)."""
-        chosen = self.of(form).values()
-        users = sum(a.is_user for a in chosen)
-        return users, len(chosen) - users
-
-
-def session_arrays(session: Session) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(states (n, d), targets (n,), success (n,), trial numbers (n,)) of a ``Session``; the state of
-    a multi-step trial is its first (the one Fig. 3 draws)."""
-    records = session.trials
-    if not records:
-        raise ValueError("the session has no trials")
-    return (
-        np.stack([np.asarray(r.state, dtype=np.float64) for r in records]),
-        np.array([r.target for r in records], dtype=np.int64),
-        np.array([r.success for r in records], dtype=bool),
-        np.array([r.trial for r in records], dtype=np.int64),
-    )
-
-
-# --------------------------------------------------------------------------- performance over time
-def _lda_accuracy(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray) -> int:
-    classes = np.unique(y_train)
-    means = np.stack([x_train[y_train == k].mean(axis=0) for k in classes])
-    residuals = x_train - means[np.searchsorted(classes, y_train)]
-    if residuals.shape[1] > DENSE_MAX_UNITS:  # many units: the diagonal model (no units x units matrix)
-        weights = means.T * shrunk_precision(residuals, dense=False)[0][:, None]
-    else:
-        weights = np.linalg.solve(_pooled_covariance(residuals), means.T)  # (d, K)
-    priors = np.log(np.bincount(np.searchsorted(classes, y_train)) / len(y_train))
-    scores = x_test @ weights - 0.5 * np.sum(means.T * weights, axis=0) + priors
-    return int(np.count_nonzero(classes[np.argmax(scores, axis=1)] == y_test))
-
-
-def separability(states: Any, targets: Any, *, folds: int = 5) -> float:
-    """How separable ``states`` are against their assigned ``targets``: the stratified ``folds``-fold
-    cross-validated accuracy of a shrinkage LDA (NaN while fewer than 2 targets have 3 states each; targets
-    with fewer are left out). One value, for a live view; ``separability_series`` gives every trial's.
-
-    The LDA (class means, Ledoit-Wolf pooled covariance, as scikit-learn's
-    LinearDiscriminantAnalysis(solver="lsqr", shrinkage="auto")) is fitted directly: scikit-learn's ~10 ms
-    per-fit overhead would make a cross-validation at every trial cost seconds per session. States wider than
-    ``DENSE_MAX_UNITS`` use the diagonal model of the attribution (per-unit shrunk variances): 100,000 units fit
-    in memory.
-    """
-    x = _as_states(states)
-    y = _as_targets(targets, len(x))
-    if isinstance(folds, bool) or not isinstance(folds, int | np.integer) or folds < 2:
-        raise ValueError(f"folds must be an integer >= 2, got {folds!r}")
-    counts = np.bincount(y, minlength=1)
-    present = np.flatnonzero(counts >= 3)
-    if present.size < 2:
-        return math.nan
-    use = np.isin(y, present)
-    x, y = x[use], y[use]
-    # Imported on first use: the attribution alone (a headless run's) starts without scikit-learn (~1 s).
-    from sklearn.model_selection import StratifiedKFold
-
-    splitter = StratifiedKFold(n_splits=int(min(folds, counts[present].min())))
-    hits = sum(_lda_accuracy(x[a], y[a], x[b], y[b]) for a, b in splitter.split(x, y))
-    return hits / len(y)
-
-
-def separability_series(states: Any, targets: Any, *, folds: int = 5, window_trials: int | None = None) -> np.ndarray:
-    """(n,) ``separability`` at each trial t of the states up to t (or of the last ``window_trials``)."""
-    x = _as_states(states)
-    y = _as_targets(targets, len(x))
-    if window_trials is not None and (not isinstance(window_trials, int | np.integer) or window_trials < 6):
-        raise ValueError(f"window_trials must be None or an integer >= 6, got {window_trials!r}")
-    out = np.full(len(x), np.nan)
-    for t in range(len(x)):
-        start = 0 if window_trials is None else max(0, t + 1 - int(window_trials))
-        out[t] = separability(x[start : t + 1], y[start : t + 1], folds=folds)
-    return out
-
-
-@dataclass(frozen=True, eq=False)
-class PerformanceSeries:
-    """Subject and decoder performance per trial (arrays of the session's length, for the ``trial`` timeline)."""
-
-    trial: np.ndarray
-    """(n,) trial numbers."""
-    form: str
-    """Which attribution decides which failures are the user's ("causal" for a live view)."""
-    window_trials: int
-    """Length of the ``*_recent`` windows."""
-    success_rate: np.ndarray
-    """(n,) the overall success rate up to t."""
-    separability: np.ndarray
-    """(n,) the subject: cross-validated accuracy of the states up to t against their targets (NaN early)."""
-    decoder_success: np.ndarray
-    """(n,) the decoder: success rate up to t over the trials not blamed on the user (NaN while none)."""
-    decoder_success_recent: np.ndarray
-    """(n,) the same over the last ``window_trials`` trials."""
-    user_failures: np.ndarray
-    """(n,) int, failures attributed to the user up to t."""
-    decoder_failures: np.ndarray
-    """(n,) int, failures attributed to the decoder up to t."""
-
-
-def performance_series(
-    states: Any,
-    targets: Any,
-    success: Any,
-    *,
-    attributions: Mapping[int, TrialAttribution] | None = None,
-    form: str = "causal",
-    trials: Any = None,
-    window_trials: int = 10,
-    folds: int = 5,
-) -> PerformanceSeries:
-    """Per-trial subject separability and decoder success (module docstring, last paragraph).
-
-    ``attributions`` (by trial number) decide which failures are the user's; by default they are computed in
-    ``form`` ("causal": what the experiment knew at each trial).
-    """
-    x = _as_states(states)
-    y = _as_targets(targets, len(x))
-    ok = _as_success(success, len(x))
-    form = _check_form(form)
-    if not isinstance(window_trials, int | np.integer) or window_trials < 1:
-        raise ValueError(f"window_trials must be an integer >= 1, got {window_trials!r}")
-    numbers = np.arange(1, len(x) + 1) if trials is None else np.asarray(trials, dtype=np.int64)
-    if attributions is None:
-        attributions = {a.trial: a for a in attribute_failures(x, y, ok, form=form, trials=numbers)}
-    missing = [int(t) for t, s in zip(numbers, ok, strict=True) if not s and int(t) not in attributions]
-    if missing:
-        raise ValueError(f"attributions lack failed trial(s) {missing[:5]}")
-    blamed_user = np.array([(not s) and attributions[int(t)].is_user for t, s in zip(numbers, ok, strict=True)])
-    blamed_decoder = ~ok & ~blamed_user
-    counted = ok | blamed_decoder
-    n = np.arange(1, len(x) + 1)
-    wins, counted_sum = np.cumsum(ok), np.cumsum(counted)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        decoder_success = np.where(counted_sum > 0, wins / np.maximum(counted_sum, 1), np.nan)
-    recent = np.full(len(x), np.nan)
-    for t in range(len(x)):
-        window = slice(max(0, t + 1 - window_trials), t + 1)
-        c = np.count_nonzero(counted[window])
-        if c:
-            recent[t] = np.count_nonzero(ok[window]) / c
-    return PerformanceSeries(
-        trial=numbers.copy(),
-        form=form,
-        window_trials=int(window_trials),
-        success_rate=wins / n,
-        separability=separability_series(x, y, folds=folds),
-        decoder_success=decoder_success,
-        decoder_success_recent=recent,
-        user_failures=np.cumsum(blamed_user),
-        decoder_failures=np.cumsum(blamed_decoder),
-    )
+def attribute_forms(
+    states: Any, targets: Any, success: Any, *, trials: Any = None, **settings: Any
+) -> dict[str, list[TrialAttribution]]:
+    """Both forms' ``attribute_failures`` ({form: list in trial order}), as the app's ``attribute_forms`` gives."""
+    return {form: attribute_failures(states, targets, success, form=form, trials=trials, **settings) for form in FORMS}
