@@ -338,6 +338,8 @@ def test_bad_input_is_a_value_error_naming_the_problem() -> None:
         score_attributions(attribute_failures(states, targets, ~success), {}, form="hindsight")
     with pytest.raises(ValueError, match="seed"):
         validate(SCENARIOS["lapses"], seeds=())
+    with pytest.raises(ValueError, match="attribute"):
+        validate(SCENARIOS["lapses"], seeds=(0,), attribute=None)
 
 
 # ------------------------------------------------------------------ the label-noise mixture (the app's method)
