@@ -118,12 +118,12 @@ import numpy as np
 from app.analysis.attribution.inputs import (
     DENSE_MAX_UNITS,
     TIME_CONSTANT_TRIALS,
-    _as_states,
-    _as_targets,
-    _check_form,
-    _check_min_states,
-    _check_positive,
-    _session_inputs,
+    as_states,
+    as_targets,
+    check_form,
+    check_min_states,
+    check_positive,
+    session_inputs,
 )
 from app.analysis.attribution.verdict import DECODER, FORMS, MIN_STATES_PER_TARGET, USER, TrialAttribution
 from app.analysis.separability import _pooled_covariance, shrunk_precision
@@ -322,13 +322,13 @@ def fit_target_model(
     rule: they point to their target, not elsewhere); a target left with fewer than 2 kept states keeps its
     previous ones.
     """
-    x = _as_states(states)
-    y = _as_targets(targets, len(x))
+    x = as_states(states)
+    y = as_targets(targets, len(x))
     numbers = np.arange(1, len(x) + 1, dtype=np.float64) if trials is None else np.asarray(trials, dtype=np.float64)
     if numbers.shape != (len(x),):
         raise ValueError(f"trials must have one entry per state ({len(x)}), got shape {numbers.shape}")
-    min_states = _check_min_states(min_states_per_target)
-    tau = _check_positive("time_constant_trials", time_constant_trials)
+    min_states = check_min_states(min_states_per_target)
+    tau = check_positive("time_constant_trials", time_constant_trials)
     if not isinstance(iterations, int | np.integer) or iterations < 1:
         raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
     counts = np.bincount(y, minlength=1)
@@ -372,11 +372,11 @@ def attribute_state(
     ``reference_trials`` are the references' trial numbers (default 1..n) for the time weights of the typical
     pointing; ``form`` only labels the result (the caller chooses the references).
     """
-    form = _check_form(form)
-    tau = _check_positive("time_constant_trials", time_constant_trials)
-    min_states = _check_min_states(min_states_per_target)
-    refs = np.empty((0, np.size(state))) if np.size(reference_states) == 0 else _as_states(reference_states)
-    ref_y = _as_targets(reference_targets, len(refs), "reference_targets")
+    form = check_form(form)
+    tau = check_positive("time_constant_trials", time_constant_trials)
+    min_states = check_min_states(min_states_per_target)
+    refs = np.empty((0, np.size(state))) if np.size(reference_states) == 0 else as_states(reference_states)
+    ref_y = as_targets(reference_targets, len(refs), "reference_targets")
     x = np.asarray(state, dtype=np.float64).ravel()
     if refs.shape[0] and x.shape[0] != refs.shape[1]:
         raise ValueError(f"state has dimension {x.shape[0]}, the reference states have {refs.shape[1]}")
@@ -1059,9 +1059,9 @@ def attribute_failures(
     ``states`` (n, d), ``targets`` (n,) assigned target indices, ``success`` (n,) bools, ``trials`` (n,) trial
     numbers (default 1..n). Hindsight: the references of trial t are all other trials; causal: trials before t.
     """
-    x, y, ok, form, numbers = _session_inputs(states, targets, success, form, trials)
-    min_states = _check_min_states(min_states_per_target)
-    tau = _check_positive("time_constant_trials", time_constant_trials)
+    x, y, ok, form, numbers = session_inputs(states, targets, success, form, trials)
+    min_states = check_min_states(min_states_per_target)
+    tau = check_positive("time_constant_trials", time_constant_trials)
     if form == "causal":
         live = CausalAttributor(min_states_per_target=min_states, time_constant_trials=tau)
         target_list, ok_list, number_list = y.tolist(), ok.tolist(), numbers.tolist()
@@ -1098,7 +1098,7 @@ def reference_attribute_failures(
     """``attribute_failures`` in the batch form (``attribute_state`` per failure on its window's references,
     three trimmed fits each, steps 1-4): the implementation the incremental form replaced, kept as its reference
     (tests, ``benchmarks/attribution.py --compare``). O(window^2) per failure."""
-    x, y, ok, form, numbers = _session_inputs(states, targets, success, form, trials)
+    x, y, ok, form, numbers = session_inputs(states, targets, success, form, trials)
     out = []
     for i in np.flatnonzero(~ok):
         near = np.flatnonzero(np.abs(numbers - numbers[i]) <= REFERENCE_WINDOW_TRIALS)
@@ -1133,8 +1133,8 @@ class CausalAttributor:
         min_states_per_target: int = MIN_STATES_PER_TARGET,
         time_constant_trials: float = TIME_CONSTANT_TRIALS,
     ) -> None:
-        self.min_states_per_target = _check_min_states(min_states_per_target)
-        self.time_constant_trials = _check_positive("time_constant_trials", time_constant_trials)
+        self.min_states_per_target = check_min_states(min_states_per_target)
+        self.time_constant_trials = check_positive("time_constant_trials", time_constant_trials)
         self._engine = _Engine(min_states=self.min_states_per_target, tau=self.time_constant_trials)
         self._n_states = 0
 

@@ -22,10 +22,10 @@ from app.analysis.attribution.inputs import (
     DENSE_MAX_UNITS,
     Session,
     SessionAttribution,
-    _as_states,
-    _as_success,
-    _as_targets,
-    _check_form,
+    as_states,
+    as_success,
+    as_targets,
+    check_form,
     session_arrays,
 )
 
@@ -117,8 +117,8 @@ def separability(states: Any, targets: Any, *, folds: int = 5) -> float:
     ``DENSE_MAX_UNITS`` use the diagonal model of the attribution (per-unit shrunk variances): 100,000 units fit
     in memory.
     """
-    x = _as_states(states)
-    y = _as_targets(targets, len(x))
+    x = as_states(states)
+    y = as_targets(targets, len(x))
     if isinstance(folds, bool) or not isinstance(folds, int | np.integer) or folds < 2:
         raise ValueError(f"folds must be an integer >= 2, got {folds!r}")
     counts = np.bincount(y, minlength=1)
@@ -137,8 +137,8 @@ def separability(states: Any, targets: Any, *, folds: int = 5) -> float:
 
 def separability_series(states: Any, targets: Any, *, folds: int = 5, window_trials: int | None = None) -> np.ndarray:
     """(n,) ``separability`` at each trial t of the states up to t (or of the last ``window_trials``)."""
-    x = _as_states(states)
-    y = _as_targets(targets, len(x))
+    x = as_states(states)
+    y = as_targets(targets, len(x))
     if window_trials is not None and (not isinstance(window_trials, int | np.integer) or window_trials < 6):
         raise ValueError(f"window_trials must be None or an integer >= 6, got {window_trials!r}")
     out = np.full(len(x), np.nan)
@@ -188,10 +188,10 @@ def performance_series(
     ``attributions`` (by trial number) decide which failures are the user's; by default they are computed in
     ``form`` ("causal": what the experiment knew at each trial).
     """
-    x = _as_states(states)
-    y = _as_targets(targets, len(x))
-    ok = _as_success(success, len(x))
-    form = _check_form(form)
+    x = as_states(states)
+    y = as_targets(targets, len(x))
+    ok = as_success(success, len(x))
+    form = check_form(form)
     if not isinstance(window_trials, int | np.integer) or window_trials < 1:
         raise ValueError(f"window_trials must be an integer >= 1, got {window_trials!r}")
     numbers = np.arange(1, len(x) + 1) if trials is None else np.asarray(trials, dtype=np.int64)

@@ -25,9 +25,9 @@ from app.analysis.attribution.fits import CausalMixtureAttributor, mixture_forms
 from app.analysis.attribution.inputs import (
     TIME_CONSTANT_TRIALS,
     Session,
-    _check_min_states,
-    _check_positive,
-    _session_inputs,
+    check_min_states,
+    check_positive,
+    session_inputs,
 )
 from app.analysis.attribution.inputs import SessionAttribution as SessionAttribution
 from app.analysis.attribution.inputs import session_arrays as session_arrays
@@ -54,9 +54,9 @@ def attribute_forms(
     """
     if not forms or any(form not in FORMS for form in forms):
         raise ValueError(f"forms must be some of {FORMS}, got {forms!r}")
-    x, y, ok, _, numbers = _session_inputs(states, targets, success, forms[0], trials)
-    min_states = _check_min_states(min_states_per_target)
-    tau = _check_positive("time_constant_trials", time_constant_trials)
+    x, y, ok, _, numbers = session_inputs(states, targets, success, forms[0], trials)
+    min_states = check_min_states(min_states_per_target)
+    tau = check_positive("time_constant_trials", time_constant_trials)
     return mixture_forms(x, y, ok, numbers, forms=forms, tau=tau, min_states=min_states)
 
 
@@ -90,6 +90,6 @@ def causal_attributor(
     trials before it, the one ``attribute_forms`` gives it in the causal form. ``n_targets``: the session's number
     of targets (the mixture's classes from the start; 0: those assigned so far, as the batch form does when the
     last target is assigned at least once)."""
-    min_states = _check_min_states(min_states_per_target)
-    tau = _check_positive("time_constant_trials", time_constant_trials)
+    min_states = check_min_states(min_states_per_target)
+    tau = check_positive("time_constant_trials", time_constant_trials)
     return CausalMixtureAttributor(tau=tau, min_states=min_states, n_targets=n_targets)

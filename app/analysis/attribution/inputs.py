@@ -47,7 +47,7 @@ within-target variances, shrunk toward their mean by the diagonal form of the sa
 O(d) besides the reference states, O(n d) per failure)."""
 
 
-def _as_states(states: Any, name: str = "states") -> np.ndarray:
+def as_states(states: Any, name: str = "states") -> np.ndarray:
     array = np.asarray(states, dtype=np.float64)
     if array.ndim != 2 or array.shape[1] == 0:
         raise ValueError(f"{name} must be an (n, d) array with d >= 1, got shape {array.shape}")
@@ -56,7 +56,7 @@ def _as_states(states: Any, name: str = "states") -> np.ndarray:
     return array
 
 
-def _as_targets(targets: Any, n: int, name: str = "targets") -> np.ndarray:
+def as_targets(targets: Any, n: int, name: str = "targets") -> np.ndarray:
     array = np.asarray(targets)
     if array.shape != (n,):
         raise ValueError(f"{name} must have one entry per state ({n}), got shape {array.shape}")
@@ -65,7 +65,7 @@ def _as_targets(targets: Any, n: int, name: str = "targets") -> np.ndarray:
     return array.astype(np.int64)
 
 
-def _as_success(success: Any, n: int) -> np.ndarray:
+def as_success(success: Any, n: int) -> np.ndarray:
     array = np.asarray(success)
     if array.shape != (n,):
         raise ValueError(f"success must have one entry per state ({n}), got shape {array.shape}")
@@ -74,30 +74,30 @@ def _as_success(success: Any, n: int) -> np.ndarray:
     return array.astype(bool)
 
 
-def _check_form(form: str) -> str:
+def check_form(form: str) -> str:
     return check_choice("form", form, FORMS)
 
 
-def _check_positive(name: str, value: float) -> float:
+def check_positive(name: str, value: float) -> float:
     return check_real(name, value, low=0.0, low_open=True)
 
 
-def _check_min_states(value: int) -> int:
+def check_min_states(value: int) -> int:
     return check_int("min_states_per_target", value, low=2)
 
 
-def _session_inputs(
+def session_inputs(
     states: Any, targets: Any, success: Any, form: str, trials: Any
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, np.ndarray]:
     """A session's arrays checked: (states (n, d), targets (n,), success (n,), form, trial numbers (n,), 1..n by
     default)."""
-    x = _as_states(states)
-    y = _as_targets(targets, len(x))
-    ok = _as_success(success, len(x))
+    x = as_states(states)
+    y = as_targets(targets, len(x))
+    ok = as_success(success, len(x))
     numbers = np.arange(1, len(x) + 1) if trials is None else np.asarray(trials, dtype=np.int64)
     if numbers.shape != (len(x),):
         raise ValueError(f"trials must have one entry per state ({len(x)}), got shape {numbers.shape}")
-    return x, y, ok, _check_form(form), numbers
+    return x, y, ok, check_form(form), numbers
 
 
 @dataclass(frozen=True, eq=False)
@@ -110,7 +110,7 @@ class SessionAttribution:
     causal: dict[int, TrialAttribution]
 
     def of(self, form: str) -> dict[int, TrialAttribution]:
-        return self.hindsight if _check_form(form) == "hindsight" else self.causal
+        return self.hindsight if check_form(form) == "hindsight" else self.causal
 
     def cells(self, trial: int) -> tuple[str, str]:
         """The metrics table's (``attribution``, ``attribution_causal``) cells: "" on a successful trial."""
