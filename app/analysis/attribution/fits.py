@@ -132,27 +132,29 @@ class Posterior:
 
 def _two_sided(values: np.ndarray, decay: float, *, block: int = 32) -> np.ndarray:
     """sum_{s != t} decay^|t - s| v_s along axis 0: the time-weighted sums that leave each trial out. In blocks of
-    ``block`` trials: within a block one matrix product with the kernel decay^|i - s|, across blocks the forward and
-    backward sums of the blocks before and after, carried block to block (exact; no power of decay overflows)."""
+    ``block`` trials, one batched matrix product per block: the kernel decay^|i - s| (zero diagonal) beside two
+    columns decay^(i + 1) and decay^(block - i) that apply the forward and backward sums of the blocks before and
+    after, carried block to block and stacked under the block's values (exact; no power of decay overflows)."""
     n = len(values)
     flat = values.reshape(n, -1)
     nb = -(-n // block)
-    v = np.zeros((nb * block, flat.shape[1]), dtype=flat.dtype)
-    v[:n] = flat
-    v = v.reshape(nb, block, -1)
+    stacked = np.zeros((nb, block + 2, flat.shape[1]), dtype=flat.dtype)  # a block's values, then its carries
+    whole = (nb - 1) * block  # the trials of the full blocks before the last one
+    stacked[:-1, :block] = flat[:whole].reshape(nb - 1, block, flat.shape[1])
+    stacked[-1, : n - whole] = flat[whole:]
     lag = np.arange(block)
     distance = np.abs(lag[:, None] - lag[None, :])
-    powers = decay ** np.arange(block + 1, dtype=v.dtype)  # in the values' precision (float32 stays float32)
-    out = np.matmul(np.where(distance > 0, powers[distance], 0.0).astype(v.dtype), v)
-    ends, starts = np.einsum("i,kim->km", powers[::-1][1:], v), np.einsum("i,kim->km", powers[:-1], v)
-    before, after = np.zeros_like(ends), np.zeros_like(ends)
+    powers = decay ** np.arange(block + 1, dtype=flat.dtype)  # in the values' precision (float32 stays float32)
+    kernel = np.concatenate(
+        [np.where(distance > 0, powers[distance], 0.0), powers[1:, None], powers[1:][::-1, None]], axis=1
+    ).astype(flat.dtype)
+    ends = np.matmul(np.stack([powers[::-1][1:], powers[:-1]]), stacked[:, :block])  # (nb, 2, m): end, start sums
+    before, after = stacked[:, block], stacked[:, block + 1]
     carry = powers[block]
     for k in range(1, nb):
-        before[k] = carry * before[k - 1] + ends[k - 1]
-        after[nb - 1 - k] = carry * after[nb - k] + starts[nb - k]
-    out += powers[1:][None, :, None] * before[:, None, :]
-    out += powers[1:][::-1][None, :, None] * after[:, None, :]
-    return out.reshape(nb * block, -1)[:n].reshape(values.shape)
+        before[k] = carry * before[k - 1] + ends[k - 1, 0]
+        after[nb - 1 - k] = carry * after[nb - k] + ends[nb - k, 1]
+    return np.matmul(kernel, stacked).reshape(nb * block, -1)[:n].reshape(values.shape)
 
 
 Rates = tuple[np.ndarray, float, float]
@@ -307,13 +309,10 @@ def causal_posteriors(
     while at < len(states):
         stop = min(len(states), max(at + live.block_size(), leading if at == 0 else 0))
         block = slice(at, stop)
-        post, log_likelihood, log_prior, enough, rate_rows = live.observe_block(
-            states[block], targets[block], success[block]
-        )
-        temperature = live.temperatures(log_likelihood, targets[block], success[block], enough, rate_rows)
-        parts.append((post, log_likelihood, log_prior, enough, temperature))
+        parts.append(live.observe_block(states[block], targets[block], success[block]))
         at = stop
-    post, log_likelihood, log_prior, enough, temperature = (np.concatenate(p) for p in zip(*parts, strict=True))
+    post, log_likelihood, log_prior, enough, rate_rows = (np.concatenate(p) for p in zip(*parts, strict=True))
+    temperature = live.temperatures(log_likelihood, targets, success, enough, rate_rows)  # all blocks at once
     return Posterior(post, log_likelihood, log_prior, targets, enough, temperature=temperature)
 
 
@@ -340,7 +339,7 @@ class CausalMixture:
         self.n_targets = n_targets
         self.n = 0
         self.d: int | None = None
-        self._lowers: dict[int, np.ndarray] = {}
+        self._lowers: dict[int, tuple[np.ndarray, ...]] = {}
         self._pending: list[tuple[np.ndarray, int, bool]] = []  # ``observe``'s block so far, not learnt yet
 
     def _start(self, d: int) -> None:
@@ -406,10 +405,11 @@ class CausalMixture:
         """Per state of a block that follows the trials learnt so far: whether the trials before it hold
         ``min_states`` states of its target and of another (``_enough``, from the running label counts)."""
         k = max(self.n_targets, int(targets.max()) + 1, 0 if self.d is None else len(self.labels))
-        learnt = np.zeros(k, dtype=np.int64) if self.d is None else np.pad(self.labels, (0, k - len(self.labels)))
         onehot = np.zeros((len(targets), k), dtype=np.int64)
         onehot[np.arange(len(targets)), targets] = 1
-        labels = learnt + np.cumsum(onehot, axis=0) - onehot
+        labels = np.cumsum(onehot, axis=0) - onehot
+        if self.d is not None:
+            labels[:, : len(self.labels)] += self.labels
         own = labels[np.arange(len(targets)), targets] >= self.min_states
         return (self.n + np.arange(len(targets)) > 0) & own & ((labels >= self.min_states).sum(axis=1) >= 2)
 
@@ -432,11 +432,10 @@ class CausalMixture:
         before = self.n + rows
         enough = self._judgeable(targets)
         grand = (self.grand_sum + np.cumsum(x, axis=0) - x) / np.maximum(before, 1)[:, None]
-        lower = self._lower(b)
         judged = ~success & enough
         learnt = np.where(judged[:, None], 0.0, onehot)  # the block's judged failures: not yet in its means
         post, log_likelihood, log_prior = onehot.copy(), np.zeros((b, k + 2)), np.zeros((b, k + 2))
-        residuals, inflation = self._residuals(x, learnt[:, :k], grand, lower)
+        residuals, inflation = self._residuals(x, learnt[:, :k], grand)
         if enough.any():
             if self.covariance is None or self.n - self.refitted >= self.block_size():
                 self._refit()
@@ -472,34 +471,38 @@ class CausalMixture:
     ) -> np.ndarray:  # fmt: skip
         """The temperature of each of the states just observed (in order, after every earlier call's): the best by
         the label scores of the successes before it (prequential, ``label_scores`` with the rates each was judged
-        with); the scores are then added to the running totals (unless ``learn`` is False: the totals stay)."""
+        with); the scores are then added to the running totals (unless ``learn`` is False: the totals stay). The
+        totals are one sequential sum over the session's states (a cumulative sum continued from the last call's):
+        blocks of any length give the same totals bit for bit, so ``causal_posteriors`` scores a session at once."""
         scores = np.zeros((len(targets), len(TEMPERATURES)))
         scored = enough & success  # the labels the reward vouches for
         if scored.any():
             eps, omega, rho = rate_rows[scored].T
             scores[scored] = _label_scores(log_likelihood[scored], targets[scored], eps, omega, rho)
-        earlier = self.label_scores + np.cumsum(scores, axis=0) - scores
+        running = np.cumsum(np.vstack([self.label_scores, scores]), axis=0)  # the totals before each state, then all
         if learn:
-            self.label_scores += scores.sum(axis=0)
-        return TEMPERATURES[earlier.argmax(axis=1)]
+            self.label_scores = running[-1]
+        return TEMPERATURES[running[:-1].argmax(axis=1)]
 
-    def _lower(self, b: int) -> np.ndarray:
-        """(b, b): decay^(i - 1 - s) for s < i, else 0 (the weights of a block's earlier states in a state's sums)."""
+    def _kernels(self, b: int) -> tuple[np.ndarray, ...]:
+        """The time weights of a block of ``b`` states, computed once per length: (lower, its square, decay^i,
+        decay^(2 i), decay^(b - 1 - i), cov_decay^(b - 1 - i)); lower (b, b) is decay^(i - 1 - s) for s < i, else 0
+        (the weights of a block's earlier states in a state's sums)."""
         if b not in self._lowers:
             lags = np.arange(b)[:, None] - 1 - np.arange(b)[None, :]
-            self._lowers[b] = np.where(lags >= 0, self.decay ** np.maximum(lags, 0), 0.0)
+            lower = np.where(lags >= 0, self.decay ** np.maximum(lags, 0), 0.0)
+            power, after = self.decay ** np.arange(b), self.decay ** (b - 1 - np.arange(b))
+            self._lowers[b] = (lower, lower**2, power, power**2, after, self.cov_decay ** (b - 1 - np.arange(b)))
         return self._lowers[b]
 
-    def _residuals(
-        self, x: np.ndarray, weights: np.ndarray, grand: np.ndarray, lower: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def _residuals(self, x: np.ndarray, weights: np.ndarray, grand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(x_i - mu_j, 1 + 1 / n_j) of each state i of a block and class j, the means of the trials before i."""
         b, k = weights.shape
-        power = self.decay ** np.arange(b)
+        lower, lower_squared, power, power_squared = self._kernels(b)[:4]
         counts = power[:, None] * self.counts + lower @ weights + MEAN_PRIOR_STATES
         recent = (lower @ (weights[:, :, None] * x[:, None, :]).reshape(b, -1)).reshape(b, k, -1)
         sums = power[:, None, None] * self.sums + recent
-        squares = power[:, None] ** 2 * self.squares + lower**2 @ weights**2 + MEAN_PRIOR_STATES**2
+        squares = power_squared[:, None] * self.squares + lower_squared @ weights**2 + MEAN_PRIOR_STATES**2
         means = (sums + MEAN_PRIOR_STATES * grand[:, None, :]) / counts[:, :, None]
         return x[:, None, :] - means, 1.0 + squares / counts**2
 
@@ -510,17 +513,17 @@ class CausalMixture:
         self, residuals: np.ndarray, inflation: np.ndarray, weights: np.ndarray, before: np.ndarray
     ) -> None:
         """The block's residuals, each divided by sqrt(inflation), into the scatter (a state's weight decays with the
-        states after it; weights of 1e-2 and less are left out): one product per fold over the block's rows (the
-        folds alternate, so a fold's rows are every other state's)."""
-        b, _, d = residuals.shape
+        states after it; weights of 1e-2 and less are left out, and only the others' rows are formed): one product
+        per fold (a state's fold is the parity of its trial index)."""
         seen = before > 0
         self.scatter.decay(self.cov_decay ** int(seen.sum()))
-        weights = weights * (self.cov_decay ** (b - 1 - np.arange(b)))[:, None]
-        weights = np.where((weights > 1e-2) & seen[:, None], weights, 0.0)
-        rows = residuals * np.sqrt(weights / inflation)[:, :, None]
+        weights = weights * self._kernels(len(before))[5][:, None]
+        state, component = np.nonzero((weights > 1e-2) & seen[:, None])
+        kept = weights[state, component]
+        rows = residuals[state, component] * np.sqrt(kept / inflation[state, component])[:, None]
+        fold = before[state] % 2
         for f in (0, 1):
-            first = (f - int(before[0])) % 2
-            self.scatter.add_scaled(rows[first::2].reshape(-1, d), float(weights[first::2].sum()), f)
+            self.scatter.add_scaled(rows[fold == f], float(kept[fold == f].sum()), f)
 
     def _refit(self) -> None:
         if self.reselect or self.covariance is None:
@@ -538,8 +541,7 @@ class CausalMixture:
     ) -> None:
         """Add the block to the statistics: the sums with the M-step's weights ``learnt``, the rates with ``post``."""
         b, k = len(x), len(self.counts)
-        after = self.decay ** (b - 1 - np.arange(b))
-        weights = learnt[:, :k] * after[:, None]
+        weights = learnt[:, :k] * self._kernels(b)[4][:, None]
         shrink = self.decay**b
         self.sums = shrink * self.sums + weights.T @ x
         self.counts = shrink * self.counts + weights.sum(axis=0)
@@ -549,15 +551,16 @@ class CausalMixture:
         grand_and_none = np.stack([np.ones(b), none]) @ x  # the block's state sums: all, and by disengagement
         self.grand_sum += grand_and_none[0]
         self.none_sum += grand_and_none[1]
-        self.none_weight += float(none.sum())
-        lapse = 1.0 - post[np.arange(b), targets]
-        none_post = post[:, k:].sum(axis=1)
-        outcome = np.stack([~success, success]).astype(np.float64)  # (2, b): failure, success
-        self.lapse += outcome @ lapse
-        self.trials += outcome.sum(axis=1)
+        # per outcome (failure, success), in one product: the lapse posteriors, the trials, the no-target posteriors
+        # (both kinds), the baseline ones and the disengaged M-step weights
+        columns = np.stack([1.0 - post[np.arange(b), targets], np.ones(b), post[:, k:].sum(axis=1), post[:, k], none])
+        lapse, trials, none_post, baseline, none = columns @ np.stack([~success, success]).T.astype(np.float64)
+        self.lapse += lapse
+        self.trials += trials
         self.wrong += float(lapse.sum() - none_post.sum())
-        self.baseline += float(post[:, k].sum())
+        self.baseline += float(baseline.sum())
         self.none += float(none_post.sum())
+        self.none_weight += float(none.sum())
         first, self.n = self.n, self.n + b
         due = [m for m in range(first + 1, self.n + 1) if m >= 16 and (m & (m - 1) == 0 or m % 256 == 0)]
         if due:

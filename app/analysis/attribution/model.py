@@ -78,10 +78,14 @@ class Covariance:
         return len(self.shrink)
 
     def mahalanobis(self, residuals: np.ndarray) -> np.ndarray:
-        """r' Sigma^-1 r of each row of ``residuals`` (..., d): O(d q) per row (Woodbury)."""
-        z = residuals / self.scale.astype(residuals.dtype, copy=False)  # float32 rows stay float32
-        p = z @ self.basis.astype(z.dtype, copy=False)
-        squares = np.einsum("...i,...i->...", z, z).astype(np.float64)
+        """r' Sigma^-1 r of each row of ``residuals`` (..., d): O(d q) per row (Woodbury), as
+        (r * r) S^-1 - (r S^-1/2 U)^2 shrink, over noise: two matrix products on the rows themselves (no
+        standardized copy of them); float32 rows stay float32 up to the sums of squares."""
+        dtype = residuals.dtype
+        squares = ((residuals * residuals) @ (1.0 / self.scale**2).astype(dtype, copy=False)).astype(np.float64)
+        if self.rank == 0:
+            return squares / self.noise
+        p = residuals @ (self.basis / self.scale[:, None]).astype(dtype, copy=False)
         return (squares - (p * p).astype(np.float64) @ self.shrink) / self.noise
 
     def trace_with(self, scatter: np.ndarray) -> float:
@@ -108,12 +112,15 @@ def fit_covariance(scatter: np.ndarray, weight: float, rank: int, *, start: np.n
         values, vectors = np.linalg.eigh(scatter / weight / np.outer(scale, scale))
         return _covariance(variance, values[::-1][:rank], vectors[:, ::-1][:, :rank], trace)
 
-    correlation = scatter / (weight * np.outer(scale, scale))
+    # C M = F (scatter (F M)), F = diag(1 / (scale sqrt(weight))): products of the scatter with d x q matrices, the
+    # d x d correlation itself never formed
+    factor = (1.0 / (scale * math.sqrt(weight)))[:, None]
     basis = start
     for _ in range(SUBSPACE_ITERATIONS):  # the span of C^k B: one orthonormalization at the end is enough
-        basis = correlation @ basis
+        basis = factor * (scatter @ (factor * basis))
     basis = np.linalg.qr(basis)[0]
-    values, rotation = np.linalg.eigh(basis.T @ correlation @ basis)  # Rayleigh-Ritz on that span
+    projected = basis.T @ (factor * (scatter @ (factor * basis)))
+    values, rotation = np.linalg.eigh(projected)  # Rayleigh-Ritz on that span
     return _covariance(variance, values[::-1], basis @ rotation[:, ::-1], trace)
 
 
