@@ -130,31 +130,40 @@ class Posterior:
         self.enough = enough
 
 
-def _two_sided(values: np.ndarray, decay: float, *, block: int = 32) -> np.ndarray:
+def _two_sided(
+    values: np.ndarray, decay: float, *, states: np.ndarray | None = None, work: dict | None = None, block: int = 32
+) -> np.ndarray:
     """sum_{s != t} decay^|t - s| v_s along axis 0: the time-weighted sums that leave each trial out. In blocks of
     ``block`` trials, one batched matrix product per block: the kernel decay^|i - s| (zero diagonal) beside two
     columns decay^(i + 1) and decay^(block - i) that apply the forward and backward sums of the blocks before and
-    after, carried block to block and stacked under the block's values (exact; no power of decay overflows)."""
-    n = len(values)
-    flat = values.reshape(n, -1)
-    nb = -(-n // block)
-    stacked = np.zeros((nb, block + 2, flat.shape[1]), dtype=flat.dtype)  # a block's values, then its carries
-    whole = (nb - 1) * block  # the trials of the full blocks before the last one
-    stacked[:-1, :block] = flat[:whole].reshape(nb - 1, block, flat.shape[1])
-    stacked[-1, : n - whole] = flat[whole:]
-    lag = np.arange(block)
-    distance = np.abs(lag[:, None] - lag[None, :])
+    after, carried block to block and stacked under the block's values (exact; no power of decay overflows).
+    With ``states`` (n, d), v_s is the outer product of values_s and states_s (the (n, K, d) class sums), formed in
+    place; ``work``, a dict kept between the calls of one fit, holds the buffers and the result is one of them
+    (valid until the next call): the sums then write to no fresh memory pages, whose first touch costs about as much
+    as the arithmetic."""
+    n, nb = len(values), -(-len(values) // block)
+    whole, tail = (nb - 1) * block, values.shape[1:] + (() if states is None else states.shape[1:])
+    if work is None or work.get("shape") != (n, tail):
+        dtype = values.dtype if states is None else np.result_type(values, states)
+        work = {} if work is None else work  # a block's values, then its two carries; the products
+        work.update(shape=(n, tail), stacked=np.zeros((nb, block + 2, *tail), dtype))
+        work["out"] = np.empty((nb, block, math.prod(tail)), dtype)
+    stacked = work["stacked"]
+    for rows, into in ((slice(0, whole), stacked[:-1, :block]), (slice(whole, n), stacked[-1, : n - whole])):
+        v = values[rows].reshape(*into.shape[: into.ndim - len(tail)], *values.shape[1:])
+        x = 1 if states is None else states[rows].reshape(*v.shape[:-1], 1, states.shape[1])  # (times 1: exact)
+        np.multiply(v if states is None else v[..., None], x, out=into)
+    flat = stacked.reshape(nb, block + 2, -1)
+    distance = np.abs(np.arange(block)[:, None] - np.arange(block))
     powers = decay ** np.arange(block + 1, dtype=flat.dtype)  # in the values' precision (float32 stays float32)
-    kernel = np.concatenate(
-        [np.where(distance > 0, powers[distance], 0.0), powers[1:, None], powers[1:][::-1, None]], axis=1
-    ).astype(flat.dtype)
-    ends = np.matmul(np.stack([powers[::-1][1:], powers[:-1]]), stacked[:, :block])  # (nb, 2, m): end, start sums
-    before, after = stacked[:, block], stacked[:, block + 1]
+    kernel = np.concatenate([np.where(distance > 0, powers[distance], 0), powers[1:, None], powers[:0:-1, None]], 1)
+    ends = np.matmul(np.stack([powers[::-1][1:], powers[:-1]]), flat[:, :block])  # (nb, 2, m): end, start sums
+    before, after = flat[:, block], flat[:, block + 1]
     carry = powers[block]
     for k in range(1, nb):
         before[k] = carry * before[k - 1] + ends[k - 1, 0]
         after[nb - 1 - k] = carry * after[nb - k] + ends[nb - k, 1]
-    return np.matmul(kernel, stacked).reshape(nb * block, -1)[:n].reshape(values.shape)
+    return np.matmul(kernel, flat, out=work["out"]).reshape(nb * block, -1)[:n].reshape(n, *tail)
 
 
 Rates = tuple[np.ndarray, float, float]
@@ -249,7 +258,7 @@ def hindsight_posteriors(
     grand = x.mean(axis=0)
     x32 = x.astype(np.float32)  # the (n, K, d) arrays in single precision: half the memory traffic
     rates = _rates(post, targets, success)
-    rank, covariance = 0, None
+    rank, covariance, work = 0, None, {}
     robust = np.ones_like(post)  # the t precisions of each state in each class
     for iteration in range(EM_ITERATIONS):
         learnt = post * robust
@@ -260,7 +269,7 @@ def hindsight_posteriors(
         # weights under 1e-8 are zeroed (below single precision beside a mean's pseudo-states): tiny products in
         # float32 become denormal numbers, whose arithmetic is several times slower
         single = np.where(weights > 1e-8, weights, 0.0).astype(np.float32)
-        residuals = _two_sided(single[:, :, None] * x32[:, None, :], decay)  # (n, K, d): the class sums
+        residuals = _two_sided(single, decay, states=x32, work=work)  # (n, K, d): the class sums
         residuals += (MEAN_PRIOR_STATES * grand).astype(np.float32)
         residuals /= counts.astype(np.float32)[:, :, None]  # the class means
         np.subtract(x32[:, None, :], residuals, out=residuals)
@@ -309,7 +318,7 @@ def causal_posteriors(
     while at < len(states):
         stop = min(len(states), max(at + live.block_size(), leading if at == 0 else 0))
         block = slice(at, stop)
-        parts.append(live.observe_block(states[block], targets[block], success[block]))
+        parts.append(live.observe_block(states[block], targets[block], success[block], enough=judged[block]))
         at = stop
     post, log_likelihood, log_prior, enough, rate_rows = (np.concatenate(p) for p in zip(*parts, strict=True))
     temperature = live.temperatures(log_likelihood, targets, success, enough, rate_rows)  # all blocks at once
@@ -405,23 +414,24 @@ class CausalMixture:
         """Per state of a block that follows the trials learnt so far: whether the trials before it hold
         ``min_states`` states of its target and of another (``_enough``, from the running label counts)."""
         k = max(self.n_targets, int(targets.max()) + 1, 0 if self.d is None else len(self.labels))
+        learnt = np.zeros(k, dtype=np.int64) if self.d is None else np.pad(self.labels, (0, k - len(self.labels)))
         onehot = np.zeros((len(targets), k), dtype=np.int64)
         onehot[np.arange(len(targets)), targets] = 1
-        labels = np.cumsum(onehot, axis=0) - onehot
-        if self.d is not None:
-            labels[:, : len(self.labels)] += self.labels
+        labels = learnt + np.cumsum(onehot, axis=0) - onehot
         own = labels[np.arange(len(targets)), targets] >= self.min_states
         return (self.n + np.arange(len(targets)) > 0) & own & ((labels >= self.min_states).sum(axis=1) >= 2)
 
     def observe_block(
-        self, x: np.ndarray, targets: np.ndarray, success: np.ndarray, *, learn: bool = True
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        self, x: np.ndarray, targets: np.ndarray, success: np.ndarray, *, learn: bool = True,
+        enough: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
         """(posterior, log-likelihood, log prior, enough, rates) of each state of a block from the trials before it
         (a row without enough data: its label), then the block is learnt (unless ``learn`` is False: the statistics
         stay those before the block; only the covariance's refit due at the block's start is kept, the one the block
         makes when learnt); rates (b, 3): the eps of its outcome, omega and rho it was judged with (what
         ``temperatures`` needs). Within the block, the class means of a state hold the block's earlier successes,
-        not its earlier judged failures (weighted by their posteriors once the block is learnt)."""
+        not its earlier judged failures (weighted by their posteriors once the block is learnt). ``enough``: the
+        block's ``_judgeable`` when the caller has it (``causal_posteriors``: ``_enough`` of the whole session)."""
         if self.d is None:
             self._start(x.shape[1])
         self._grow(int(targets.max()) + 1)
@@ -430,7 +440,7 @@ class CausalMixture:
         onehot = np.zeros((b, k + 2))
         onehot[rows, targets] = 1.0
         before = self.n + rows
-        enough = self._judgeable(targets)
+        enough = self._judgeable(targets) if enough is None else enough
         grand = (self.grand_sum + np.cumsum(x, axis=0) - x) / np.maximum(before, 1)[:, None]
         judged = ~success & enough
         learnt = np.where(judged[:, None], 0.0, onehot)  # the block's judged failures: not yet in its means
@@ -489,8 +499,7 @@ class CausalMixture:
         decay^(2 i), decay^(b - 1 - i), cov_decay^(b - 1 - i)); lower (b, b) is decay^(i - 1 - s) for s < i, else 0
         (the weights of a block's earlier states in a state's sums)."""
         if b not in self._lowers:
-            lags = np.arange(b)[:, None] - 1 - np.arange(b)[None, :]
-            lower = np.where(lags >= 0, self.decay ** np.maximum(lags, 0), 0.0)
+            lower = np.tril(self.decay ** np.abs(np.arange(b)[:, None] - 1 - np.arange(b)), -1)
             power, after = self.decay ** np.arange(b), self.decay ** (b - 1 - np.arange(b))
             self._lowers[b] = (lower, lower**2, power, power**2, after, self.cov_decay ** (b - 1 - np.arange(b)))
         return self._lowers[b]
@@ -555,8 +564,7 @@ class CausalMixture:
         # (both kinds), the baseline ones and the disengaged M-step weights
         columns = np.stack([1.0 - post[np.arange(b), targets], np.ones(b), post[:, k:].sum(axis=1), post[:, k], none])
         lapse, trials, none_post, baseline, none = columns @ np.stack([~success, success]).T.astype(np.float64)
-        self.lapse += lapse
-        self.trials += trials
+        self.lapse, self.trials = self.lapse + lapse, self.trials + trials
         self.wrong += float(lapse.sum() - none_post.sum())
         self.baseline += float(baseline.sum())
         self.none += float(none_post.sum())

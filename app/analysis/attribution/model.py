@@ -82,7 +82,9 @@ class Covariance:
         (r * r) S^-1 - (r S^-1/2 U)^2 shrink, over noise: two matrix products on the rows themselves (no
         standardized copy of them); float32 rows stay float32 up to the sums of squares."""
         dtype = residuals.dtype
-        squares = ((residuals * residuals) @ (1.0 / self.scale**2).astype(dtype, copy=False)).astype(np.float64)
+        squares = np.einsum("...i,...i,i->...", residuals, residuals, (1.0 / self.scale**2).astype(dtype)).astype(
+            np.float64
+        )
         if self.rank == 0:
             return squares / self.noise
         p = residuals @ (self.basis / self.scale[:, None]).astype(dtype, copy=False)
@@ -118,9 +120,9 @@ def fit_covariance(scatter: np.ndarray, weight: float, rank: int, *, start: np.n
     basis = start
     for _ in range(SUBSPACE_ITERATIONS):  # the span of C^k B: one orthonormalization at the end is enough
         basis = factor * (scatter @ (factor * basis))
-    basis = np.linalg.qr(basis)[0]
-    projected = basis.T @ (factor * (scatter @ (factor * basis)))
-    values, rotation = np.linalg.eigh(projected)  # Rayleigh-Ritz on that span
+    gram, axes = np.linalg.eigh(basis.T @ basis)  # an orthonormal basis of that span: B V diag(g)^-1/2
+    basis = basis @ (axes / np.sqrt(gram))
+    values, rotation = np.linalg.eigh(basis.T @ (factor * (scatter @ (factor * basis))))  # Rayleigh-Ritz on it
     return _covariance(variance, values[::-1], basis @ rotation[:, ::-1], trace)
 
 
