@@ -542,6 +542,14 @@ def test_the_two_sided_time_weighted_sums_are_the_brute_force_ones() -> None:
         single = _two_sided(values.astype(np.float32), 0.9)  # the hindsight's (n, K, d) sums: single precision
         assert single.dtype == np.float32
         np.testing.assert_allclose(single, np.einsum("ts,skd->tkd", kernel, values), rtol=1e-4, atol=1e-5)
+        # the class sums of weights (n, K) times states (n, d), formed in kept buffers: a second call on other values
+        # of the same shape reuses them and owes nothing to the first
+        work = {}
+        for _ in range(2):
+            weights, states = rng.random((n, 3)), rng.normal(size=(n, 4))
+            expected = np.einsum("ts,sk,sd->tkd", kernel, weights, states)
+            np.testing.assert_allclose(_two_sided(weights, 0.9, states=states, work=work), expected, atol=1e-12)
+        assert work["stacked"].shape[2:] == (3, 4)
 
 
 def test_a_warm_started_covariance_update_is_the_eigendecomposition() -> None:

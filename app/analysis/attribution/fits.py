@@ -455,7 +455,7 @@ class CausalMixture:
             log_likelihood, robust = component_logpdf(
                 self.covariance,
                 np.concatenate([residuals, away, away], axis=1),
-                np.concatenate([inflation, np.broadcast_to([1.0, lam], (b, 2))], axis=1),
+                np.concatenate([inflation, np.full((b, 1), 1.0), np.full((b, 1), lam)], axis=1),
                 DOF,
             )
             rates = self._rates()
@@ -557,9 +557,8 @@ class CausalMixture:
         self.squares = shrink**2 * self.squares + (weights * weights).sum(axis=0)
         self.labels += np.bincount(targets, minlength=k)
         none = learnt[:, k:].sum(axis=1)
-        grand_and_none = np.stack([np.ones(b), none]) @ x  # the block's state sums: all, and by disengagement
-        self.grand_sum += grand_and_none[0]
-        self.none_sum += grand_and_none[1]
+        self.grand_sum += x.sum(axis=0)  # the block's state sums: all, and by disengagement
+        self.none_sum += none @ x
         # per outcome (failure, success), in one product: the lapse posteriors, the trials, the no-target posteriors
         # (both kinds), the baseline ones and the disengaged M-step weights
         columns = np.stack([1.0 - post[np.arange(b), targets], np.ones(b), post[:, k:].sum(axis=1), post[:, k], none])

@@ -79,15 +79,13 @@ class Covariance:
 
     def mahalanobis(self, residuals: np.ndarray) -> np.ndarray:
         """r' Sigma^-1 r of each row of ``residuals`` (..., d): O(d q) per row (Woodbury), as
-        (r * r) S^-1 - (r S^-1/2 U)^2 shrink, over noise: two matrix products on the rows themselves (no
-        standardized copy of them); float32 rows stay float32 up to the sums of squares."""
-        dtype = residuals.dtype
-        squares = np.einsum("...i,...i,i->...", residuals, residuals, (1.0 / self.scale**2).astype(dtype)).astype(
-            np.float64
-        )
+        (sum_i r_i^2 / S_i - (r S^-1/2 U)^2 shrink) / noise: one weighted sum of squares (einsum, no temporary of
+        the rows' size) and one matrix product on the rows themselves; float32 rows stay float32 up to the sums."""
+        precision = (1.0 / self.scale**2).astype(residuals.dtype)
+        squares = np.einsum("...i,...i,i->...", residuals, residuals, precision).astype(np.float64)
         if self.rank == 0:
             return squares / self.noise
-        p = residuals @ (self.basis / self.scale[:, None]).astype(dtype, copy=False)
+        p = residuals @ (self.basis / self.scale[:, None]).astype(residuals.dtype)
         return (squares - (p * p).astype(np.float64) @ self.shrink) / self.noise
 
     def trace_with(self, scatter: np.ndarray) -> float:
