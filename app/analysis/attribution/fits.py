@@ -143,10 +143,10 @@ def _two_sided(
     as the arithmetic."""
     n, nb = len(values), -(-len(values) // block)
     whole, tail = (nb - 1) * block, values.shape[1:] + (() if states is None else states.shape[1:])
-    if work is None or work.get("shape") != (n, tail):
-        dtype = values.dtype if states is None else np.result_type(values, states)
+    dtype = values.dtype if states is None else np.result_type(values, states)
+    if work is None or work.get("shape") != (n, tail, dtype):
         work = {} if work is None else work  # a block's values, then its two carries; the products
-        work.update(shape=(n, tail), stacked=np.zeros((nb, block + 2, *tail), dtype))
+        work.update(shape=(n, tail, dtype), stacked=np.zeros((nb, block + 2, *tail), dtype))
         work["out"] = np.empty((nb, block, math.prod(tail)), dtype)
     stacked = work["stacked"]
     for rows, into in ((slice(0, whole), stacked[:-1, :block]), (slice(whole, n), stacked[-1, : n - whole])):
