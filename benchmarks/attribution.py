@@ -1,7 +1,7 @@
 """How often the attribution of failures (app.analysis.attribution) is right, against the simulator's ground truth.
 
     python benchmarks/attribution.py [--scenario ...] [--seeds 20] [--first-seed 10] [--method reference mixture]
-                                     [--figures DIR] [--compare]
+                                     [--figures DIR] [--compare] [--oracle]
 
 Prints, per scenario, method and form, the failed trials, how many were lapses (the subject's: ``user``) and
 engaged (the decoder's), the confusion counts and balanced accuracy of ``user`` against the lapse, the expected
@@ -9,7 +9,9 @@ calibration error of ``p_user`` (10 bins) and the Brier score, and writes a reli
 method (``--figures``, PNG: matplotlib Figure on an Agg canvas). Targets (issue 22, seeds 10-29, not tuned on):
 ECE <= 0.05 everywhere; the cortex family >= 0.95 hindsight / >= 0.90 causal balanced accuracy; no loss against
 the reference on ``lapses``, ``near-targets`` and ``reorganization``. ``--compare`` also scores the batch form the
-incremental reference replaced (``reference_attribute_failures``).
+incremental reference replaced (``reference_attribute_failures``). ``--oracle`` also scores, on the same sessions,
+the Bayes posterior of a lapse with the simulator's true parameters (``app.experiment.oracle``: per trial, and
+with the lapses' runs in hindsight and causally): the ceiling of any method.
 """
 
 from __future__ import annotations
@@ -56,6 +58,9 @@ def main() -> None:
     parser.add_argument("--method", nargs="+", default=list(METHODS), choices=list(METHODS))
     parser.add_argument("--figures", type=Path, default=None, help="folder for the reliability diagrams (PNG)")
     parser.add_argument("--compare", action="store_true", help="also score the batch form (the reference)")
+    parser.add_argument(
+        "--oracle", action="store_true", help="also score the Bayes posterior with the true parameters (the ceiling)"
+    )
     parser.add_argument(
         "--changes", "--compare-methods", action="store_true", help="only the table of verdicts the mixture changes"
     )
@@ -124,7 +129,7 @@ def report(name: str, method: str, args: argparse.Namespace) -> str:
     """Print one scenario's validation by ``method``, write its reliability diagram; return its one-line summary."""
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     start = time.perf_counter()
-    result = validate(SCENARIOS[name], seeds, method=method)
+    result = validate(SCENARIOS[name], seeds, method=method, oracle=args.oracle)
     elapsed = time.perf_counter() - start
     print(f"method {method}: " + result.table())
     for form in FORMS:
@@ -145,6 +150,10 @@ def report(name: str, method: str, args: argparse.Namespace) -> str:
     line = f"{name:<18} {method:<9}: " + " / ".join(
         f"{result.pooled[form].balanced_accuracy:.3f} ({result.pooled[form].ece:.3f})" for form in FORMS
     )
+    if result.oracle is not None:
+        line += "; oracle " + ", ".join(
+            f"{form} {score.balanced_accuracy:.3f} ({score.ece:.3f})" for form, score in result.oracle.items()
+        )
     if args.compare:
         batch = validate(SCENARIOS[name], seeds, reference=True)
         line += " (batch form: " + " / ".join(f"{batch.pooled[form].balanced_accuracy:.3f}" for form in FORMS) + ")"

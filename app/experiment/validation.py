@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
 
 from app.analysis.attribution import (
     FORMS,
@@ -15,7 +18,9 @@ from app.analysis.attribution import (
     score_attributions,
     session_arrays,
 )
+from app.analysis.attribution.verdict import verdict
 from app.experiment.loop import SessionCache, run_session
+from app.experiment.oracle import ORACLE_FORMS, lapse_likelihoods, oracle_posteriors, run_with_truth
 from app.experiment.scenarios import Scenario
 
 VALIDATION_SCENARIOS = ("lapses", "near-targets", "reorganization", "cortex-two-target", "cortex-center-out")
@@ -34,6 +39,9 @@ class Validation:
     """Per form, one score per seed (in ``seeds`` order)."""
     pooled: dict[str, AttributionScore]
     """Per form, the scores of every seed pooled (counts summed)."""
+    oracle: dict[str, AttributionScore] | None = None
+    """Per oracle form (``app.experiment.oracle.ORACLE_FORMS``), the Bayes posterior's scores over every seed
+    pooled (None unless asked for)."""
 
     def table(self) -> str:
         """Per seed and pooled: failures, lapse / engaged failures and each form's confusion and accuracy."""
@@ -64,12 +72,18 @@ class Validation:
 
 
 def validate(
-    scenario: Scenario, seeds: Iterable[int], *, reference: bool = False, method: str | None = None
+    scenario: Scenario,
+    seeds: Iterable[int],
+    *,
+    reference: bool = False,
+    method: str | None = None,
+    oracle: bool = False,
 ) -> Validation:
     """Run ``scenario`` for each seed and score both forms of the attribution against the lapses.
 
     ``reference``: score the batch form (``reference_attribute_failures``) instead of the incremental one.
-    ``method``: one of ``METHODS`` (None: the app's default).
+    ``method``: one of ``METHODS`` (None: the app's default). ``oracle``: also score the Bayes posterior with the
+    simulator's true parameters (``app.experiment.oracle``), the same sessions.
     """
     if method is not None and method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -78,9 +92,15 @@ def validate(
     if not seeds:
         raise ValueError("validate needs at least one seed")
     per_seed: dict[str, list[AttributionScore]] = {form: [] for form in FORMS}
+    ceiling: dict[str, list[AttributionScore]] = {form: [] for form in ORACLE_FORMS}
     with SessionCache() as cache:
         for seed in seeds:
-            session = run_session(scenario, seed=seed, cache=cache)
+            if oracle:
+                session, truth = run_with_truth(scenario, seed, cache)
+                for form, scores in ceiling.items():
+                    scores.append(_oracle_score(session, truth, form))
+            else:
+                session = run_session(scenario, seed=seed, cache=cache)
             lapse = {r.trial: r.lapse for r in session.trials}
             if reference:
                 states, targets, success, numbers = session_arrays(session)
@@ -100,7 +120,21 @@ def validate(
             for form in FORMS:
                 per_seed[form].append(score_attributions(chosen[form], lapse, form=form))
     pooled = {form: _pool(scores) for form, scores in per_seed.items()}
-    return Validation(scenario.name, seeds, {form: tuple(s) for form, s in per_seed.items()}, pooled)
+    best = {form: _pool(scores) for form, scores in ceiling.items()} if oracle else None
+    return Validation(scenario.name, seeds, {form: tuple(s) for form, s in per_seed.items()}, pooled, best)
+
+
+def _oracle_score(session: Any, truth: Any, form: str) -> AttributionScore:
+    """The oracle's ``form`` posterior of every failed trial of ``session``, scored against its lapses (a trial the
+    attribution has too few states for is scored too: the oracle needs none)."""
+    states, targets, success, numbers = session_arrays(session)
+    p_lapse = oracle_posteriors(lapse_likelihoods(states, targets, truth), truth)[form]
+    scored = "causal" if form == "causal" else "hindsight"
+    chosen = [
+        verdict(int(numbers[i]), int(targets[i]), scored, float(p_lapse[i]), evidence="own_target")
+        for i in np.flatnonzero(~success)
+    ]
+    return score_attributions(chosen, {r.trial: r.lapse for r in session.trials}, form=scored)
 
 
 def _pool(scores: Sequence[AttributionScore]) -> AttributionScore:
