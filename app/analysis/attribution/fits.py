@@ -43,6 +43,8 @@ import math
 import numpy as np
 
 from app.analysis.attribution.model import Covariance, Scatter, component_logpdf, select_rank
+from app.analysis.attribution.runs import RunsFilter, posterior_evidence, smoothed_lapses
+from app.analysis.attribution.variance import CountVariance, fit_count_variance, variance_statistics
 from app.analysis.attribution.verdict import TrialAttribution, verdict
 
 __all__ = [
@@ -114,6 +116,7 @@ class Posterior:
         k = k2 - 2
         rows = np.arange(n)
         self.post = post
+        self.log_likelihood, self.log_prior, self.targets = log_likelihood, log_prior, targets
         self.temperature = np.broadcast_to(np.asarray(temperature, dtype=np.float64), (n,))
         reported = _normalize(log_likelihood / self.temperature[:, None] + log_prior)
         self.p_user = 1.0 - reported[rows, targets]
@@ -153,6 +156,12 @@ def _two_sided(values: np.ndarray, decay: float, *, block: int = 32) -> np.ndarr
     out += powers[1:][None, :, None] * before[:, None, :]
     out += powers[1:][::-1][None, :, None] * after[:, None, :]
     return out.reshape(nb * block, -1)[:n].reshape(values.shape)
+
+
+def class_time_constant(tau: float, n_targets: int) -> float:
+    """The class means' time constant, trials: ``tau`` per two targets (tau * K / 2), so that a class mean holds
+    as many of its own states with 8 targets as with 2 (a class sees one trial in K)."""
+    return tau * max(n_targets, 2) / 2.0
 
 
 Rates = tuple[np.ndarray, float, float]
@@ -236,7 +245,7 @@ def hindsight_posteriors(
     x = states
     n, d = x.shape
     k = int(targets.max()) + 1
-    decay = math.exp(-1.0 / tau)
+    decay = math.exp(-1.0 / class_time_constant(tau, k))
     if start is None:
         start = causal_posteriors(x, targets, success, tau=tau, min_states=min_states, n_targets=k)
     post = np.zeros((n, k + 2))
@@ -261,7 +270,11 @@ def hindsight_posteriors(
         residuals = _two_sided(single[:, :, None] * x32[:, None, :], decay)  # (n, K, d): the class sums
         residuals += (MEAN_PRIOR_STATES * grand).astype(np.float32)
         residuals /= counts.astype(np.float32)[:, :, None]  # the class means
+        if iteration in RANK_ITERATIONS:  # the variances' shape (``variance``), refitted with the rank
+            count_variance = fit_count_variance(x32, residuals, inflation, weights)
+        variance = count_variance.of(residuals)
         np.subtract(x32[:, None, :], residuals, out=residuals)
+        residuals, log_scale = count_variance.standardize(residuals, variance)
         used = weights > 1e-2
         scaled = residuals[used] / np.sqrt(inflation[used])[:, None]
         scatter = Scatter.of(scaled, weights[used], np.broadcast_to(folds[:, None], used.shape)[used])
@@ -273,12 +286,13 @@ def hindsight_posteriors(
         none_mean = ((r0 @ x) - r0[:, None] * x + MEAN_PRIOR_STATES * grand) / (r0.sum() - r0 + MEAN_PRIOR_STATES)[
             :, None
         ]
-        lam = _lambda(float(wide @ covariance.mahalanobis(x - none_mean)), float(wide.sum()), d)
+        away, away_scale = count_variance.standardize(x - none_mean, count_variance.of(none_mean))
+        lam = _lambda(float(wide @ covariance.mahalanobis(away)), float(wide.sum()), d)
         log_likelihood = np.empty((n, k + 2))
         log_likelihood[:, :k], robust[:, :k] = component_logpdf(covariance, residuals, inflation, DOF)
-        log_likelihood[:, k:], robust[:, k:] = component_logpdf(
-            covariance, (x - none_mean)[:, None, :], np.array([1.0, lam]), DOF
-        )
+        log_likelihood[:, k:], robust[:, k:] = component_logpdf(covariance, away[:, None, :], np.array([1.0, lam]), DOF)
+        log_likelihood[:, :k] -= log_scale
+        log_likelihood[:, k:] -= away_scale[:, None]
         log_prior = _log_prior(targets, success, k, rates)
         previous, post = post, _normalize(log_likelihood + log_prior)
         rates = _rates(post, targets, success)
@@ -334,7 +348,7 @@ class CausalMixture:
     trials before the block)."""
 
     def __init__(self, *, tau: float, min_states: int, n_targets: int = 0) -> None:
-        self.decay = math.exp(-1.0 / tau)
+        self.decay = math.exp(-1.0 / class_time_constant(tau, n_targets))
         self.cov_decay = math.exp(-1.0 / COVARIANCE_TIME_CONSTANT_TRIALS)
         self.min_states = min_states
         self.n_targets = n_targets
@@ -353,6 +367,7 @@ class CausalMixture:
         self.lapse, self.trials, self.wrong = np.zeros(2), np.zeros(2), 0.0  # per outcome [failure, success]
         self.baseline, self.none, self.wide_weight = 0.0, 0.0, 0.0
         self.scatter = Scatter.empty(d)
+        self.variance_statistics, self.count_variance = np.zeros((5, d)), CountVariance.uniform(d)
         self.label_scores = np.zeros(len(TEMPERATURES))
         self.rank, self.refitted, self.reselect = 0, 0, False
         self.covariance: Covariance | None = None
@@ -436,19 +451,22 @@ class CausalMixture:
         judged = ~success & enough
         learnt = np.where(judged[:, None], 0.0, onehot)  # the block's judged failures: not yet in its means
         post, log_likelihood, log_prior = onehot.copy(), np.zeros((b, k + 2)), np.zeros((b, k + 2))
-        residuals, inflation = self._residuals(x, learnt[:, :k], grand, lower)
+        raw, inflation = self._residuals(x, learnt[:, :k], grand, lower)
+        if enough.any() and (self.covariance is None or self.n - self.refitted >= self.block_size()):
+            self._refit()
+        means = x[:, None, :] - raw
+        residuals, log_scale = self.count_variance.standardize(raw, self.count_variance.of(means))
         if enough.any():
-            if self.covariance is None or self.n - self.refitted >= self.block_size():
-                self._refit()
             none_mean = (self.none_sum + MEAN_PRIOR_STATES * grand) / (self.none_weight + MEAN_PRIOR_STATES)
             lam = _lambda(self.none_maha, self.wide_weight, self.d)
-            away = (x - none_mean)[:, None, :]
+            away, away_scale = self.count_variance.standardize(x - none_mean, self.count_variance.of(none_mean))
             log_likelihood, robust = component_logpdf(
                 self.covariance,
-                np.concatenate([residuals, away, away], axis=1),
+                np.concatenate([residuals, away[:, None, :], away[:, None, :]], axis=1),
                 np.concatenate([inflation, np.broadcast_to([1.0, lam], (b, 2))], axis=1),
                 DOF,
             )
+            log_likelihood -= np.concatenate([log_scale, away_scale[:, None], away_scale[:, None]], axis=1)
             rates = self._rates()
             log_prior = _log_prior(targets, success, k, rates)
             post = np.where(enough[:, None], _normalize(log_likelihood + log_prior), onehot)
@@ -462,7 +480,7 @@ class CausalMixture:
             baseline_maha = (DOF + self.d) / robust[judged, k] - DOF
             self.none_maha += float(learnt[judged, k + 1] @ baseline_maha)
             self.wide_weight += float(learnt[judged, k + 1].sum())
-        self._add_residuals(residuals, inflation, learnt[:, :k], before)
+        self._add_residuals(residuals, inflation, learnt[:, :k], before, raw=raw, means=means)
         self._learn(x, targets, success, post, learnt)
         return post, log_likelihood, log_prior, enough, rate_rows
 
@@ -507,8 +525,9 @@ class CausalMixture:
         return _bounded_rates(self.lapse, self.trials, self.wrong, self.baseline, self.none)
 
     def _add_residuals(
-        self, residuals: np.ndarray, inflation: np.ndarray, weights: np.ndarray, before: np.ndarray
-    ) -> None:
+        self, residuals: np.ndarray, inflation: np.ndarray, weights: np.ndarray, before: np.ndarray, *,
+        raw: np.ndarray, means: np.ndarray,
+    ) -> None:  # fmt: skip
         """The block's residuals, each divided by sqrt(inflation), into the scatter (a state's weight decays with the
         states after it; weights of 1e-2 and less are left out): one product per fold over the block's rows (the
         folds alternate, so a fold's rows are every other state's)."""
@@ -517,6 +536,8 @@ class CausalMixture:
         self.scatter.decay(self.cov_decay ** int(seen.sum()))
         weights = weights * (self.cov_decay ** (b - 1 - np.arange(b)))[:, None]
         weights = np.where((weights > 1e-2) & seen[:, None], weights, 0.0)
+        self.variance_statistics *= self.cov_decay ** int(seen.sum())
+        self.variance_statistics += variance_statistics(means, raw * raw / inflation[:, :, None], weights)
         rows = residuals * np.sqrt(weights / inflation)[:, :, None]
         for f in (0, 1):
             first = (f - int(before[0])) % 2
@@ -531,6 +552,7 @@ class CausalMixture:
             self.covariance = self.scatter.fit(self.rank, start=warm)
         else:  # no residual yet: unit variances
             self.covariance = Covariance(np.ones(self.d), np.zeros((self.d, 0)), np.zeros(0), 1.0, 0.0)
+        self.count_variance = CountVariance.fit(self.variance_statistics)
         self.refitted = self.n
 
     def _learn(
@@ -564,12 +586,16 @@ class CausalMixture:
             self.reselect = True  # a rank re-selection is due at the next refit
 
 
-def _verdict_of(posterior: Posterior, row: int, trial: int, target: int, form: str, n_refs: int) -> TrialAttribution:
+def _verdict_of(
+    posterior: Posterior, row: int, trial: int, target: int, form: str, n_refs: int, p_user: float
+) -> TrialAttribution:
+    """The verdict of a trial the model judged: ``p_user`` its posterior with the runs (``runs``), the rest from
+    the mixture's ``posterior``."""
     return verdict(
         trial,
         target,
         form,
-        float(posterior.p_user[row]),
+        p_user,
         enough_data=bool(posterior.enough[row]),
         evidence=str(posterior.evidence[row]),
         pointing=float(posterior.pointing[row]),
@@ -578,11 +604,14 @@ def _verdict_of(posterior: Posterior, row: int, trial: int, target: int, form: s
     )
 
 
-def causal_verdict(result: Posterior | None, trial: int, target: int, n_refs: int) -> TrialAttribution:
-    """The causal verdict of ``CausalMixture.observe``'s result (None: too few states)."""
+def causal_verdict(
+    result: Posterior | None, trial: int, target: int, n_refs: int, p_user: float = 0.5
+) -> TrialAttribution:
+    """The causal verdict of ``CausalMixture.observe``'s result (None: too few states), ``p_user`` the runs'
+    filtered posterior (``runs.RunsFilter``)."""
     if result is None:
         return verdict(trial, target, "causal", 0.5, enough_data=False, n_references=n_refs)
-    return _verdict_of(result, 0, trial, target, "causal", n_refs)
+    return _verdict_of(result, 0, trial, target, "causal", n_refs, p_user)
 
 
 class CausalMixtureAttributor:
@@ -592,6 +621,7 @@ class CausalMixtureAttributor:
 
     def __init__(self, *, tau: float, min_states: int, n_targets: int = 0) -> None:
         self._mixture = CausalMixture(tau=tau, min_states=min_states, n_targets=n_targets)
+        self._runs = RunsFilter()
         self.n_states = 0
         """States observed so far."""
 
@@ -609,7 +639,8 @@ class CausalMixtureAttributor:
         before, self.n_states = self.n_states, self.n_states + 1
         number = before + 1 if trial is None else int(trial)
         result = self._mixture.observe(x, int(target), bool(success))
-        return None if success else causal_verdict(result, number, int(target), before)
+        p_user = self._runs.observe(0.0 if result is None else float(posterior_evidence(result)[0]), not success)
+        return None if success else causal_verdict(result, number, int(target), before, p_user)
 
 
 def mixture_forms(
@@ -623,14 +654,18 @@ def mixture_forms(
     failed = np.flatnonzero(~success).tolist()
     out = {}
     if "causal" in forms:
+        runs = RunsFilter()  # the lapses' runs, filtered trial by trial as the live form does
+        p_user = [runs.observe(float(e), not ok) for e, ok in zip(posterior_evidence(causal), success, strict=True)]
         out["causal"] = [
-            _verdict_of(causal, i, int(numbers[i]), int(targets[i]), "causal", i) if causal.enough[i]
+            _verdict_of(causal, i, int(numbers[i]), int(targets[i]), "causal", i, p_user[i]) if causal.enough[i]
             else causal_verdict(None, int(numbers[i]), int(targets[i]), i)
             for i in failed
         ]  # fmt: skip
     if "hindsight" in forms:
         posterior = hindsight_posteriors(states, targets, success, tau=tau, min_states=min_states, start=causal)
+        smoothed = smoothed_lapses(posterior_evidence(posterior), ~success)
         out["hindsight"] = [
-            _verdict_of(posterior, i, int(numbers[i]), int(targets[i]), "hindsight", len(states) - 1) for i in failed
+            _verdict_of(posterior, i, int(numbers[i]), int(targets[i]), "hindsight", len(states) - 1, smoothed[i])
+            for i in failed
         ]
     return out
