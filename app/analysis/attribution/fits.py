@@ -42,7 +42,7 @@ import math
 
 import numpy as np
 
-from app.analysis.attribution.model import Covariance, Scatter, component_logpdf, select_rank
+from app.analysis.attribution.model import Covariance, Scatter, component_logpdf, planar_means, select_rank
 from app.analysis.attribution.runs import RunsFilter, posterior_evidence, smoothed_lapses
 from app.analysis.attribution.variance import CountVariance, fit_count_variance, variance_statistics
 from app.analysis.attribution.verdict import TrialAttribution, verdict
@@ -270,6 +270,8 @@ def hindsight_posteriors(
         residuals = _two_sided(single[:, :, None] * x32[:, None, :], decay)  # (n, K, d): the class sums
         residuals += (MEAN_PRIOR_STATES * grand).astype(np.float32)
         residuals /= counts.astype(np.float32)[:, :, None]  # the class means
+        scale = None if covariance is None else covariance.scale
+        residuals = planar_means(residuals, scale, plane_of=lambda z: z.mean(axis=0))  # the session's plane
         if iteration in RANK_ITERATIONS:  # the variances' shape (``variance``), refitted with the rank
             count_variance = fit_count_variance(x32, residuals, inflation, weights)
         variance = count_variance.of(residuals)
@@ -454,7 +456,9 @@ class CausalMixture:
         raw, inflation = self._residuals(x, learnt[:, :k], grand, lower)
         if enough.any() and (self.covariance is None or self.n - self.refitted >= self.block_size()):
             self._refit()
-        means = x[:, None, :] - raw
+        scale = None if self.covariance is None else self.covariance.scale
+        means = planar_means(x[:, None, :] - raw, scale, plane_of=lambda z: z[0])  # the plane of the trials before
+        raw = x[:, None, :] - means
         residuals, log_scale = self.count_variance.standardize(raw, self.count_variance.of(means))
         if enough.any():
             none_mean = (self.none_sum + MEAN_PRIOR_STATES * grand) / (self.none_weight + MEAN_PRIOR_STATES)

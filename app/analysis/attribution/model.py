@@ -45,13 +45,14 @@ trials). Validation: ``benchmarks/attribution.py`` (docs/attribution.md).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from app.analysis.attribution.reference import DENSE_MAX_UNITS
 
-__all__ = ["Covariance", "Scatter", "component_logpdf", "select_rank"]
+__all__ = ["TUNING_RANK", "Covariance", "Scatter", "component_logpdf", "planar_means", "select_rank"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 _VARIANCE_FLOOR = 1e-6
@@ -255,3 +256,34 @@ def component_logpdf(
         return -0.5 * (m + log_scale + d * _LOG_2PI), np.ones_like(m)
     constant = math.lgamma(0.5 * (dof + d)) - math.lgamma(0.5 * dof) - 0.5 * d * math.log(dof * math.pi)
     return constant - 0.5 * log_scale - 0.5 * (dof + d) * np.log1p(m / dof), (dof + d) / (dof + m)
+
+
+TUNING_RANK = 2
+"""The dimension of the plane the targets' means lie in: the reach directions' plane (``planar_means``)."""
+
+
+def planar_means(
+    means: np.ndarray, scale: np.ndarray | None, *, plane_of: Callable[[np.ndarray], np.ndarray]
+) -> np.ndarray:
+    """The class means (..., K, d) projected on a plane: their mean over the classes plus their deviations'
+    projection on the ``TUNING_RANK`` leading right singular vectors of ``plane_of(deviations)`` (a (K, d) matrix
+    of the deviations, in units of ``scale``, the per-unit standard deviations; None: 1), K > TUNING_RANK + 1
+    (with fewer classes the means are returned as they are: nothing to project).
+
+    Cosine tuning (Georgopoulos et al. 1982): a unit's rate is b + a cos(theta - p) = b + (a cos p) cos theta +
+    (a sin p) sin theta, so the means of targets at directions theta_j lie in a plane of the states' space, the
+    same for every unit's b, a, p; with 8 targets, the class means estimated from a few states each have their
+    estimation noise in K - 1 = 7 dimensions, of which the projection keeps 2. The rectification of rates at 0
+    bends the plane a little (the residual of that bend is left in the covariance)."""
+    k = means.shape[-2]
+    if k <= TUNING_RANK + 1:
+        return means
+    unit = np.ones(means.shape[-1]) if scale is None else scale
+    unit = unit.astype(means.dtype, copy=False)
+    centre = means.mean(axis=-2, keepdims=True)
+    deviations = (means - centre) / unit
+    basis = np.linalg.svd(plane_of(deviations), full_matrices=False)[2][:TUNING_RANK].T.astype(means.dtype)
+    # einsum, not matmul: each row's sums in one fixed order whatever the number of rows (BLAS may block a longer
+    # stack differently), so a live block's row is the batch block's, bit for bit
+    projected = np.einsum("...kr,dr->...kd", np.einsum("...kd,dr->...kr", deviations, basis), basis)
+    return centre + projected * unit
