@@ -292,7 +292,10 @@ def hindsight_posteriors(
         lam = _lambda(float(wide @ covariance.mahalanobis(away)), float(wide.sum()), d)
         log_likelihood = np.empty((n, k + 2))
         log_likelihood[:, :k], robust[:, :k] = component_logpdf(covariance, residuals, inflation, DOF)
-        log_likelihood[:, k:], robust[:, k:] = component_logpdf(covariance, away[:, None, :], np.array([1.0, lam]), DOF)
+        none_inflation = 1.0 + 1.0 / (r0.sum() - r0 + MEAN_PRIOR_STATES)  # its mean's uncertainty, as a target's
+        log_likelihood[:, k:], robust[:, k:] = component_logpdf(
+            covariance, away[:, None, :], none_inflation[:, None] * np.array([[1.0, lam]]), DOF
+        )
         log_likelihood[:, :k] -= log_scale
         log_likelihood[:, k:] -= away_scale[:, None]
         log_prior = _log_prior(targets, success, k, rates)
@@ -463,11 +466,13 @@ class CausalMixture:
         if enough.any():
             none_mean = (self.none_sum + MEAN_PRIOR_STATES * grand) / (self.none_weight + MEAN_PRIOR_STATES)
             lam = _lambda(self.none_maha, self.wide_weight, self.d)
+            # the disengaged mean's own uncertainty, as a target mean's (1 + 1 / n): its weight so far
+            none_inflation = np.full((b, 1), 1.0 + 1.0 / (self.none_weight + MEAN_PRIOR_STATES))
             away, away_scale = self.count_variance.standardize(x - none_mean, self.count_variance.of(none_mean))
             log_likelihood, robust = component_logpdf(
                 self.covariance,
                 np.concatenate([residuals, away[:, None, :], away[:, None, :]], axis=1),
-                np.concatenate([inflation, np.broadcast_to([1.0, lam], (b, 2))], axis=1),
+                np.concatenate([inflation, none_inflation * np.array([[1.0, lam]])], axis=1),
                 DOF,
             )
             log_likelihood -= np.concatenate([log_scale, away_scale[:, None], away_scale[:, None]], axis=1)
