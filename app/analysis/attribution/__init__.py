@@ -6,6 +6,9 @@ Modules:
   wrong-target lapse, disengaged) and its structured covariance, whose rank the held-out likelihood chooses;
 - ``fits``: its hindsight fit (EM of the whole session, each trial left out of its means) and causal fit (online,
   the trials before t);
+- ``variance``: the class-dependent count variance (a unit's variance follows its class mean);
+- ``runs``: the lapses' runs, a two-state Markov chain on the label noise (forward-backward in hindsight, the
+  forward filter causally) that turns the fits' per-trial likelihoods into p_user;
 - ``verdict``: ``TrialAttribution``, the one undetermined rule, the calibration (ECE, reliability diagram);
 - ``scoring``: scores against the simulator's ground truth;
 - ``reference``: the method the app used before (a trimmed LDA class model, pointing scores, off-axis test), kept

@@ -27,7 +27,14 @@ disengaged mean are the block's start's, each state's class means those of every
 block's own judged failures (a lag shorter than the block). The covariance is updated from the previous basis
 (block power iterations, O(d^2 q)), its rank re-chosen at trials 16, 32, 64, ...: O(K d + d^2) per trial.
 
-p_user, reported: the posterior with the log-likelihoods divided by a temperature T (the fit itself uses T = 1),
+Each fit's per-trial likelihoods then go through the lapses' two-state chain (``runs``): p_user is its
+forward-backward posterior in hindsight, its forward filter's in the causal form (``RunsFilter``, fed every trial
+in order, live and in batch alike). The class-dependent variances (``variance``) are refitted with the rank in
+hindsight, at each covariance refit in the causal form (from decayed sums, as the scatter); the planar projection
+of the class means (``model.planar_means``) takes the session's plane in hindsight, the plane of the trials before
+the block in the causal form.
+
+The per-trial posterior: the log-likelihoods divided by a temperature T (the fit itself uses T = 1),
 the T among ``TEMPERATURES`` whose predictive log-score of the successes' assigned targets is best
 (``label_scores``): over the whole session in hindsight, over the trials before t in the causal form (prequential).
 A success's label is its class but for eps(success) <= 0.2, so a model whose likelihood ratios are overconfident

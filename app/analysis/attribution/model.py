@@ -8,9 +8,10 @@ no target (disengaged):
     P(c_t = j   | s_t)      = eps(s_t) * omega / (K - 1)        j != y_t
     P(c_t = none | s_t)     = eps(s_t) * (1 - omega) * rho       (disengaged at baseline)
     P(c_t = away | s_t)     = eps(s_t) * (1 - omega) * (1 - rho) (disengaged elsewhere)
-    x_t | c_t = j           ~ t_10(mu_j(t), Sigma * (1 + 1 / n_j(t)))
-    x_t | c_t = none        ~ t_10(mu_none, Sigma)
-    x_t | c_t = away        ~ t_10(mu_none, lam * Sigma)           lam >= 1
+    x_t | c_t = j           ~ t_10(mu_j(t), Sigma_j(t) * (1 + 1 / n_j(t)))
+    x_t | c_t = none        ~ t_10(mu_none, Sigma_none * (1 + 1 / n_none))
+    x_t | c_t = away        ~ t_10(mu_none, lam * Sigma_none * (1 + 1 / n_none))     lam >= 1
+    Sigma_c = V_c^1/2 Sigma V_c^1/2,  V_c = diag of the class's count variance (``variance``)
 
 This is classification with label noise (the assigned target is a noisy label of the class: Lawrence & Schoelkopf
 2001, ICML; Frenay & Verleysen 2014, IEEE TNNLS) with an extra class for states of no target, as the robust
@@ -19,9 +20,14 @@ fitted by EM. The lapse rate depends on the outcome (a lapse mostly fails: eps(f
 ``p_user`` of a failed trial is the posterior P(c_t != y_t | x_t, y_t, s_t).
 
 Moving targets (co-adaptation, drift, reorganization): mu_j(t) is the responsibility-weighted mean of the states
-of class j with time weights exp(-|t' - t| / tau) (a local-likelihood M-step), never counting x_t itself
+of class j with time weights exp(-|t' - t| / tau_K), tau_K = tau K / 2 (``fits.class_time_constant``: a class sees
+one trial in K, so its mean holds as many of its own states with 8 targets as with 2; a local-likelihood M-step),
+never counting x_t itself
 (leave-one-out, exact); n_j(t) is the effective number of those states, and the factor (1 + 1 / n_j(t)) makes the
-density of x_t the predictive one of a state not in the mean. The within-class covariance Sigma is fitted to those
+density of x_t the predictive one of a state not in the mean (the disengaged mean's likewise, n_none its weight).
+With more than 3 targets the class means are projected on the reach plane (``planar_means``: cosine tuning puts
+the targets' means in a plane of the states' space), which keeps 2 of the K - 1 dimensions of their estimation
+noise. The within-class covariance Sigma is fitted to those
 leave-one-out residuals, each divided by sqrt(1 + 1 / n_j): the covariance of a new state about an estimated mean.
 
 Covariance structure (``Covariance``): Sigma = S^1/2 C S^1/2, S the per-unit variances and C their correlation
@@ -37,9 +43,11 @@ Two kinds of disengagement share one mean mu_none: the untuned baseline (as tigh
 two-target task); one width cannot serve both (docs/attribution.md has the figures).
 
 Assumptions: Student t states (10 degrees of freedom) given the class (Poisson counts over 2 s are near Gaussian at
-rates of a few Hz and up; the heavier tails take gain fluctuations and moving targets); one covariance shared by all
-classes and by the session (shared gain fluctuations are its low-rank part); targets move slowly against tau (30
-trials). Validation: ``benchmarks/attribution.py`` (docs/attribution.md).
+rates of a few Hz and up; the heavier tails take gain fluctuations and moving targets); one correlation shared by
+all classes and by the session (shared gain fluctuations are its low-rank part), each class's per-unit variances
+following its means (``variance``); targets move slowly against tau_K; with more than 3 targets, directional
+(cosine) tuning in a plane; lapses in runs (``runs``: the chain on top of these per-trial likelihoods).
+Validation: ``benchmarks/attribution.py`` (docs/attribution.md).
 """
 
 from __future__ import annotations
