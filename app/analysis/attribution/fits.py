@@ -278,7 +278,7 @@ def hindsight_posteriors(
         residuals += (MEAN_PRIOR_STATES * grand).astype(np.float32)
         residuals /= counts.astype(np.float32)[:, :, None]  # the class means
         scale = None if covariance is None else covariance.scale
-        residuals = planar_means(residuals, scale, plane_of=lambda z: z.mean(axis=0))  # the session's plane
+        residuals = planar_means(residuals, scale, residuals.mean(axis=0))  # the session's plane
         if iteration in RANK_ITERATIONS:  # the variances' shape (``variance``), refitted with the rank
             count_variance = fit_count_variance(x32, residuals, inflation, weights)
         variance = count_variance.of(residuals)
@@ -467,7 +467,8 @@ class CausalMixture:
         if enough.any() and (self.covariance is None or self.n - self.refitted >= self.block_size()):
             self._refit()
         scale = None if self.covariance is None else self.covariance.scale
-        means = planar_means(x[:, None, :] - raw, scale, plane_of=lambda z: z[0])  # the plane of the trials before
+        means = x[:, None, :] - raw
+        means = planar_means(means, scale, means[0])  # the plane of the trials before the block
         raw = x[:, None, :] - means
         residuals, log_scale = self.count_variance.standardize(raw, self.count_variance.of(means))
         if enough.any():
@@ -553,7 +554,10 @@ class CausalMixture:
         weights = weights * (self.cov_decay ** (b - 1 - np.arange(b)))[:, None]
         weights = np.where((weights > 1e-2) & seen[:, None], weights, 0.0)
         self.variance_statistics *= self.cov_decay ** int(seen.sum())
-        self.variance_statistics += variance_statistics(means, raw * raw / inflation[:, :, None], weights)
+        used = weights > 0.0  # the rows in the scatter
+        self.variance_statistics += variance_statistics(
+            means[used], raw[used] ** 2 / inflation[used][:, None], weights[used]
+        )
         rows = residuals * np.sqrt(weights / inflation)[:, :, None]
         for f in (0, 1):
             first = (f - int(before[0])) % 2

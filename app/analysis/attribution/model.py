@@ -53,7 +53,6 @@ Validation: ``benchmarks/attribution.py`` (docs/attribution.md).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -270,28 +269,28 @@ TUNING_RANK = 2
 """The dimension of the plane the targets' means lie in: the reach directions' plane (``planar_means``)."""
 
 
-def planar_means(
-    means: np.ndarray, scale: np.ndarray | None, *, plane_of: Callable[[np.ndarray], np.ndarray]
-) -> np.ndarray:
+def planar_means(means: np.ndarray, scale: np.ndarray | None, plane: np.ndarray) -> np.ndarray:
     """The class means (..., K, d) projected on a plane: their mean over the classes plus their deviations'
-    projection on the ``TUNING_RANK`` leading right singular vectors of ``plane_of(deviations)`` (a (K, d) matrix
-    of the deviations, in units of ``scale``, the per-unit standard deviations; None: 1), K > TUNING_RANK + 1
-    (with fewer classes the means are returned as they are: nothing to project).
+    projection on the ``TUNING_RANK`` leading right singular vectors of ``plane``'s deviations from its mean over
+    the classes ((K, d): the class means whose plane is taken), in units of ``scale`` (the per-unit standard
+    deviations; None: 1). With K <= TUNING_RANK + 1 classes the means are returned as they are.
 
     Cosine tuning (Georgopoulos et al. 1982): a unit's rate is b + a cos(theta - p) = b + (a cos p) cos theta +
     (a sin p) sin theta, so the means of targets at directions theta_j lie in a plane of the states' space, the
     same for every unit's b, a, p; with 8 targets, the class means estimated from a few states each have their
     estimation noise in K - 1 = 7 dimensions, of which the projection keeps 2. The rectification of rates at 0
     bends the plane a little (the residual of that bend is left in the covariance)."""
-    k = means.shape[-2]
+    k, d = means.shape[-2:]
     if k <= TUNING_RANK + 1:
         return means
-    unit = np.ones(means.shape[-1]) if scale is None else scale
-    unit = unit.astype(means.dtype, copy=False)
+    unit = (np.ones(d) if scale is None else scale).astype(means.dtype, copy=False)
+    deviations = (plane - plane.mean(axis=0)) / unit
+    values, vectors = np.linalg.eigh(deviations @ deviations.T)  # right singular vectors from the K x K Gram
+    top = vectors[:, ::-1][:, :TUNING_RANK] / np.sqrt(np.maximum(values[::-1][:TUNING_RANK], 1e-300))
+    basis = (deviations.T @ top).astype(means.dtype)  # (d, q) orthonormal
+    into, back = basis / unit[:, None], (basis * unit[:, None]).T  # the projection in the states' units
+    # centre + (means - centre) P = means P + (centre - centre P), P = into @ back, in one product over the rows
     centre = means.mean(axis=-2, keepdims=True)
-    deviations = (means - centre) / unit
-    basis = np.linalg.svd(plane_of(deviations), full_matrices=False)[2][:TUNING_RANK].T.astype(means.dtype)
-    # einsum, not matmul: each row's sums in one fixed order whatever the number of rows (BLAS may block a longer
-    # stack differently), so a live block's row is the batch block's, bit for bit
-    projected = np.einsum("...kr,dr->...kd", np.einsum("...kd,dr->...kr", deviations, basis), basis)
-    return centre + projected * unit
+    projected = ((means.reshape(-1, d) @ into) @ back).reshape(means.shape)
+    projected += centre - (centre @ into) @ back
+    return projected

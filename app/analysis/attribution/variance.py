@@ -40,9 +40,9 @@ def variance_statistics(means: np.ndarray, squares: np.ndarray, weights: np.ndar
     d = means.shape[-1]
     mu, r2 = means.reshape(-1, d), squares.reshape(-1, d)
     w = weights.reshape(-1).astype(mu.dtype)
-    rows = np.stack([mu, mu * mu, r2, r2 * mu])  # (4, rows, d)
-    sums = np.matmul(w, rows).astype(np.float64)  # (4, d)
-    return np.concatenate([np.full((1, d), float(w.sum(dtype=np.float64))), sums])
+    weighted = w[:, None] * mu
+    sums = [w @ mu, (weighted * mu).sum(axis=0), w @ r2, (weighted * r2).sum(axis=0)]
+    return np.stack([np.full(d, float(w.sum(dtype=np.float64))), *(np.asarray(v, dtype=np.float64) for v in sums)])
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,23 +87,30 @@ class CountVariance:
         ``beta`` is 0: every class the same)."""
         if self.beta == 0.0:
             return None
-        u = np.maximum(means, 0.0) / self.unit_mean.astype(means.dtype, copy=False)
-        return (1.0 - self.beta) + self.beta * u
+        variance = np.maximum(means, 0.0)
+        variance *= (self.beta / self.unit_mean).astype(means.dtype, copy=False)
+        variance += means.dtype.type(1.0 - self.beta)
+        return variance
 
     def standardize(self, residuals: np.ndarray, variance: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """(residuals / sqrt(variance), sum_d log sqrt(variance)) of rows (..., d) -> (...,): the standardized
-        residuals and the log-density's correction, ``variance`` the rows' ``of`` (the residuals unchanged while
-        ``beta`` is 0)."""
-        if self.beta == 0.0:
+        residuals and the log-density's correction, ``variance`` the rows' ``of`` (overwritten; the residuals
+        unchanged while ``beta`` is 0)."""
+        if variance is None:
             return residuals, np.zeros(residuals.shape[:-1])
-        return residuals / np.sqrt(variance), 0.5 * np.log(variance).sum(axis=-1, dtype=np.float64)
+        spread = np.sqrt(variance, out=variance)
+        standardized = residuals / spread
+        return standardized, np.log(spread, out=spread).sum(axis=-1, dtype=np.float64)
 
 
 def fit_count_variance(
     states: np.ndarray, means: np.ndarray, inflation: np.ndarray, weights: np.ndarray
 ) -> CountVariance:
     """``CountVariance.fit`` of a session's class means (n, K, d), its states (n, d), the means' predictive
-    inflation (n, K) and the states' weights in the classes (n, K)."""
-    residuals = states[:, None, :] - means
-    squares = residuals * residuals / inflation[:, :, None].astype(residuals.dtype)
-    return CountVariance.fit(variance_statistics(means, squares, weights))
+    inflation (n, K) and the states' weights in the classes (n, K), from the (state, class) pairs of weight above
+    1e-2 (those of the scatter: a state's other classes add nothing but time)."""
+    rows, classes = np.nonzero(weights > 1e-2)
+    chosen = means[rows, classes]
+    residuals = states[rows] - chosen
+    squares = residuals * residuals / inflation[rows, classes][:, None].astype(residuals.dtype)
+    return CountVariance.fit(variance_statistics(chosen, squares, weights[rows, classes]))
