@@ -25,7 +25,7 @@ def test_the_evidence_is_the_posteriors_odds_less_the_priors():
     n, k = 12, 3
     targets = rng.integers(0, k, n)
     success = rng.random(n) < 0.5
-    log_likelihood = rng.normal(size=(n, k + 2)) * 3.0
+    log_likelihood = rng.normal(size=(n, k + 2)) * 2.0
     log_prior = _log_prior(targets, success, k, (np.array([0.4, 0.1]), 0.6, 0.3))
     temperature = rng.choice([1.0, 2.0], n)
     posterior = Posterior(
@@ -33,7 +33,12 @@ def test_the_evidence_is_the_posteriors_odds_less_the_priors():
     )
     evidence = runs.posterior_evidence(posterior)
     eps = np.where(success, 0.1, 0.4)
-    np.testing.assert_allclose(1.0 / (1.0 + np.exp(-(evidence + np.log(eps / (1 - eps))))), posterior.p_user)
+    free = np.abs(evidence) < runs.EVIDENCE_BOUND  # the bound aside
+    assert free.sum() >= 4 and np.abs(evidence).max() <= runs.EVIDENCE_BOUND
+    per_trial = 1.0 / (1.0 + np.exp(-(evidence + np.log(eps / (1 - eps)))))
+    np.testing.assert_allclose(per_trial[free], posterior.p_user[free])
+    bounded = ~free
+    assert np.all(np.abs(evidence[bounded]) == runs.EVIDENCE_BOUND)
     assert runs.lapse_log_evidence(log_likelihood, log_prior, targets, temperature, np.zeros(n, bool)).max() == 0.0
 
 

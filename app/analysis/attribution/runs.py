@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["RUN_PRIORS", "RunsFilter", "lapse_log_evidence", "posterior_evidence", "smoothed_lapses"]
+__all__ = ["EVIDENCE_BOUND", "RUN_PRIORS", "RunsFilter", "lapse_log_evidence", "posterior_evidence", "smoothed_lapses"]
 
 RUN_PRIORS = {"a": (1.0, 19.0), "b": (2.0, 3.0), "f1": (3.0, 1.0), "f0": (1.0, 3.0)}
 """Beta priors (pseudo-counts: event, other) of a = P(lapse after engaged), b = P(engaged after lapse), f_1 =
@@ -36,9 +36,12 @@ P(failure | lapse) and f_0 = P(failure | engaged): runs of about 2.5 lapses, 5% 
 a lapse mostly failing."""
 BAUM_WELCH_ITERATIONS = 10
 """At most this many EM passes of the chain's parameters (hindsight), until none moves by 1e-3."""
-_EVIDENCE_BOUND = 30.0
-"""|log-likelihood ratio| of one state is capped at this (nats): a run's neighbour cannot be overruled by one
-state that the model, fitted with independent lapses, finds impossibly far from its class."""
+EVIDENCE_BOUND = 5.0
+"""|log-likelihood ratio| of one state is bounded by this (nats; a ratio of about 150): every class contaminated by
+about 1/150 of states from anywhere, i.e. the model of one state is not trusted beyond that (a session's states
+are not the model's exactly: Poisson units, a moving gain). Chosen on seeds 0-9 by the worst ECE of the eight
+cells other than ``reorganization``'s (0.047 at 30 nats, 0.039 at 5, 0.045 at 4); balanced accuracy unchanged.
+Several lapses in a run still take p_user to 1."""
 
 
 def lapse_log_evidence(
@@ -57,7 +60,7 @@ def lapse_log_evidence(
     lapse = top + np.log(np.exp(others - top[:, None]).sum(axis=1))
     eps = np.where(enough, -np.expm1(log_prior[rows, targets]), 1.0)  # 1 - (1 - eps); a row not judged: unused
     evidence = lapse - np.log(eps) - (own - log_prior[rows, targets])
-    return np.where(enough, np.clip(evidence, -_EVIDENCE_BOUND, _EVIDENCE_BOUND), 0.0)
+    return np.where(enough, np.clip(evidence, -EVIDENCE_BOUND, EVIDENCE_BOUND), 0.0)
 
 
 def posterior_evidence(posterior: Any) -> np.ndarray:
