@@ -167,27 +167,28 @@ def smoothed_lapses(evidence: np.ndarray, failed: np.ndarray) -> np.ndarray:
 
 def _forward_backward(emission: list[float], a: float, b: float) -> tuple[np.ndarray, list[float]]:
     """(P(z_t = 1 | all), expected transitions [0->0, 0->1, 1->0, 1->1]) of the chain with log-likelihood ratios
-    ``emission``: the filter in log odds forward, then the backward messages as log ratios beta_t(1) / beta_t(0)."""
+    ``emission`` (bounded: ``EVIDENCE_BOUND`` and the outcome's ratio, so their exponentials are safe): the scaled
+    forward and backward messages in probabilities (one multiply-add recursion each), the two-slice posteriors of
+    every pair of neighbours in one array operation."""
     n = len(emission)
-    log_a, log_1a, log_b, log_1b = math.log(a), math.log1p(-a), math.log(b), math.log1p(-b)
-    filtered = [0.0] * n  # log odds of z_t = 1 given trials up to t
+    like = np.exp(np.clip(emission, -700.0, 700.0)).tolist()  # p(x, s | lapse) / p(x, s | engaged)
+    forward = [0.0] * n  # P(z_t = 1 | up to t)
     p = a / (a + b)
     for t in range(n):
-        filtered[t] = _logit(p) + emission[t]
-        q = _sigmoid(filtered[t])
+        lapse = p * like[t]
+        q = lapse / (lapse + 1.0 - p)
+        forward[t] = q
         p = q * (1.0 - b) + (1.0 - q) * a
-    back = [0.0] * n  # log beta_t(1) - log beta_t(0)
+    backward = [0.5] * n  # beta_t(1) / (beta_t(0) + beta_t(1)), each message scaled
     for t in range(n - 2, -1, -1):
-        v = emission[t + 1] + back[t + 1]
-        back[t] = _logaddexp(log_b, log_1b + v) - _logaddexp(log_1a, log_a + v)
-    pairs = [0.0, 0.0, 0.0, 0.0]
-    for t in range(1, n):
-        pair = _pair_posteriors(filtered[t - 1], emission[t] + back[t], a, b)
-        pairs = [c + w for c, w in zip(pairs, pair, strict=True)]
-    smoothed = np.array([_sigmoid(f + r) for f, r in zip(filtered, back, strict=True)])
-    return smoothed, pairs
-
-
-def _logaddexp(x: float, y: float) -> float:
-    top = max(x, y)
-    return top + math.log(math.exp(x - top) + math.exp(y - top))
+        one = backward[t + 1] * like[t + 1]
+        zero = 1.0 - backward[t + 1]
+        stay, leave = (1.0 - a) * zero + a * one, b * zero + (1.0 - b) * one
+        backward[t] = leave / (stay + leave)
+    f, r = np.array(forward), np.array(backward)
+    smoothed = f * r / (f * r + (1.0 - f) * (1.0 - r))
+    # P(z_t-1 = i, z_t = j | all) proportional to P(z_t-1 = i | up to t-1) T_ij e_j(t) beta_t(j)
+    prev, nxt = f[:-1, None], np.stack([1.0 - r[1:], r[1:] * np.asarray(like[1:])], axis=1)
+    pairs = np.concatenate([(1.0 - prev) * np.array([1.0 - a, a]) * nxt, prev * np.array([b, 1.0 - b]) * nxt], axis=1)
+    pairs /= pairs.sum(axis=1, keepdims=True)
+    return smoothed, pairs.sum(axis=0).tolist()
