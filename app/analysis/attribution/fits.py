@@ -49,7 +49,14 @@ import math
 
 import numpy as np
 
-from app.analysis.attribution.model import Covariance, Scatter, component_logpdf, planar_means, select_rank
+from app.analysis.attribution.model import (
+    TUNING_RANK,
+    Covariance,
+    Scatter,
+    component_logpdf,
+    planar_means,
+    select_rank,
+)
 from app.analysis.attribution.runs import RunsFilter, posterior_evidence, smoothed_lapses
 from app.analysis.attribution.variance import CountVariance, fit_count_variance, variance_statistics
 from app.analysis.attribution.verdict import TrialAttribution, verdict
@@ -163,6 +170,22 @@ def _two_sided(values: np.ndarray, decay: float, *, block: int = 32) -> np.ndarr
     out += powers[1:][None, :, None] * before[:, None, :]
     out += powers[1:][::-1][None, :, None] * after[:, None, :]
     return out.reshape(nb * block, -1)[:n].reshape(values.shape)
+
+
+CENTRE_PRIOR_STATES = 6.0
+"""With more than 3 targets, the disengaged mean's prior is the centre of the targets' means (``model.planar_means``)
+worth this many states: cosine tuning averages to the untuned baseline over targets spread around the circle.
+Chosen on seeds 0-9 (``cortex-center-out`` causal balanced accuracy 0.910 at the session's mean with 0.5 states;
+0.935, 0.943, 0.944 at 3, 6, 15 states)."""
+
+
+def _disengaged_prior(means: np.ndarray, grand: np.ndarray) -> tuple[np.ndarray, float]:
+    """(prior mean, its weight in states) of the disengaged mean of each row of class means (..., K, d): the
+    targets' centre (``CENTRE_PRIOR_STATES``) with more than ``TUNING_RANK`` + 1 targets, else the states' mean
+    ``grand`` (``MEAN_PRIOR_STATES``)."""
+    if means.shape[-2] > TUNING_RANK + 1:
+        return means.mean(axis=-2, dtype=np.float64), CENTRE_PRIOR_STATES
+    return grand, MEAN_PRIOR_STATES
 
 
 def class_time_constant(tau: float, n_targets: int) -> float:
@@ -279,6 +302,7 @@ def hindsight_posteriors(
         residuals /= counts.astype(np.float32)[:, :, None]  # the class means
         scale = None if covariance is None else covariance.scale
         residuals = planar_means(residuals, scale, residuals.mean(axis=0))  # the session's plane
+        prior, weight = _disengaged_prior(residuals, grand)
         if iteration in RANK_ITERATIONS:  # the variances' shape (``variance``), refitted with the rank
             count_variance = fit_count_variance(x32, residuals, inflation, weights)
         variance = count_variance.of(residuals)
@@ -292,14 +316,12 @@ def hindsight_posteriors(
         warm = None if covariance is None or iteration in RANK_ITERATIONS else covariance.basis
         covariance = scatter.fit(rank, start=warm)
         r0, wide = learnt[:, k:].sum(axis=1), learnt[:, k + 1]
-        none_mean = ((r0 @ x) - r0[:, None] * x + MEAN_PRIOR_STATES * grand) / (r0.sum() - r0 + MEAN_PRIOR_STATES)[
-            :, None
-        ]
+        none_mean = ((r0 @ x) - r0[:, None] * x + weight * prior) / (r0.sum() - r0 + weight)[:, None]
         away, away_scale = count_variance.standardize(x - none_mean, count_variance.of(none_mean))
         lam = _lambda(float(wide @ covariance.mahalanobis(away)), float(wide.sum()), d)
         log_likelihood = np.empty((n, k + 2))
         log_likelihood[:, :k], robust[:, :k] = component_logpdf(covariance, residuals, inflation, DOF)
-        none_inflation = 1.0 + 1.0 / (r0.sum() - r0 + MEAN_PRIOR_STATES)  # its mean's uncertainty, as a target's
+        none_inflation = 1.0 + 1.0 / (r0.sum() - r0 + weight)  # its mean's uncertainty, as a target's
         log_likelihood[:, k:], robust[:, k:] = component_logpdf(
             covariance, away[:, None, :], none_inflation[:, None] * np.array([[1.0, lam]]), DOF
         )
@@ -472,10 +494,11 @@ class CausalMixture:
         raw = x[:, None, :] - means
         residuals, log_scale = self.count_variance.standardize(raw, self.count_variance.of(means))
         if enough.any():
-            none_mean = (self.none_sum + MEAN_PRIOR_STATES * grand) / (self.none_weight + MEAN_PRIOR_STATES)
+            prior, weight = _disengaged_prior(means, grand)
+            none_mean = (self.none_sum + weight * prior) / (self.none_weight + weight)
             lam = _lambda(self.none_maha, self.wide_weight, self.d)
             # the disengaged mean's own uncertainty, as a target mean's (1 + 1 / n): its weight so far
-            none_inflation = np.full((b, 1), 1.0 + 1.0 / (self.none_weight + MEAN_PRIOR_STATES))
+            none_inflation = np.full((b, 1), 1.0 + 1.0 / (self.none_weight + weight))
             away, away_scale = self.count_variance.standardize(x - none_mean, self.count_variance.of(none_mean))
             log_likelihood, robust = component_logpdf(
                 self.covariance,
