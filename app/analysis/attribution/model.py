@@ -27,7 +27,8 @@ never counting x_t itself
 density of x_t the predictive one of a state not in the mean (the disengaged mean's likewise, n_none its weight).
 With more than 3 targets the class means are projected on the reach plane (``planar_means``: cosine tuning puts
 the targets' means in a plane of the states' space), which keeps 2 of the K - 1 dimensions of their estimation
-noise. The within-class covariance Sigma is fitted to those
+noise; the disengaged mean's prior is then the plane's centre (``fits.CENTRE_PRIOR_STATES``: cosine tuning averages
+to the untuned baseline over targets spread around the circle), with fewer targets the states' mean. The within-class covariance Sigma is fitted to those
 leave-one-out residuals, each divided by sqrt(1 + 1 / n_j): the covariance of a new state about an estimated mean.
 
 Covariance structure (``Covariance``): Sigma = S^1/2 C S^1/2, S the per-unit variances and C their correlation
