@@ -22,14 +22,14 @@ fitted by EM. The lapse rate depends on the outcome (a lapse mostly fails: eps(f
 Moving targets (co-adaptation, drift, reorganization): mu_j(t) is the responsibility-weighted mean of the states
 of class j with time weights exp(-|t' - t| / tau_K), tau_K = tau K / 2 (``fits.class_time_constant``: a class sees
 one trial in K, so its mean holds as many of its own states with 8 targets as with 2; a local-likelihood M-step),
-never counting x_t itself
-(leave-one-out, exact); n_j(t) is the effective number of those states, and the factor (1 + 1 / n_j(t)) makes the
-density of x_t the predictive one of a state not in the mean (the disengaged mean's likewise, n_none its weight).
-With more than 3 targets the class means are projected on the reach plane (``planar_means``: cosine tuning puts
-the targets' means in a plane of the states' space), which keeps 2 of the K - 1 dimensions of their estimation
-noise; the disengaged mean's prior is then the plane's centre (``fits.CENTRE_PRIOR_STATES``: cosine tuning averages
-to the untuned baseline over targets spread around the circle), with fewer targets the states' mean. The within-class covariance Sigma is fitted to those
-leave-one-out residuals, each divided by sqrt(1 + 1 / n_j): the covariance of a new state about an estimated mean.
+never counting x_t itself (leave-one-out, exact); n_j(t) is the effective number of those states, and the factor
+(1 + 1 / n_j(t)) makes the density of x_t the predictive one of a state not in the mean (the disengaged mean's
+likewise, n_none its weight). With more than 3 targets the class means are projected on the reach plane
+(``planar_means``: cosine tuning puts the targets' means in a plane of the states' space), which keeps 2 of the
+K - 1 dimensions of their estimation noise; the disengaged mean's prior is then the plane's centre
+(``fits.CENTRE_PRIOR_STATES``: cosine tuning averages to the untuned baseline over targets spread around the
+circle), with fewer targets the states' mean. The within-class covariance Sigma is fitted to those leave-one-out
+residuals, each divided by sqrt(1 + 1 / n_j): the covariance of a new state about an estimated mean.
 
 Covariance structure (``Covariance``): Sigma = S^1/2 C S^1/2, S the per-unit variances and C their correlation
 modelled as a rank-q factor part plus an isotropic rest (probabilistic PCA of the correlation: the q largest
