@@ -4,9 +4,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
 
 from app.analysis.attribution import FORMS, TrialAttribution, attribute_forms, session_arrays
+from app.analysis.attribution.verdict import verdict
 from app.experiment.loop import SessionCache, run_session
+from app.experiment.oracle import ORACLE_FORMS, lapse_likelihoods, oracle_posteriors, run_with_truth
 from app.experiment.scenarios import Scenario
 from app.experiment.scoring import AttributionScore, score_attributions
 
@@ -26,6 +31,9 @@ class Validation:
     """Per form, one score per seed (in ``seeds`` order)."""
     pooled: dict[str, AttributionScore]
     """Per form, the scores of every seed pooled (counts summed)."""
+    oracle: dict[str, AttributionScore] | None = None
+    """Per oracle form (``app.experiment.oracle.ORACLE_FORMS``), the Bayes posterior's scores over every seed
+    pooled (None unless asked for)."""
 
     def table(self) -> str:
         """Per seed and pooled: failures, lapse / engaged failures and each form's confusion and accuracy."""
@@ -60,11 +68,14 @@ def validate(
     seeds: Iterable[int],
     *,
     attribute: Callable[..., dict[str, list[TrialAttribution]]] = attribute_forms,
+    oracle: bool = False,
 ) -> Validation:
     """Run ``scenario`` for each seed and score both forms of the attribution against the lapses.
 
     ``attribute(states, targets, success, trials=)`` gives both forms' attributions of a session ({form: list}):
     by default the app's (``attribute_forms``); the benchmark passes another method's to compare them.
+    ``oracle``: also score the Bayes posterior with the simulator's true parameters (``app.experiment.oracle``),
+    the same sessions.
     """
     seeds = tuple(int(s) for s in seeds)
     if not seeds:
@@ -72,16 +83,36 @@ def validate(
     if not callable(attribute):
         raise ValueError(f"attribute must be a function of a session's arrays, got {attribute!r}")
     per_seed: dict[str, list[AttributionScore]] = {form: [] for form in FORMS}
+    ceiling: dict[str, list[AttributionScore]] = {form: [] for form in ORACLE_FORMS}
     with SessionCache() as cache:
         for seed in seeds:
-            session = run_session(scenario, seed=seed, cache=cache)
+            if oracle:
+                session, truth = run_with_truth(scenario, seed, cache)
+                for form, scores in ceiling.items():
+                    scores.append(_oracle_score(session, truth, form))
+            else:
+                session = run_session(scenario, seed=seed, cache=cache)
             lapse = {r.trial: r.lapse for r in session.trials}
             states, targets, success, numbers = session_arrays(session)
             chosen = attribute(states, targets, success, trials=numbers)
             for form in FORMS:
                 per_seed[form].append(score_attributions(chosen[form], lapse, form=form))
     pooled = {form: _pool(scores) for form, scores in per_seed.items()}
-    return Validation(scenario.name, seeds, {form: tuple(s) for form, s in per_seed.items()}, pooled)
+    best = {form: _pool(scores) for form, scores in ceiling.items()} if oracle else None
+    return Validation(scenario.name, seeds, {form: tuple(s) for form, s in per_seed.items()}, pooled, best)
+
+
+def _oracle_score(session: Any, truth: Any, form: str) -> AttributionScore:
+    """The oracle's ``form`` posterior of every failed trial of ``session``, scored against its lapses (a trial the
+    attribution has too few states for is scored too: the oracle needs none)."""
+    states, targets, success, numbers = session_arrays(session)
+    p_lapse = oracle_posteriors(lapse_likelihoods(states, targets, truth), truth)[form]
+    scored = "causal" if form == "causal" else "hindsight"
+    chosen = [
+        verdict(int(numbers[i]), int(targets[i]), scored, float(p_lapse[i]), evidence="own_target")
+        for i in np.flatnonzero(~success)
+    ]
+    return score_attributions(chosen, {r.trial: r.lapse for r in session.trials}, form=scored)
 
 
 def _pool(scores: Sequence[AttributionScore]) -> AttributionScore:

@@ -27,7 +27,14 @@ disengaged mean are the block's start's, each state's class means those of every
 block's own judged failures (a lag shorter than the block). The covariance is updated from the previous basis
 (block power iterations, O(d^2 q)), its rank re-chosen at trials 16, 32, 64, ...: O(K d + d^2) per trial.
 
-p_user, reported: the posterior with the log-likelihoods divided by a temperature T (the fit itself uses T = 1),
+Each fit's per-trial likelihoods then go through the lapses' two-state chain (``runs``): p_user is its
+forward-backward posterior in hindsight, its forward filter's in the causal form (``RunsFilter``, fed every trial
+in order, live and in batch alike). The class-dependent variances (``variance``) are refitted with the rank in
+hindsight, at each covariance refit in the causal form (from decayed sums, as the scatter); the planar projection
+of the class means (``model.planar_means``) takes the session's plane in hindsight, the plane of the trials before
+the block in the causal form.
+
+The per-trial posterior: the log-likelihoods divided by a temperature T (the fit itself uses T = 1),
 the T among ``TEMPERATURES`` whose predictive log-score of the successes' assigned targets is best
 (``label_scores``): over the whole session in hindsight, over the trials before t in the causal form (prequential).
 A success's label is its class but for eps(success) <= 0.2, so a model whose likelihood ratios are overconfident
@@ -42,7 +49,16 @@ import math
 
 import numpy as np
 
-from app.analysis.attribution.model import Covariance, Scatter, component_logpdf, select_rank
+from app.analysis.attribution.model import (
+    TUNING_RANK,
+    Covariance,
+    Scatter,
+    component_logpdf,
+    planar_means,
+    select_rank,
+)
+from app.analysis.attribution.runs import RunsFilter, posterior_evidence, smoothed_lapses
+from app.analysis.attribution.variance import CountVariance, fit_count_variance, variance_statistics
 from app.analysis.attribution.verdict import TrialAttribution, verdict
 
 __all__ = [
@@ -114,6 +130,7 @@ class Posterior:
         k = k2 - 2
         rows = np.arange(n)
         self.post = post
+        self.log_likelihood, self.log_prior, self.targets = log_likelihood, log_prior, targets
         self.temperature = np.broadcast_to(np.asarray(temperature, dtype=np.float64), (n,))
         reported = _normalize(log_likelihood / self.temperature[:, None] + log_prior)
         self.p_user = 1.0 - reported[rows, targets]
@@ -164,6 +181,28 @@ def _two_sided(
         before[k] = carry * before[k - 1] + ends[k - 1, 0]
         after[nb - 1 - k] = carry * after[nb - k] + ends[nb - k, 1]
     return np.matmul(kernel, flat, out=work["out"]).reshape(nb * block, -1)[:n].reshape(n, *tail)
+
+
+CENTRE_PRIOR_STATES = 6.0
+"""With more than 3 targets, the disengaged mean's prior is the centre of the targets' means (``model.planar_means``)
+worth this many states: cosine tuning averages to the untuned baseline over targets spread around the circle.
+Chosen on seeds 0-9 (``cortex-center-out`` causal balanced accuracy 0.910 at the session's mean with 0.5 states;
+0.935, 0.943, 0.944 at 3, 6, 15 states)."""
+
+
+def _disengaged_prior(means: np.ndarray, grand: np.ndarray) -> tuple[np.ndarray, float]:
+    """(prior mean, its weight in states) of the disengaged mean of each row of class means (..., K, d): the
+    targets' centre (``CENTRE_PRIOR_STATES``) with more than ``TUNING_RANK`` + 1 targets, else the states' mean
+    ``grand`` (``MEAN_PRIOR_STATES``)."""
+    if means.shape[-2] > TUNING_RANK + 1:
+        return means.mean(axis=-2, dtype=np.float64), CENTRE_PRIOR_STATES
+    return grand, MEAN_PRIOR_STATES
+
+
+def class_time_constant(tau: float, n_targets: int) -> float:
+    """The class means' time constant, trials: ``tau`` per two targets (tau * K / 2), so that a class mean holds
+    as many of its own states with 8 targets as with 2 (a class sees one trial in K)."""
+    return tau * max(n_targets, 2) / 2.0
 
 
 Rates = tuple[np.ndarray, float, float]
@@ -247,7 +286,7 @@ def hindsight_posteriors(
     x = states
     n, d = x.shape
     k = int(targets.max()) + 1
-    decay = math.exp(-1.0 / tau)
+    decay = math.exp(-1.0 / class_time_constant(tau, k))
     if start is None:
         start = causal_posteriors(x, targets, success, tau=tau, min_states=min_states, n_targets=k)
     post = np.zeros((n, k + 2))
@@ -272,7 +311,14 @@ def hindsight_posteriors(
         residuals = _two_sided(single, decay, states=x32, work=work)  # (n, K, d): the class sums
         residuals += (MEAN_PRIOR_STATES * grand).astype(np.float32)
         residuals /= counts.astype(np.float32)[:, :, None]  # the class means
+        scale = None if covariance is None else covariance.scale
+        residuals = planar_means(residuals, scale, residuals.mean(axis=0))  # the session's plane
+        prior, weight = _disengaged_prior(residuals, grand)
+        if iteration in RANK_ITERATIONS:  # the variances' shape (``variance``), refitted with the rank
+            count_variance = fit_count_variance(x32, residuals, inflation, weights)
+        variance = count_variance.of(residuals)
         np.subtract(x32[:, None, :], residuals, out=residuals)
+        residuals, log_scale = count_variance.standardize(residuals, variance)
         used = weights > 1e-2
         scaled = residuals[used] / np.sqrt(inflation[used])[:, None]
         scatter = Scatter.of(scaled, weights[used], np.broadcast_to(folds[:, None], used.shape)[used])
@@ -281,15 +327,17 @@ def hindsight_posteriors(
         warm = None if covariance is None or iteration in RANK_ITERATIONS else covariance.basis
         covariance = scatter.fit(rank, start=warm)
         r0, wide = learnt[:, k:].sum(axis=1), learnt[:, k + 1]
-        none_mean = ((r0 @ x) - r0[:, None] * x + MEAN_PRIOR_STATES * grand) / (r0.sum() - r0 + MEAN_PRIOR_STATES)[
-            :, None
-        ]
-        lam = _lambda(float(wide @ covariance.mahalanobis(x - none_mean)), float(wide.sum()), d)
+        none_mean = ((r0 @ x) - r0[:, None] * x + weight * prior) / (r0.sum() - r0 + weight)[:, None]
+        away, away_scale = count_variance.standardize(x - none_mean, count_variance.of(none_mean))
+        lam = _lambda(float(wide @ covariance.mahalanobis(away)), float(wide.sum()), d)
         log_likelihood = np.empty((n, k + 2))
         log_likelihood[:, :k], robust[:, :k] = component_logpdf(covariance, residuals, inflation, DOF)
+        none_inflation = 1.0 + 1.0 / (r0.sum() - r0 + weight)  # its mean's uncertainty, as a target's
         log_likelihood[:, k:], robust[:, k:] = component_logpdf(
-            covariance, (x - none_mean)[:, None, :], np.array([1.0, lam]), DOF
+            covariance, away[:, None, :], none_inflation[:, None] * np.array([[1.0, lam]]), DOF
         )
+        log_likelihood[:, :k] -= log_scale
+        log_likelihood[:, k:] -= away_scale[:, None]
         log_prior = _log_prior(targets, success, k, rates)
         previous, post = post, _normalize(log_likelihood + log_prior)
         rates = _rates(post, targets, success)
@@ -342,7 +390,7 @@ class CausalMixture:
     trials before the block)."""
 
     def __init__(self, *, tau: float, min_states: int, n_targets: int = 0) -> None:
-        self.decay = math.exp(-1.0 / tau)
+        self.decay = math.exp(-1.0 / class_time_constant(tau, n_targets))
         self.cov_decay = math.exp(-1.0 / COVARIANCE_TIME_CONSTANT_TRIALS)
         self.min_states = min_states
         self.n_targets = n_targets
@@ -361,6 +409,7 @@ class CausalMixture:
         self.lapse, self.trials, self.wrong = np.zeros(2), np.zeros(2), 0.0  # per outcome [failure, success]
         self.baseline, self.none, self.wide_weight = 0.0, 0.0, 0.0
         self.scatter = Scatter.empty(d)
+        self.variance_statistics, self.count_variance = np.zeros((5, d)), CountVariance.uniform(d)
         self.label_scores = np.zeros(len(TEMPERATURES))
         self.rank, self.refitted, self.reselect = 0, 0, False
         self.covariance: Covariance | None = None
@@ -445,19 +494,28 @@ class CausalMixture:
         judged = ~success & enough
         learnt = np.where(judged[:, None], 0.0, onehot)  # the block's judged failures: not yet in its means
         post, log_likelihood, log_prior = onehot.copy(), np.zeros((b, k + 2)), np.zeros((b, k + 2))
-        residuals, inflation = self._residuals(x, learnt[:, :k], grand)
+        raw, inflation = self._residuals(x, learnt[:, :k], grand)
+        if enough.any() and (self.covariance is None or self.n - self.refitted >= self.block_size()):
+            self._refit()
+        scale = None if self.covariance is None else self.covariance.scale
+        means = x[:, None, :] - raw
+        means = planar_means(means, scale, means[0])  # the plane of the trials before the block
+        raw = x[:, None, :] - means
+        residuals, log_scale = self.count_variance.standardize(raw, self.count_variance.of(means))
         if enough.any():
-            if self.covariance is None or self.n - self.refitted >= self.block_size():
-                self._refit()
-            none_mean = (self.none_sum + MEAN_PRIOR_STATES * grand) / (self.none_weight + MEAN_PRIOR_STATES)
+            prior, weight = _disengaged_prior(means, grand)
+            none_mean = (self.none_sum + weight * prior) / (self.none_weight + weight)
             lam = _lambda(self.none_maha, self.wide_weight, self.d)
-            away = (x - none_mean)[:, None, :]
+            # the disengaged mean's own uncertainty, as a target mean's (1 + 1 / n): its weight so far
+            none_inflation = np.full((b, 1), 1.0 + 1.0 / (self.none_weight + weight))
+            away, away_scale = self.count_variance.standardize(x - none_mean, self.count_variance.of(none_mean))
             log_likelihood, robust = component_logpdf(
                 self.covariance,
-                np.concatenate([residuals, away, away], axis=1),
-                np.concatenate([inflation, np.full((b, 1), 1.0), np.full((b, 1), lam)], axis=1),
+                np.concatenate([residuals, away[:, None, :], away[:, None, :]], axis=1),
+                np.concatenate([inflation, none_inflation * np.array([[1.0, lam]])], axis=1),
                 DOF,
             )
+            log_likelihood -= np.concatenate([log_scale, away_scale[:, None], away_scale[:, None]], axis=1)
             rates = self._rates()
             log_prior = _log_prior(targets, success, k, rates)
             post = np.where(enough[:, None], _normalize(log_likelihood + log_prior), onehot)
@@ -471,7 +529,7 @@ class CausalMixture:
             baseline_maha = (DOF + self.d) / robust[judged, k] - DOF
             self.none_maha += float(learnt[judged, k + 1] @ baseline_maha)
             self.wide_weight += float(learnt[judged, k + 1].sum())
-        self._add_residuals(residuals, inflation, learnt[:, :k], before)
+        self._add_residuals(residuals, inflation, learnt[:, :k], before, raw=raw, means=means)
         self._learn(x, targets, success, post, learnt)
         return post, log_likelihood, log_prior, enough, rate_rows
 
@@ -519,8 +577,9 @@ class CausalMixture:
         return _bounded_rates(self.lapse, self.trials, self.wrong, self.baseline, self.none)
 
     def _add_residuals(
-        self, residuals: np.ndarray, inflation: np.ndarray, weights: np.ndarray, before: np.ndarray
-    ) -> None:
+        self, residuals: np.ndarray, inflation: np.ndarray, weights: np.ndarray, before: np.ndarray, *,
+        raw: np.ndarray, means: np.ndarray,
+    ) -> None:  # fmt: skip
         """The block's residuals, each divided by sqrt(inflation), into the scatter (a state's weight decays with the
         states after it; weights of 1e-2 and less are left out, and only the others' rows are formed): one product
         per fold (a state's fold is the parity of its trial index)."""
@@ -529,6 +588,10 @@ class CausalMixture:
         weights = weights * self._kernels(len(before))[5][:, None]
         state, component = np.nonzero((weights > 1e-2) & seen[:, None])
         kept = weights[state, component]
+        self.variance_statistics *= self.cov_decay ** int(seen.sum())
+        self.variance_statistics += variance_statistics(
+            means[state, component], raw[state, component] ** 2 / inflation[state, component][:, None], kept
+        )
         rows = residuals[state, component] * np.sqrt(kept / inflation[state, component])[:, None]
         fold = before[state] % 2
         for f in (0, 1):
@@ -543,6 +606,7 @@ class CausalMixture:
             self.covariance = self.scatter.fit(self.rank, start=warm)
         else:  # no residual yet: unit variances
             self.covariance = Covariance(np.ones(self.d), np.zeros((self.d, 0)), np.zeros(0), 1.0, 0.0)
+        self.count_variance = CountVariance.fit(self.variance_statistics)
         self.refitted = self.n
 
     def _learn(
@@ -574,12 +638,16 @@ class CausalMixture:
             self.reselect = True  # a rank re-selection is due at the next refit
 
 
-def _verdict_of(posterior: Posterior, row: int, trial: int, target: int, form: str, n_refs: int) -> TrialAttribution:
+def _verdict_of(
+    posterior: Posterior, row: int, trial: int, target: int, form: str, n_refs: int, p_user: float
+) -> TrialAttribution:
+    """The verdict of a trial the model judged: ``p_user`` its posterior with the runs (``runs``), the rest from
+    the mixture's ``posterior``."""
     return verdict(
         trial,
         target,
         form,
-        float(posterior.p_user[row]),
+        p_user,
         enough_data=bool(posterior.enough[row]),
         evidence=str(posterior.evidence[row]),
         pointing=float(posterior.pointing[row]),
@@ -588,11 +656,14 @@ def _verdict_of(posterior: Posterior, row: int, trial: int, target: int, form: s
     )
 
 
-def causal_verdict(result: Posterior | None, trial: int, target: int, n_refs: int) -> TrialAttribution:
-    """The causal verdict of ``CausalMixture.observe``'s result (None: too few states)."""
+def causal_verdict(
+    result: Posterior | None, trial: int, target: int, n_refs: int, p_user: float = 0.5
+) -> TrialAttribution:
+    """The causal verdict of ``CausalMixture.observe``'s result (None: too few states), ``p_user`` the runs'
+    filtered posterior (``runs.RunsFilter``)."""
     if result is None:
         return verdict(trial, target, "causal", 0.5, enough_data=False, n_references=n_refs)
-    return _verdict_of(result, 0, trial, target, "causal", n_refs)
+    return _verdict_of(result, 0, trial, target, "causal", n_refs, p_user)
 
 
 class CausalMixtureAttributor:
@@ -602,6 +673,7 @@ class CausalMixtureAttributor:
 
     def __init__(self, *, tau: float, min_states: int, n_targets: int = 0) -> None:
         self._mixture = CausalMixture(tau=tau, min_states=min_states, n_targets=n_targets)
+        self._runs = RunsFilter()
         self.n_states = 0
         """States observed so far."""
 
@@ -619,7 +691,8 @@ class CausalMixtureAttributor:
         before, self.n_states = self.n_states, self.n_states + 1
         number = before + 1 if trial is None else int(trial)
         result = self._mixture.observe(x, int(target), bool(success))
-        return None if success else causal_verdict(result, number, int(target), before)
+        p_user = self._runs.observe(0.0 if result is None else float(posterior_evidence(result)[0]), not success)
+        return None if success else causal_verdict(result, number, int(target), before, p_user)
 
 
 def mixture_forms(
@@ -633,14 +706,18 @@ def mixture_forms(
     failed = np.flatnonzero(~success).tolist()
     out = {}
     if "causal" in forms:
+        runs = RunsFilter()  # the lapses' runs, filtered trial by trial as the live form does
+        p_user = [runs.observe(float(e), not ok) for e, ok in zip(posterior_evidence(causal), success, strict=True)]
         out["causal"] = [
-            _verdict_of(causal, i, int(numbers[i]), int(targets[i]), "causal", i) if causal.enough[i]
+            _verdict_of(causal, i, int(numbers[i]), int(targets[i]), "causal", i, p_user[i]) if causal.enough[i]
             else causal_verdict(None, int(numbers[i]), int(targets[i]), i)
             for i in failed
         ]  # fmt: skip
     if "hindsight" in forms:
         posterior = hindsight_posteriors(states, targets, success, tau=tau, min_states=min_states, start=causal)
+        smoothed = smoothed_lapses(posterior_evidence(posterior), ~success)
         out["hindsight"] = [
-            _verdict_of(posterior, i, int(numbers[i]), int(targets[i]), "hindsight", len(states) - 1) for i in failed
+            _verdict_of(posterior, i, int(numbers[i]), int(targets[i]), "hindsight", len(states) - 1, smoothed[i])
+            for i in failed
         ]
     return out
