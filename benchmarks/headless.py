@@ -130,9 +130,12 @@ def replay_in_process(path: Path, table: Path) -> tuple[float, float]:
 
 
 def attribution_beside_floor(path: Path) -> None:
-    """The attribution of the recording's states, both forms at once, by each method, with ~15% and ~50% of the
-    trials failed (drawn, seeded), against the decoder-only floor on the same states: wall and CPU (process) time,
-    each the best of three (on a shared machine the CPU time is the steadier figure)."""
+    """The attribution of the recording's states against the decoder-only floor on the same states, with ~15% and
+    ~50% of the trials failed (drawn, seeded): both forms at once by each method (``attribute_forms``), and the
+    app's as a run does it (``live``: the causal form one trial at a time, ``causal_attributor``, then the hindsight
+    at the end from that causal pass). Wall and CPU (process) time, each the best of three (on a shared machine the
+    CPU time is the steadier figure). Issue 22's target: the attribution (both forms) at most 2x the decoder-only
+    run; the floor plus the attribution is printed beside it."""
     recording = load_recording(path)
     scenario = replay_scenario(recording)
     n_actions = len(recording.target_labels)
@@ -142,19 +145,31 @@ def attribution_beside_floor(path: Path) -> None:
         f"{floor[1] * 1e3:.0f} ms CPU ({load()}):"
     )
     rng = np.random.default_rng(0)
+    states, targets = recording.states, recording.targets
     for share in (0.15, 0.5):
-        success = rng.random(len(recording.states)) >= share
-        for method in METHODS:
-            wall, cpu = best_of(
-                3, lambda success=success, method=method: METHODS[method](
-                    recording.states, recording.targets, success
-                )
-            )  # fmt: skip
-            ratio, cpu_ratio = (floor[0] + wall) / floor[0], (floor[1] + cpu) / floor[1]
+        success = rng.random(len(states)) >= share
+        runs = {
+            method: (lambda attribute=attribute, ok=success: attribute(states, targets, ok))
+            for method, attribute in METHODS.items()
+        }
+        runs["mixture, live"] = lambda ok=success: live_attribution(states, targets, ok, n_actions)
+        for name, run in runs.items():
+            wall, cpu = best_of(3, run)
+            ratio, cpu_ratio = wall / floor[0], cpu / floor[1]
             print(
-                f"  {share:.0%} failed, {method}: both forms {wall * 1e3:.0f} ms wall, {cpu * 1e3:.0f} ms CPU; floor + "
-                f"both {ratio:.2f}x the floor wall, {cpu_ratio:.2f}x CPU" + against(min(ratio, cpu_ratio), 2.0, "x")
+                f"  {share:.0%} failed, {name}: both forms {wall * 1e3:.0f} ms wall, {cpu * 1e3:.0f} ms CPU: "
+                f"{ratio:.2f}x the floor wall, {cpu_ratio:.2f}x CPU"
+                + against(min(ratio, cpu_ratio), 2.0, "x")
+                + f"; floor + both {1 + ratio:.2f}x / {1 + cpu_ratio:.2f}x"
             )
+
+
+def live_attribution(states: np.ndarray, targets: np.ndarray, success: np.ndarray, n_targets: int) -> None:
+    """Both forms as a run makes them: each trial's causal verdict as it comes, the hindsight ones at the end."""
+    live = causal_attributor(n_targets=n_targets)
+    for i, (state, target, ok) in enumerate(zip(states, targets, success, strict=True)):
+        live.observe(state, target=int(target), success=bool(ok), trial=i + 1)
+    live.hindsight(states, targets, success, np.arange(1, len(states) + 1))
 
 
 def best_of(repeats: int, run) -> tuple[float, float]:

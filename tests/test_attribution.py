@@ -4,6 +4,7 @@ the app's method before the mixture); the mixture's have their own section."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -210,6 +211,27 @@ def test_the_live_attributor_equals_the_causal_form(method: str) -> None:
     assert got == expected
     assert sum(a.determined for a in got.values()) >= 6  # of 8 failures: judged, not only the undetermined start
     assert live.n_states == len(session.trials)
+
+
+def test_a_live_sessions_hindsight_starts_from_its_own_causal_pass(monkeypatch: pytest.MonkeyPatch) -> None:
+    """At the end of a run the hindsight EM starts from the causal posteriors the run judged its failures with
+    (``LiveAttribution.session_attribution``): the hindsight verdicts are ``attribute_session``'s bit for bit, and no
+    second causal pass is made; a session other than the one observed gets a causal pass of its own."""
+    from app.analysis.attribution import fits
+    from app.experiment.live_attribution import LiveAttribution
+
+    session = run_session(SCENARIOS["cortex-center-out"], seed=1)
+    expected = attribute_session(session).hindsight
+    live = LiveAttribution(n_targets=len(session.target_labels))
+    for record in session.trials:
+        live.observe(record)
+    passes = []
+    original = fits.causal_posteriors
+    monkeypatch.setattr(fits, "causal_posteriors", lambda *a, **k: passes.append(1) or original(*a, **k))
+    got = live.session_attribution(session).hindsight
+    assert got == expected and len(got) > 50 and not passes
+    shorter = dataclasses.replace(session, trials=session.trials[:-10])
+    assert live.session_attribution(shorter).hindsight == attribute_session(shorter).hindsight and passes
 
 
 def test_ledoit_wolf_equals_scikit_learns() -> None:
@@ -486,9 +508,10 @@ def test_the_causal_mixture_is_a_fit_of_the_trials_before_t_within_its_bound() -
     live = CausalMixture(tau=30.0, min_states=3)
     differences, agree = [], []
     for i in range(len(states)):
-        online = live.observe(states[i], int(targets[i]), bool(success[i]))
-        if online is None or success[i]:
+        resolved = live.observe(states[i], int(targets[i]), bool(success[i]))
+        if success[i] or resolved[-1] is None:  # a failure is resolved at once, last
             continue
+        online = resolved[-1]
         batch = hindsight_posteriors(states[: i + 1], targets[: i + 1], success[: i + 1], tau=30.0, min_states=3)
         p_online, p_batch = 1.0 - online.post[0, targets[i]], 1.0 - batch.post[i, targets[i]]
         differences.append(abs(p_online - p_batch))
@@ -591,9 +614,12 @@ def test_the_causal_pass_in_blocks_is_the_trial_by_trial_fit() -> None:
     states, targets, success, _ = simulated_session(600, seed=6)
     blocks = causal_posteriors(states, targets, success, tau=30.0, min_states=3, n_targets=2)
     live = CausalMixture(tau=30.0, min_states=3, n_targets=2)
-    single = [live.observe(states[i], int(targets[i]), bool(success[i])) for i in range(len(states))]
+    single = []  # one posterior per state: ``observe`` hands them out in order, a waiting success with a later call
+    for i in range(len(states)):
+        single += live.observe(states[i], int(targets[i]), bool(success[i]))
+    single += live.waiting()
     judged = [i for i in range(len(states)) if single[i] is not None]
-    assert len(judged) > 500
+    assert len(single) == len(states) and len(judged) > 500
     assert [bool(blocks.enough[i]) for i in range(len(states))] == [single[i] is not None for i in range(len(states))]
     np.testing.assert_array_equal(np.concatenate([single[i].post for i in judged]), blocks.post[judged])
     np.testing.assert_array_equal([single[i].p_user[0] for i in judged], blocks.p_user[judged])
@@ -612,7 +638,7 @@ def test_the_causal_pass_in_blocks_is_the_trial_by_trial_fit() -> None:
     # live, the leading block stays pending (nothing learnt) until the first judgeable trial, then is learnt whole
     leading = CausalMixture(tau=30.0, min_states=3, n_targets=2)
     for i in range(first):
-        assert leading.observe(states[i], int(targets[i]), bool(success[i])) is None
+        assert all(result is None for result in leading.observe(states[i], int(targets[i]), bool(success[i])))
     assert leading.n == 0 and not leading.label_scores.any()
     assert merged.block_size() == 1  # so the first judged trial is then a block of its own, learnt at once
     merged.observe_block(states[first : first + 1], targets[first : first + 1], success[first : first + 1])
@@ -674,9 +700,10 @@ def test_a_long_leading_block_is_capped_live_and_in_batch_alike() -> None:
     longest = 0
     single = []
     for i in range(len(states)):
-        single.append(live.observe(states[i], int(targets[i]), bool(success[i])))
+        single += live.observe(states[i], int(targets[i]), bool(success[i]))
         longest = max(longest, len(live._pending))
-    assert longest <= LEADING_BLOCK_MAX_TRIALS
+    single += live.waiting()
+    assert longest <= LEADING_BLOCK_MAX_TRIALS and len(single) == len(states)
     judged = [i for i in range(len(states)) if single[i] is not None]
     assert judged and [bool(blocks.enough[i]) for i in range(len(states))] == [r is not None for r in single]
     np.testing.assert_array_equal([single[i].p_user[0] for i in judged], blocks.p_user[judged])

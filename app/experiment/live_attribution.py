@@ -9,13 +9,8 @@ import math
 
 import numpy as np
 
-from app.analysis.attribution import (
-    SessionAttribution,
-    TrialAttribution,
-    attribute_failures,
-    causal_attributor,
-    session_arrays,
-)
+from app.analysis.attribution import SessionAttribution, TrialAttribution, causal_attributor, session_arrays
+from app.analysis.attribution.inputs import session_inputs
 from app.analysis.separability import separability
 from app.experiment.records import NO_GROUND_TRUTH, AttributionSnapshot, Session, TrialLabel, TrialRecord
 from app.experiment.verdicts import UNDETERMINED_RULE, Verdict, count_verdicts, label_of, verdict_of
@@ -84,8 +79,9 @@ class LiveAttribution:
 
     def session_attribution(self, session: Session) -> SessionAttribution:
         """Both forms for the whole session: the causal ones kept from the run, the hindsight ones now."""
-        states, targets, success, numbers = session_arrays(session)
-        hindsight = attribute_failures(states, targets, success, form="hindsight", trials=numbers)
+        states, targets, success, trials = session_arrays(session)
+        x, y, ok, _, numbers = session_inputs(states, targets, success, "hindsight", trials)
+        hindsight = self._attributor.hindsight(x, y, ok, numbers)  # its EM started from the run's causal pass
         return SessionAttribution(trials=numbers, hindsight={a.trial: a for a in hindsight}, causal=dict(self.causal))
 
     def causal_only(self, session: Session) -> SessionAttribution:

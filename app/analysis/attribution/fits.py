@@ -398,6 +398,7 @@ class CausalMixture:
         self.d: int | None = None
         self._lowers: dict[int, tuple[np.ndarray, ...]] = {}
         self._pending: list[tuple[np.ndarray, int, bool]] = []  # ``observe``'s block so far, not learnt yet
+        self._resolved = 0  # the pending states whose posteriors ``observe`` has handed out
 
     def _start(self, d: int) -> None:
         self.d = d
@@ -427,27 +428,46 @@ class CausalMixture:
         """Trials until the covariance's next refit: ``REFIT_SHARE`` of the scatter's memory, min(n, 300)."""
         return max(MIN_BLOCK_TRIALS, int(REFIT_SHARE * min(self.n, COVARIANCE_TIME_CONSTANT_TRIALS)))
 
-    def observe(self, x: np.ndarray, target: int, success: bool) -> Posterior | None:
-        """The posterior of ``x`` from the trials before it (None while the model cannot judge it), as
-        ``causal_posteriors`` gives it: the state joins the pending block, which is judged without being learnt
-        (``learn=False``) until it is as long as ``block_size``, and then learnt (a row of ``observe_block`` depends
-        only on the rows before it, so each state's posterior is the one the whole block gives it). The leading
-        block (nothing learnt yet) grows until the first state with enough data, which starts the next block, or to
-        ``LEADING_BLOCK_MAX_TRIALS``."""
+    def observe(self, x: np.ndarray, target: int, success: bool) -> list[Posterior | None]:
+        """The posteriors (None: the model cannot judge it yet) of the states this call resolves, in order, each from
+        the trials before it, as ``causal_posteriors`` gives them: the state joins the pending block; a failure (or a
+        state that fills the block) has the pending states judged with the block so far, learnt once the block is
+        as long as ``block_size`` (a row of ``observe_block`` depends only on the rows before it, so each state's
+        posterior is the one the whole block gives it). A success that leaves the block short waits (nothing is
+        computed: no verdict needs it before the next failure), and is resolved with the next call that judges.
+        The leading block (nothing learnt yet) grows until the first state with enough data, which starts the next
+        block, or to ``LEADING_BLOCK_MAX_TRIALS``."""
+        resolved = []
         leading = self.n == 0 and len(self._pending) >= self.block_size()
         if leading and (
             len(self._pending) >= LEADING_BLOCK_MAX_TRIALS
             or self._judgeable(np.array([*(t for _, t, _ in self._pending), int(target)]))[-1]
         ):
-            self._judge_pending(learn=True)  # the trials before the first judgeable one (at most the cap): one block
+            resolved = self._resolve(learn=True)  # the trials before the first judgeable one (at most the cap)
         self._pending.append((np.asarray(x, dtype=np.float64), int(target), bool(success)))
         full = len(self._pending) >= self.block_size()
         if full and self.n == 0:  # the leading block ends only once a state in it can be judged
             full = bool(self._judgeable(np.array([t for _, t, _ in self._pending])).any())
-        post, log_likelihood, log_prior, enough, temperature = (value[-1:] for value in self._judge_pending(learn=full))
-        if not enough[0]:
-            return None
-        return Posterior(post, log_likelihood, log_prior, np.array([target]), enough, temperature=temperature)
+        if success and not full:
+            return resolved
+        return resolved + self._resolve(learn=full)
+
+    def waiting(self) -> list[Posterior | None]:
+        """The posteriors of the successes still waiting (``observe``), judged with the pending block, which stays
+        unlearnt: with every ``observe`` call's, one per state observed."""
+        return self._resolve(learn=False) if self._resolved < len(self._pending) else []
+
+    def _resolve(self, *, learn: bool) -> list[Posterior | None]:
+        """The posteriors of the pending states not handed out yet (None: too little data), judged with the whole
+        pending block (``_judge_pending``; learnt when ``learn``)."""
+        first, targets = self._resolved, np.array([t for _, t, _ in self._pending])
+        post, log_likelihood, log_prior, enough, temperature = self._judge_pending(learn=learn)
+        self._resolved = 0 if learn else len(targets)
+        return [
+            Posterior(post[i : i + 1], log_likelihood[i : i + 1], log_prior[i : i + 1], targets[i : i + 1],
+                      enough[i : i + 1], temperature=temperature[i : i + 1]) if enough[i] else None
+            for i in range(first, len(targets))
+        ]  # fmt: skip
 
     def _judge_pending(self, *, learn: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(posterior, log-likelihood, log prior, enough, temperature) of each pending state (``observe_block`` and
@@ -674,6 +694,10 @@ class CausalMixtureAttributor:
     def __init__(self, *, tau: float, min_states: int, n_targets: int = 0) -> None:
         self._mixture = CausalMixture(tau=tau, min_states=min_states, n_targets=n_targets)
         self._runs = RunsFilter()
+        self._waiting: list[bool] = []  # per state not yet through the runs filter: whether it failed
+        self.tau, self.min_states = tau, min_states
+        self._targets: list[int] = []
+        self._judged: dict[int, np.ndarray] = {}  # per judged failure (state index): its causal posterior row
         self.n_states = 0
         """States observed so far."""
 
@@ -690,19 +714,49 @@ class CausalMixtureAttributor:
             raise ValueError(f"target must be a target index >= 0, got {target!r}")
         before, self.n_states = self.n_states, self.n_states + 1
         number = before + 1 if trial is None else int(trial)
-        result = self._mixture.observe(x, int(target), bool(success))
-        p_user = self._runs.observe(0.0 if result is None else float(posterior_evidence(result)[0]), not success)
-        return None if success else causal_verdict(result, number, int(target), before, p_user)
+        self._waiting.append(not success)
+        resolved = self._mixture.observe(x, int(target), bool(success))
+        for result, failed in zip(resolved, self._waiting, strict=False):  # the runs filter, in trial order
+            p_user = self._runs.observe(0.0 if result is None else float(posterior_evidence(result)[0]), failed)
+        del self._waiting[: len(resolved)]
+        self._targets.append(int(target))
+        if success:
+            return None
+        result = resolved[-1]  # a failure always resolves itself, last
+        if result is not None:
+            self._judged[before] = result.post[0]
+        return causal_verdict(result, number, int(target), before, p_user)
+
+    def hindsight(self, states: np.ndarray, targets: np.ndarray, success: np.ndarray, numbers: np.ndarray) -> list:
+        """The hindsight verdicts of a session (checked arrays, ``mixture_forms``); when it is the session observed
+        (the same targets and outcomes, in order), its EM starts from the causal posteriors its failures were judged
+        with (the causal pass ``mixture_forms`` would repeat otherwise: the same rows, bit for bit)."""
+        k, start = int(targets.max()) + 1, None
+        failed = np.zeros(len(targets), dtype=bool)
+        if len(targets) == self.n_states and np.array_equal(targets, self._targets):
+            failed[list(self._judged)] = True
+        if failed.any() and not (failed & success).any() and all(row.size == k + 2 for row in self._judged.values()):
+            post = np.zeros((len(targets), k + 2))
+            post[failed] = np.array([self._judged[i] for i in np.flatnonzero(failed)]).reshape(-1, k + 2)
+            zeros = np.zeros_like(post)
+            start = Posterior(post, zeros, zeros, targets, failed)
+        forms = mixture_forms(
+            states, targets, success, numbers, forms=("hindsight",), tau=self.tau, min_states=self.min_states,
+            causal=start,
+        )  # fmt: skip
+        return forms["hindsight"]
 
 
 def mixture_forms(
     states: np.ndarray, targets: np.ndarray, success: np.ndarray, numbers: np.ndarray, *, forms: tuple[str, ...],
-    tau: float, min_states: int,
+    tau: float, min_states: int, causal: Posterior | None = None,
 ) -> dict[str, list[TrialAttribution]]:  # fmt: skip
     """The verdict on every failed trial of a session in each of ``forms`` (checked arrays; trial numbers
-    ``numbers``): one causal pass serves the causal form and starts the hindsight EM."""
+    ``numbers``): one causal pass serves the causal form and starts the hindsight EM. ``causal``: that pass's
+    posteriors when the caller has them (``CausalMixtureAttributor.hindsight``: a live session's failures)."""
     k = int(targets.max()) + 1
-    causal = causal_posteriors(states, targets, success, tau=tau, min_states=min_states, n_targets=k)
+    if causal is None:
+        causal = causal_posteriors(states, targets, success, tau=tau, min_states=min_states, n_targets=k)
     failed = np.flatnonzero(~success).tolist()
     out = {}
     if "causal" in forms:
