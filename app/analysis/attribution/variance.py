@@ -1,21 +1,24 @@
-"""Spike counts' variance grows with their mean: a class-dependent per-unit variance, var_jd = s_d mu_jd + b_d.
+"""Spike counts' variance grows with their mean: a class-dependent per-unit variance.
 
 A unit's state is a spike count over a window (divided by it): Poisson-like, its variance about proportional to
-its mean (Fano factor s_d times the window's inverse, in rate units), plus what shared gain fluctuations and a
-moving mean add (b_d, and the slope absorbs a gain's share too). One covariance shared by every class then
+its mean, plus what shared gain fluctuations and a moving mean add. One covariance shared by every class then
 misstates the spread of a unit that one target silences and another drives, the most informative units of close
 targets (8 targets 45 degrees apart: a third of the classes put a unit near its floor). Here the covariance of
 class j is
 
-    Sigma_j = V_j^1/2 C V_j^1/2,     V_j = diag(s_d mu_jd + b_d)
+    Sigma_j = V_j^1/2 C V_j^1/2,     V_j = diag(level_d ((1 - beta) + beta mu_jd / m_d))
 
-with C the structured correlation of the standardized residuals z = (x - mu_j) / sqrt(v_j) (``model.Covariance``
-fitted to them, as before to the raw residuals: its low-rank part takes the shared gain): the density of x under
-class j is that of z less sum_d log sqrt(v_jd). (s_d, b_d) are the weighted least-squares fit of the squared
-residuals (each divided by the predictive inflation 1 + 1 / n_j) on the class means, per unit, from five weighted
-sums (``VarianceStatistics``), with s_d >= 0 and b_d at least ``FLOOR_SHARE`` of the unit's mean squared residual
-(a unit silent in one class keeps a variance). This is the quasi-Poisson variance of count regression
-(McCullagh & Nelder 1989, Generalized Linear Models, ch. 9) with an additive term.
+with m_d the unit's mean over the classes, level_d its mean squared residual and C the structured correlation of
+the standardized residuals z = (x - mu_j) / sqrt(v_j) (``model.Covariance`` fitted to them, as before to the raw
+residuals: its per-unit scale keeps level_d, its low-rank part the shared gain): the density of x under class j is
+that of z less sum_d log sqrt(v_jd). beta, the share of a unit's variance that follows its class mean (1:
+Poisson-like, 0: the same in every class), is one number for all units: the weighted least-squares fit of the
+squared residuals (each divided by the predictive inflation 1 + 1 / n_j) relative to their unit's level on the
+class means relative to m_d, pooled over the units, from five weighted sums per unit (``variance_statistics``);
+beta <= 1 - ``FLOOR_SHARE`` (a unit silent in one class keeps a variance). One shared beta rather than one per unit:
+a per-unit slope is estimated from a few states per class and overfits (docs/attribution.md). This is the
+quasi-Poisson variance of count regression (McCullagh & Nelder 1989, Generalized Linear Models, ch. 9) with an
+additive term.
 """
 
 from __future__ import annotations
