@@ -708,3 +708,37 @@ def test_a_long_leading_block_is_capped_live_and_in_batch_alike() -> None:
     assert judged and [bool(blocks.enough[i]) for i in range(len(states))] == [r is not None for r in single]
     np.testing.assert_array_equal([single[i].p_user[0] for i in judged], blocks.p_user[judged])
     np.testing.assert_array_equal([single[i].temperature[0] for i in judged], blocks.temperature[judged])
+
+
+def test_the_folds_added_at_once_are_the_folds_added_one_by_one() -> None:
+    """``Scatter.add_folds`` (one batched product) against ``add_scaled`` per fold, dense and diagonal."""
+    from app.analysis.attribution.model import Scatter
+
+    rng = np.random.default_rng(8)
+    rows, weights, folds = rng.normal(size=(9, 6)), rng.random(9), rng.integers(0, 2, 9)
+    for wide in (False, True):
+        at_once, by_fold = Scatter.empty(6), Scatter.empty(6)
+        if wide:  # the diagonal alone, as for states wider than DENSE_MAX_UNITS
+            at_once, by_fold = (Scatter(np.zeros((2, 6)), np.zeros(2)) for _ in range(2))
+        at_once.add_folds(rows, weights, folds)
+        for f in (0, 1):
+            by_fold.add_scaled(rows[folds == f], float(weights[folds == f].sum()), f)
+        np.testing.assert_allclose(at_once.scatter, by_fold.scatter, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(at_once.weight, by_fold.weight, rtol=1e-12)
+
+
+def test_the_planar_means_in_place_are_the_planar_means() -> None:
+    """``planar_means`` with ``out`` the means themselves (the plane a view of them) gives the allocated result;
+    with 3 classes or fewer the means are left as they are."""
+    from app.analysis.attribution.model import planar_means
+
+    rng = np.random.default_rng(9)
+    means, scale = rng.normal(size=(5, 8, 12)), rng.uniform(0.5, 2.0, 12)
+    expected = planar_means(means, scale, means[0])
+    in_place = means.copy()
+    assert planar_means(in_place, scale, in_place[0], out=in_place) is in_place
+    np.testing.assert_array_equal(in_place, expected)
+    few = rng.normal(size=(5, 3, 12))
+    np.testing.assert_array_equal(planar_means(few, scale, few[0], out=np.empty_like(few)), few)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        planar_means(means, scale, means[0], out=np.empty((12, 8, 5)).T)

@@ -104,3 +104,28 @@ def test_count_variance_finds_poisson_and_constant_spreads():
     np.testing.assert_allclose(variance.mean(axis=0), 1.0, atol=0.05)
     assert np.all(np.diff(variance[np.argsort(class_means[:, 0]), 0]) > 0)
     assert isinstance(CountVariance.uniform(d).standardize(poisson, None)[0], np.ndarray)
+
+
+def test_the_variance_statistics_are_the_weighted_sums():
+    """``variance_statistics``' one product against the five sums written out (and no rows: zeros)."""
+    from app.analysis.attribution.variance import variance_statistics
+
+    rng = np.random.default_rng(3)
+    means, squares, weights = rng.random((6, 4, 5)), rng.random((6, 4, 5)), rng.random((6, 4))
+    mu, r2, w = means.reshape(-1, 5), squares.reshape(-1, 5), weights.reshape(-1)
+    expected = [np.full(5, w.sum()), w @ mu, w @ mu**2, w @ r2, w @ (r2 * mu)]
+    np.testing.assert_allclose(variance_statistics(means, squares, weights), expected, rtol=1e-12)
+    np.testing.assert_array_equal(variance_statistics(np.zeros((0, 5)), np.zeros((0, 5)), np.zeros(0)), 0.0)
+
+
+def test_the_buffers_variants_are_the_allocating_ones():
+    """``CountVariance.of`` / ``standardize`` into given buffers (in place) give the arrays they allocate."""
+    rng = np.random.default_rng(4)
+    fitted = CountVariance(0.6, rng.uniform(1.0, 3.0, 5))
+    means, residuals = rng.uniform(0.0, 4.0, (7, 3, 5)), rng.normal(size=(7, 3, 5))
+    expected, expected_scale = fitted.standardize(residuals, fitted.of(means))
+    buffer, rows = np.empty_like(means), residuals.copy()
+    standardized, log_scale = fitted.standardize(rows, fitted.of(means, out=buffer), out=rows)
+    assert standardized is rows
+    np.testing.assert_array_equal(standardized, expected)
+    np.testing.assert_array_equal(log_scale, expected_scale)

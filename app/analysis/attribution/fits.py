@@ -312,13 +312,15 @@ def hindsight_posteriors(
         residuals += (MEAN_PRIOR_STATES * grand).astype(np.float32)
         residuals /= counts.astype(np.float32)[:, :, None]  # the class means
         scale = None if covariance is None else covariance.scale
-        residuals = planar_means(residuals, scale, residuals.mean(axis=0))  # the session's plane
+        residuals = planar_means(residuals, scale, residuals.mean(axis=0), out=residuals)  # the session's plane
         prior, weight = _disengaged_prior(residuals, grand)
         if iteration in RANK_ITERATIONS:  # the variances' shape (``variance``), refitted with the rank
             count_variance = fit_count_variance(x32, residuals, inflation, weights)
-        variance = count_variance.of(residuals)
+        if work.get("variance") is None or work["variance"].shape != residuals.shape:
+            work["variance"] = np.empty_like(residuals)  # kept across the passes, as the sums' buffers
+        variance = count_variance.of(residuals, out=work["variance"])
         np.subtract(x32[:, None, :], residuals, out=residuals)
-        residuals, log_scale = count_variance.standardize(residuals, variance)
+        residuals, log_scale = count_variance.standardize(residuals, variance, out=residuals)
         used = weights > 1e-2
         scaled = residuals[used] / np.sqrt(inflation[used])[:, None]
         scatter = Scatter.of(scaled, weights[used], np.broadcast_to(folds[:, None], used.shape)[used])
@@ -514,12 +516,9 @@ class CausalMixture:
         judged = ~success & enough
         learnt = np.where(judged[:, None], 0.0, onehot)  # the block's judged failures: not yet in its means
         post, log_likelihood, log_prior = onehot.copy(), np.zeros((b, k + 2)), np.zeros((b, k + 2))
-        raw, inflation = self._residuals(x, learnt[:, :k], grand)
         if enough.any() and (self.covariance is None or self.n - self.refitted >= self.block_size()):
             self._refit()
-        scale = None if self.covariance is None else self.covariance.scale
-        means = x[:, None, :] - raw
-        means = planar_means(means, scale, means[0])  # the plane of the trials before the block
+        means, inflation = self._residuals(x, learnt[:, :k], grand)  # on the plane of the trials before the block
         raw = x[:, None, :] - means
         residuals, log_scale = self.count_variance.standardize(raw, self.count_variance.of(means))
         if enough.any():
@@ -583,15 +582,20 @@ class CausalMixture:
         return self._lowers[b]
 
     def _residuals(self, x: np.ndarray, weights: np.ndarray, grand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(x_i - mu_j, 1 + 1 / n_j) of each state i of a block and class j, the means of the trials before i."""
+        """(mu_j, 1 + 1 / n_j) of each state i of a block and class j (the residuals are x_i - mu_j): the means of
+        the trials before i, with more than ``TUNING_RANK`` + 1 classes projected in place on the plane of the
+        block's first state's means (``planar_means``, in the covariance's units). Each row is formed by products
+        whose other rows it does not depend on (the live form's pending block grows: its rows stay bit for bit)."""
         b, k = weights.shape
         lower, lower_squared, power, power_squared = self._kernels(b)[:4]
         counts = power[:, None] * self.counts + lower @ weights + MEAN_PRIOR_STATES
-        recent = (lower @ (weights[:, :, None] * x[:, None, :]).reshape(b, -1)).reshape(b, k, -1)
-        sums = power[:, None, None] * self.sums + recent
+        means = (lower @ (weights[:, :, None] * x[:, None, :]).reshape(b, -1)).reshape(b, k, -1)
+        means += power[:, None, None] * self.sums
+        means += MEAN_PRIOR_STATES * grand[:, None, :]
+        means /= counts[:, :, None]
         squares = power_squared[:, None] * self.squares + lower_squared @ weights**2 + MEAN_PRIOR_STATES**2
-        means = (sums + MEAN_PRIOR_STATES * grand[:, None, :]) / counts[:, :, None]
-        return x[:, None, :] - means, 1.0 + squares / counts**2
+        scale = None if self.covariance is None else self.covariance.scale
+        return planar_means(means, scale, means[0], out=means), 1.0 + squares / counts**2
 
     def _rates(self) -> Rates:
         return _bounded_rates(self.lapse, self.trials, self.wrong, self.baseline, self.none)
@@ -602,20 +606,23 @@ class CausalMixture:
     ) -> None:  # fmt: skip
         """The block's residuals, each divided by sqrt(inflation), into the scatter (a state's weight decays with the
         states after it; weights of 1e-2 and less are left out, and only the others' rows are formed): one product
-        per fold (a state's fold is the parity of its trial index)."""
+        per fold (a state's fold is the parity of its trial index), the (state, class) pairs read from the arrays'
+        rows."""
         seen = before > 0
-        self.scatter.decay(self.cov_decay ** int(seen.sum()))
+        factor = self.cov_decay ** int(seen.sum())
         weights = weights * self._kernels(len(before))[5][:, None]
         state, component = np.nonzero((weights > 1e-2) & seen[:, None])
-        kept = weights[state, component]
-        self.variance_statistics *= self.cov_decay ** int(seen.sum())
-        self.variance_statistics += variance_statistics(
-            means[state, component], raw[state, component] ** 2 / inflation[state, component][:, None], kept
-        )
-        rows = residuals[state, component] * np.sqrt(kept / inflation[state, component])[:, None]
-        fold = before[state] % 2
-        for f in (0, 1):
-            self.scatter.add_scaled(rows[fold == f], float(kept[fold == f].sum()), f)
+        pairs, d = state * weights.shape[1] + component, means.shape[-1]
+        kept, spread = weights[state, component], inflation.reshape(-1)[pairs]
+        squares = np.take(raw.reshape(-1, d), pairs, axis=0)
+        np.multiply(squares, squares, out=squares)
+        squares /= spread[:, None]
+        self.variance_statistics *= factor
+        self.variance_statistics += variance_statistics(np.take(means.reshape(-1, d), pairs, axis=0), squares, kept)
+        rows = np.take(residuals.reshape(-1, d), pairs, axis=0)
+        rows *= np.sqrt(kept / spread)[:, None]
+        self.scatter.decay(factor)
+        self.scatter.add_folds(rows, kept, before[state] % 2)
 
     def _refit(self) -> None:
         if self.reselect or self.covariance is None:

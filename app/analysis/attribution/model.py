@@ -222,6 +222,18 @@ class Scatter:
         self.scatter[fold] += rows.T @ rows if self.dense else np.einsum("ij,ij->j", rows, rows)
         self.weight[fold] += weight
 
+    def add_folds(self, rows: np.ndarray, weights: np.ndarray, folds: np.ndarray) -> None:
+        """``add_scaled`` of each fold's rows (n, d) at once (``folds`` (n,) 0 or 1, ``weights`` their weights):
+        one batched product, each fold's rows beside zeros in the other's."""
+        n, d = rows.shape
+        stacked = np.zeros((2, n, d))
+        stacked[folds, np.arange(n)] = rows
+        if self.dense:
+            self.scatter += np.matmul(stacked.transpose(0, 2, 1), stacked)
+        else:
+            self.scatter += np.einsum("fij,fij->fj", stacked, stacked)
+        self.weight += np.bincount(folds, weights, minlength=2)
+
     def fit(self, rank: int, *, start: np.ndarray | None = None) -> Covariance:
         return fit_covariance(self.scatter.sum(axis=0), float(self.weight.sum()), rank, start=start)
 
@@ -277,7 +289,9 @@ TUNING_RANK = 2
 """The dimension of the plane the targets' means lie in: the reach directions' plane (``planar_means``)."""
 
 
-def planar_means(means: np.ndarray, scale: np.ndarray | None, plane: np.ndarray) -> np.ndarray:
+def planar_means(
+    means: np.ndarray, scale: np.ndarray | None, plane: np.ndarray, *, out: np.ndarray | None = None
+) -> np.ndarray:
     """The class means (..., K, d) projected on a plane: their mean over the classes plus their deviations'
     projection on the ``TUNING_RANK`` leading right singular vectors of ``plane``'s deviations from its mean over
     the classes ((K, d): the class means whose plane is taken), in units of ``scale`` (the per-unit standard
@@ -287,10 +301,17 @@ def planar_means(means: np.ndarray, scale: np.ndarray | None, plane: np.ndarray)
     (a sin p) sin theta, so the means of targets at directions theta_j lie in a plane of the states' space, the
     same for every unit's b, a, p; with 8 targets, the class means estimated from a few states each have their
     estimation noise in K - 1 = 7 dimensions, of which the projection keeps 2. The rectification of rates at 0
-    bends the plane a little (the residual of that bend is left in the covariance)."""
+    bends the plane a little (the residual of that bend is left in the covariance). ``out``: where the projected
+    means go (``means`` itself allowed: the projection is formed from (..., K, 2) coordinates, no copy of the
+    means)."""
     k, d = means.shape[-2:]
+    if out is not None and not out.flags.c_contiguous:
+        raise ValueError("planar_means: out must be C-contiguous")
     if k <= TUNING_RANK + 1:
-        return means
+        if out is None or out is means:
+            return means
+        out[...] = means
+        return out
     unit = (np.ones(d) if scale is None else scale).astype(means.dtype, copy=False)
     deviations = (plane - plane.mean(axis=0)) / unit
     values, vectors = np.linalg.eigh(deviations @ deviations.T)  # right singular vectors from the K x K Gram
@@ -299,6 +320,8 @@ def planar_means(means: np.ndarray, scale: np.ndarray | None, plane: np.ndarray)
     into, back = basis / unit[:, None], (basis * unit[:, None]).T  # the projection in the states' units
     # centre + (means - centre) P = means P + (centre - centre P), P = into @ back, in one product over the rows
     centre = means.mean(axis=-2, keepdims=True)
-    projected = ((means.reshape(-1, d) @ into) @ back).reshape(means.shape)
-    projected += centre - (centre @ into) @ back
-    return projected
+    offset = centre - (centre @ into) @ back
+    coordinates = means.reshape(-1, d) @ into
+    projected = np.matmul(coordinates, back, out=None if out is None else out.reshape(-1, d)).reshape(means.shape)
+    projected += offset
+    return projected if out is None else out

@@ -38,14 +38,19 @@ MIN_WEIGHT = 10.0
 def variance_statistics(means: np.ndarray, squares: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """(5, d): the weighted sums sum w, sum w mu, sum w mu^2, sum w r^2, sum w r^2 mu over the rows (..., d) of the
     class means ``means``, squared residuals ``squares`` (already divided by their inflation) and ``weights``
-    (...,) (each residual's weight in its class): four products of the weights with the rows, in the rows'
-    precision."""
+    (...,) (each residual's weight in its class): one product of the weights with the rows [mu, mu^2, r^2, r^2 mu],
+    in the rows' precision."""
     d = means.shape[-1]
     mu, r2 = means.reshape(-1, d), squares.reshape(-1, d)
     w = weights.reshape(-1).astype(mu.dtype)
-    weighted = w[:, None] * mu
-    sums = [w @ mu, (weighted * mu).sum(axis=0), w @ r2, (weighted * r2).sum(axis=0)]
-    return np.stack([np.full(d, float(w.sum(dtype=np.float64))), *(np.asarray(v, dtype=np.float64) for v in sums)])
+    rows = np.empty((len(w), 4, d), mu.dtype)
+    rows[:, 0], rows[:, 2] = mu, r2
+    np.multiply(mu, mu, out=rows[:, 1])
+    np.multiply(mu, r2, out=rows[:, 3])
+    out = np.empty((5, d))
+    out[0] = w.sum(dtype=np.float64)
+    out[1:] = (w @ rows.reshape(len(w), 4 * d)).reshape(4, d)
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,24 +90,27 @@ class CountVariance:
         unit_mean[fires] = mean
         return cls(min(max(beta, 0.0), 1.0 - FLOOR_SHARE), unit_mean)
 
-    def of(self, means: np.ndarray) -> np.ndarray | None:
+    def of(self, means: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray | None:
         """The variances (..., d) of classes with means (..., d), relative to each unit's level (None while
-        ``beta`` is 0: every class the same)."""
+        ``beta`` is 0: every class the same); ``out``: where they go (a buffer of the means' shape)."""
         if self.beta == 0.0:
             return None
-        variance = np.maximum(means, 0.0)
+        variance = np.maximum(means, 0.0, out=out)
         variance *= (self.beta / self.unit_mean).astype(means.dtype, copy=False)
         variance += means.dtype.type(1.0 - self.beta)
         return variance
 
-    def standardize(self, residuals: np.ndarray, variance: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def standardize(
+        self, residuals: np.ndarray, variance: np.ndarray | None, *, out: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(residuals / sqrt(variance), sum_d log sqrt(variance)) of rows (..., d) -> (...,): the standardized
         residuals and the log-density's correction, ``variance`` the rows' ``of`` (overwritten; the residuals
-        unchanged while ``beta`` is 0)."""
+        unchanged while ``beta`` is 0); ``out``: where the standardized residuals go (``residuals`` itself
+        allowed)."""
         if variance is None:
             return residuals, np.zeros(residuals.shape[:-1])
         spread = np.sqrt(variance, out=variance)
-        standardized = residuals / spread
+        standardized = np.divide(residuals, spread, out=out)
         return standardized, np.log(spread, out=spread).sum(axis=-1, dtype=np.float64)
 
 
