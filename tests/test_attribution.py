@@ -234,6 +234,54 @@ def test_a_live_sessions_hindsight_starts_from_its_own_causal_pass(monkeypatch: 
     assert live.session_attribution(shorter).hindsight == attribute_session(shorter).hindsight and passes
 
 
+def _eight_target_session(planar: bool, seed: int = 0) -> tuple[np.ndarray, ...]:
+    """600 trials, 30 Poisson units, 8 targets: cosine tuning to directions on a circle (``planar``), or rates drawn
+    per target and unit (means in no plane); 15% wrong-target lapses (after trial 30), which fail, and 15% of the
+    engaged trials failed (the decoder's)."""
+    rng = np.random.default_rng(seed)
+    n, d, k = 600, 30, 8
+    if planar:
+        angles = np.arange(k) * 2.0 * np.pi / k
+        base, depth, preferred = rng.uniform(5, 9, d), rng.uniform(1, 4, d), rng.uniform(0, 2.0 * np.pi, d)
+        rates = base + depth * np.cos(angles[:, None] - preferred[None, :])
+    else:
+        rates = rng.gamma(3.0, 2.0, (k, d))
+    targets = rng.integers(0, k, n)
+    lapse = (rng.random(n) < 0.15) & (np.arange(n) >= 30)
+    shown = np.where(lapse, (targets + rng.integers(1, k, n)) % k, targets)
+    states = rng.poisson(rates[shown] * 2.0) / 2.0
+    return states, targets, ~lapse & (rng.random(n) >= 0.15), lapse
+
+
+def test_the_reach_plane_is_kept_only_while_the_successes_labels_favour_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With more than 3 targets the class means are projected on a plane (cosine tuning) unless the successes'
+    labels favour free means by a Bayes factor of 100 (``fits.plane_label_scores``): on cosine-tuned targets the
+    verdicts are those of the plane forced; on targets whose means lie in no plane the plane is dropped, and both
+    forms judge better than with the plane forced."""
+    from app.analysis.attribution import fits
+
+    def balanced(forms: dict, lapse: np.ndarray) -> dict[str, float]:
+        return {
+            form: 0.5 * (np.mean(p[lapse] > 0.5) + np.mean(p[~lapse] <= 0.5))
+            for form, p in ((f, np.array([a.p_user for a in found])) for f, found in forms.items())
+        }
+
+    results = {}
+    for planar in (True, False):
+        states, targets, success, lapse = _eight_target_session(planar)
+        chosen = attribute_forms(states, targets, success)
+        with monkeypatch.context() as patch:
+            patch.setattr(fits, "PLANE_PRIOR_NATS", math.inf)
+            forced = attribute_forms(states, targets, success)
+        results[planar] = (chosen, forced, lapse[~success])
+    chosen, forced, _ = results[True]
+    assert chosen == forced  # cosine tuning: the plane kept throughout
+    chosen, forced, lapse = results[False]
+    free, plane = balanced(chosen, lapse), balanced(forced, lapse)
+    for form in ("hindsight", "causal"):
+        assert free[form] >= 0.97 and free[form] >= plane[form] + 0.02, (free, plane)
+
+
 def test_ledoit_wolf_equals_scikit_learns() -> None:
     residuals = np.random.default_rng(0).normal(size=(25, 14)) * np.arange(1, 15)
     np.testing.assert_allclose(

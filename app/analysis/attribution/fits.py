@@ -190,11 +190,12 @@ Chosen on seeds 0-9 (``cortex-center-out`` causal balanced accuracy 0.910 at the
 0.935, 0.943, 0.944 at 3, 6, 15 states)."""
 
 
-def _disengaged_prior(means: np.ndarray, grand: np.ndarray) -> tuple[np.ndarray, float]:
+def _disengaged_prior(means: np.ndarray, grand: np.ndarray, plane: bool) -> tuple[np.ndarray, float]:
     """(prior mean, its weight in states) of the disengaged mean of each row of class means (..., K, d): the
-    targets' centre (``CENTRE_PRIOR_STATES``) with more than ``TUNING_RANK`` + 1 targets, else the states' mean
+    targets' centre (``CENTRE_PRIOR_STATES``) while the class means are on the plane (``plane``: more than
+    ``TUNING_RANK`` + 1 targets and the successes' labels keep it, ``plane_label_scores``), else the states' mean
     ``grand`` (``MEAN_PRIOR_STATES``)."""
-    if means.shape[-2] > TUNING_RANK + 1:
+    if plane and means.shape[-2] > TUNING_RANK + 1:
         return means.mean(axis=-2, dtype=np.float64), CENTRE_PRIOR_STATES
     return grand, MEAN_PRIOR_STATES
 
@@ -252,12 +253,14 @@ def label_scores(log_likelihood: np.ndarray, targets: np.ndarray, success: np.nd
 
 
 def _label_scores(
-    log_likelihood: np.ndarray, targets: np.ndarray, eps: np.ndarray, omega: np.ndarray | float, rho: np.ndarray | float
-) -> np.ndarray:
-    """``label_scores`` with each row's own rates (eps of its outcome, omega, rho: (n,) or scalars)."""
+    log_likelihood: np.ndarray, targets: np.ndarray, eps: np.ndarray, omega: np.ndarray | float,
+    rho: np.ndarray | float, temperatures: np.ndarray = TEMPERATURES,
+) -> np.ndarray:  # fmt: skip
+    """``label_scores`` with each row's own rates (eps of its outcome, omega, rho: (n,) or scalars), at
+    ``temperatures`` (one column each)."""
     k = log_likelihood.shape[1] - 2
     eps, omega, rho = (np.asarray(v, dtype=np.float64)[..., None, None] for v in (eps, omega, rho))
-    scaled = log_likelihood[:, None, :] / TEMPERATURES[None, :, None]
+    scaled = log_likelihood[:, None, :] / temperatures[None, :, None]
     like = np.exp(scaled - scaled.max(axis=2, keepdims=True))  # (n, T, K + 2), a common factor per (n, T)
     own = like[:, :, :k]
     none = rho * like[:, :, k : k + 1] + (1.0 - rho) * like[:, :, k + 1 :]
@@ -265,6 +268,37 @@ def _label_scores(
     per_label += eps * (1.0 - omega) * none
     chosen = per_label[np.arange(len(targets)), :, targets]
     return np.log(chosen) - np.log(per_label.sum(axis=2))
+
+
+PLANE_PRIOR_NATS = math.log(100.0)
+"""The plane's prior log-odds against free class means: the free means replace it once the successes' labels favour
+them by a Bayes factor of 100 (Jeffreys' "decisive"; ``plane_label_scores``)."""
+
+
+def plane_label_scores(
+    x: np.ndarray, means: tuple[np.ndarray, np.ndarray], inflation: np.ndarray, none: np.ndarray,
+    targets: np.ndarray, covariance: Covariance, count_variance: CountVariance, rates: tuple,
+    known: tuple[int, np.ndarray] | None = None,
+) -> np.ndarray:  # fmt: skip
+    """(2,): the successes' label score (``label_scores`` at T = 1: log P(y_t | x_t, s_t), the model's predictive
+    probability of each success's assigned target) with the class means free and on the plane, ``means`` (the
+    two (m, K, d) arrays: the trials before each state, or every other trial: never the state itself, so this is a
+    held-out score) of the successes ``x`` (m, d), their inflation (m, K), the disengaged columns' log-likelihoods
+    ``none`` (m, 2), the same covariance and count variance for both; ``rates``: (eps, omega, rho) per row. The
+    plane is an assumption (more than 3 targets that are directions on a circle, cosine tuning); the fits keep it
+    unless the free means' score is above it by more than ``PLANE_PRIOR_NATS``: the data's say, from the labels the
+    reward vouches for (a prequential Bayes factor in the causal form, over the successes before the block).
+    ``known``: (which of the two, its (m, K) target columns' log-likelihoods) when the caller has them."""
+    out = np.zeros(2)
+    for i, chosen in enumerate(means):
+        if known is not None and known[0] == i:
+            own = known[1]
+        else:
+            residuals, log_scale = count_variance.standardize(x[:, None, :] - chosen, count_variance.of(chosen))
+            own = component_logpdf(covariance, residuals, inflation, DOF)[0] - log_scale
+        joint = np.concatenate([own, none], axis=1)
+        out[i] = float(_label_scores(joint, targets, *rates, temperatures=np.ones(1))[:, 0].sum())
+    return out
 
 
 def _lambda(weighted_maha: float, weight: float, d: int) -> float:
@@ -298,6 +332,8 @@ def hindsight_posteriors(
     x32 = x.astype(np.float32)  # the (n, K, d) arrays in single precision: half the memory traffic
     rates = _rates(post, targets, success)
     rank, covariance, work = 0, None, {}
+    plane: bool | None = None  # the class means on the plane: decided at the second pass (``plane_label_scores``)
+    count_variance, log_likelihood = CountVariance.uniform(d), np.zeros((n, k + 2))  # set by the first pass
     robust = np.ones_like(post)  # the t precisions of each state in each class
     for iteration in range(EM_ITERATIONS):
         learnt = post * robust
@@ -312,8 +348,20 @@ def hindsight_posteriors(
         residuals += (MEAN_PRIOR_STATES * grand).astype(np.float32)
         residuals /= counts.astype(np.float32)[:, :, None]  # the class means
         scale = None if covariance is None else covariance.scale
-        residuals = planar_means(residuals, scale, residuals.mean(axis=0), out=residuals)  # the session's plane
-        prior, weight = _disengaged_prior(residuals, grand)
+        if k > TUNING_RANK + 1 and plane is not False:  # the session's plane, while the successes' labels keep it
+            free = residuals.copy() if plane is None and covariance is not None else None
+            residuals = planar_means(residuals, scale, residuals.mean(axis=0), out=residuals)
+            if free is not None:  # decided once, with the first pass's covariance, variances and disengaged fit
+                rows = np.flatnonzero(success)
+                eps, omega, rho = rates
+                scores = plane_label_scores(
+                    x32[rows], (free[rows], residuals[rows]), inflation[rows], log_likelihood[rows, k:],
+                    targets[rows], covariance, count_variance, (eps[1], omega, rho),
+                )  # fmt: skip
+                plane = bool(scores[1] + PLANE_PRIOR_NATS >= scores[0])
+                if not plane:
+                    residuals[...] = free
+        prior, weight = _disengaged_prior(residuals, grand, plane is not False)
         if iteration in RANK_ITERATIONS:  # the variances' shape (``variance``), refitted with the rank
             count_variance = fit_count_variance(x32, residuals, inflation, weights)
         if work.get("variance") is None or work["variance"].shape != residuals.shape:
@@ -414,6 +462,7 @@ class CausalMixture:
         self.scatter = Scatter.empty(d)
         self.variance_statistics, self.count_variance = np.zeros((5, d)), CountVariance.uniform(d)
         self.label_scores = np.zeros(len(TEMPERATURES))
+        self.plane_scores = np.zeros(2)  # the judged successes' label scores so far: free, planar class means
         self.rank, self.refitted, self.reselect = 0, 0, False
         self.covariance: Covariance | None = None
         self._grow(self.n_targets)
@@ -518,11 +567,17 @@ class CausalMixture:
         post, log_likelihood, log_prior = onehot.copy(), np.zeros((b, k + 2)), np.zeros((b, k + 2))
         if enough.any() and (self.covariance is None or self.n - self.refitted >= self.block_size()):
             self._refit()
-        means, inflation = self._residuals(x, learnt[:, :k], grand)  # on the plane of the trials before the block
+        free, inflation = self._residuals(x, learnt[:, :k], grand)
+        planar, plane = free, False
+        if k > TUNING_RANK + 1:  # the plane of the trials before the block, while the successes' labels keep it
+            scale = None if self.covariance is None else self.covariance.scale
+            planar = planar_means(free, scale, free[0])
+            plane = bool(self.plane_scores[1] + PLANE_PRIOR_NATS >= self.plane_scores[0])
+        means = planar if plane else free
         raw = x[:, None, :] - means
         residuals, log_scale = self.count_variance.standardize(raw, self.count_variance.of(means))
         if enough.any():
-            prior, weight = _disengaged_prior(means, grand)
+            prior, weight = _disengaged_prior(means, grand, plane)
             none_mean = (self.none_sum + weight * prior) / (self.none_weight + weight)
             lam = _lambda(self.none_maha, self.wide_weight, self.d)
             # the disengaged mean's own uncertainty, as a target mean's (1 + 1 / n): its weight so far
@@ -544,6 +599,13 @@ class CausalMixture:
             rate_rows[:] = [rates[0][1], rates[1], rates[2]]  # eps(success): only successes' labels are scored
         if not learn:
             return post, log_likelihood, log_prior, enough, rate_rows
+        scored = np.flatnonzero(success & enough)  # the successes judged: free and planar means, by their labels
+        if k > TUNING_RANK + 1 and scored.size:
+            self.plane_scores += plane_label_scores(
+                x[scored], (free[scored], planar[scored]), inflation[scored], log_likelihood[scored, k:],
+                targets[scored], self.covariance, self.count_variance, tuple(rate_rows[scored].T),
+                known=(int(plane), log_likelihood[scored, :k]),
+            )  # fmt: skip
         if judged.any():  # the t weight (dof + d) / (dof + m) of the baseline column gives back m (inflation 1)
             baseline_maha = (DOF + self.d) / robust[judged, k] - DOF
             self.none_maha += float(learnt[judged, k + 1] @ baseline_maha)
@@ -594,8 +656,7 @@ class CausalMixture:
         means += MEAN_PRIOR_STATES * grand[:, None, :]
         means /= counts[:, :, None]
         squares = power_squared[:, None] * self.squares + lower_squared @ weights**2 + MEAN_PRIOR_STATES**2
-        scale = None if self.covariance is None else self.covariance.scale
-        return planar_means(means, scale, means[0], out=means), 1.0 + squares / counts**2
+        return means, 1.0 + squares / counts**2
 
     def _rates(self) -> Rates:
         return _bounded_rates(self.lapse, self.trials, self.wrong, self.baseline, self.none)

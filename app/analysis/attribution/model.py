@@ -47,7 +47,8 @@ Assumptions: Student t states (10 degrees of freedom) given the class (Poisson c
 rates of a few Hz and up; the heavier tails take gain fluctuations and moving targets); one correlation shared by
 all classes and by the session (shared gain fluctuations are its low-rank part), each class's per-unit variances
 following its means (``variance``); targets move slowly against tau_K; with more than 3 targets, directional
-(cosine) tuning in a plane; lapses in runs (``runs``: the chain on top of these per-trial likelihoods).
+(cosine) tuning in a plane, kept while the successes' labels do not favour free means (``fits.plane_label_scores``);
+lapses in runs (``runs``: the chain on top of these per-trial likelihoods).
 Validation: ``benchmarks/attribution.py`` (docs/attribution.md).
 """
 
