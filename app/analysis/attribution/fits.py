@@ -275,8 +275,14 @@ PLANE_PRIOR_NATS = math.log(100.0)
 them by a Bayes factor of 100 (Jeffreys' "decisive"; ``plane_label_scores``)."""
 
 
+PLANE_SCORE_EVERY = 4
+"""The causal form scores the plane on the judged successes of every 4th block it learns: a quarter of the cost of
+the free means' log-likelihoods (numpy's per-call overhead bounds it, not the rows), the Bayes factor of those
+successes."""
+
+
 def plane_label_scores(
-    x: np.ndarray, means: tuple[np.ndarray, np.ndarray], inflation: np.ndarray, none: np.ndarray,
+    x: np.ndarray, means: tuple[np.ndarray | None, np.ndarray | None], inflation: np.ndarray, none: np.ndarray,
     targets: np.ndarray, covariance: Covariance, count_variance: CountVariance, rates: tuple,
     known: tuple[int, np.ndarray] | None = None,
 ) -> np.ndarray:  # fmt: skip
@@ -294,6 +300,7 @@ def plane_label_scores(
         if known is not None and known[0] == i:
             own = known[1]
         else:
+            assert chosen is not None, "the means of the variant not known"
             residuals, log_scale = count_variance.standardize(x[:, None, :] - chosen, count_variance.of(chosen))
             own = component_logpdf(covariance, residuals, inflation, DOF)[0] - log_scale
         joint = np.concatenate([own, none], axis=1)
@@ -348,19 +355,12 @@ def hindsight_posteriors(
         residuals += (MEAN_PRIOR_STATES * grand).astype(np.float32)
         residuals /= counts.astype(np.float32)[:, :, None]  # the class means
         scale = None if covariance is None else covariance.scale
+        free = None  # the free class means of the pass that decides the plane (the second), its successes' rows
         if k > TUNING_RANK + 1 and plane is not False:  # the session's plane, while the successes' labels keep it
-            free = residuals.copy() if plane is None and covariance is not None else None
-            residuals = planar_means(residuals, scale, residuals.mean(axis=0), out=residuals)
-            if free is not None:  # decided once, with the first pass's covariance, variances and disengaged fit
+            if plane is None and covariance is not None:
                 rows = np.flatnonzero(success)
-                eps, omega, rho = rates
-                scores = plane_label_scores(
-                    x32[rows], (free[rows], residuals[rows]), inflation[rows], log_likelihood[rows, k:],
-                    targets[rows], covariance, count_variance, (eps[1], omega, rho),
-                )  # fmt: skip
-                plane = bool(scores[1] + PLANE_PRIOR_NATS >= scores[0])
-                if not plane:
-                    residuals[...] = free
+                free = residuals[rows]  # a copy (fancy indexing), before the projection in place
+            residuals = planar_means(residuals, scale, residuals.mean(axis=0), out=residuals)
         prior, weight = _disengaged_prior(residuals, grand, plane is not False)
         if iteration in RANK_ITERATIONS:  # the variances' shape (``variance``), refitted with the rank
             count_variance = fit_count_variance(x32, residuals, inflation, weights)
@@ -389,6 +389,15 @@ def hindsight_posteriors(
         log_likelihood[:, :k] -= log_scale
         log_likelihood[:, k:] -= away_scale[:, None]
         log_prior = _log_prior(targets, success, k, rates)
+        if free is not None:  # the plane decided once, at the end of the second pass (its E-step's likelihoods)
+            eps, omega, rho = rates
+            scores = plane_label_scores(
+                x32[rows], (free, None), inflation[rows], log_likelihood[rows, k:], targets[rows], covariance,
+                count_variance, (eps[1], omega, rho), known=(1, log_likelihood[rows, :k]),
+            )  # fmt: skip
+            plane = bool(scores[1] + PLANE_PRIOR_NATS >= scores[0])
+            if not plane:
+                continue  # the next pass takes the free means (its E-step, not this one's, gives the posteriors)
         previous, post = post, _normalize(log_likelihood + log_prior)
         rates = _rates(post, targets, success)
         if iteration >= max(RANK_ITERATIONS) and np.abs(post - previous).max() < EM_TOLERANCE:
@@ -463,6 +472,7 @@ class CausalMixture:
         self.variance_statistics, self.count_variance = np.zeros((5, d)), CountVariance.uniform(d)
         self.label_scores = np.zeros(len(TEMPERATURES))
         self.plane_scores = np.zeros(2)  # the judged successes' label scores so far: free, planar class means
+        self.blocks = 0  # blocks learnt
         self.rank, self.refitted, self.reselect = 0, 0, False
         self.covariance: Covariance | None = None
         self._grow(self.n_targets)
@@ -599,7 +609,9 @@ class CausalMixture:
             rate_rows[:] = [rates[0][1], rates[1], rates[2]]  # eps(success): only successes' labels are scored
         if not learn:
             return post, log_likelihood, log_prior, enough, rate_rows
-        scored = np.flatnonzero(success & enough)  # the successes judged: free and planar means, by their labels
+        # the judged successes of every PLANE_SCORE_EVERY-th block learnt: free and planar means, by their labels
+        self.blocks += 1
+        scored = np.flatnonzero(success & enough) if self.blocks % PLANE_SCORE_EVERY == 0 else np.zeros(0, int)
         if k > TUNING_RANK + 1 and scored.size:
             self.plane_scores += plane_label_scores(
                 x[scored], (free[scored], planar[scored]), inflation[scored], log_likelihood[scored, k:],
