@@ -9,6 +9,8 @@ Modules:
 - ``variance``: the class-dependent count variance (a unit's variance follows its class mean);
 - ``runs``: the lapses' runs, a two-state Markov chain on the label noise (forward-backward in hindsight, the
   forward filter causally) that turns the fits' per-trial likelihoods into p_user;
+- ``scores``: what the fits report per trial (``Posterior``) and the label scores that choose the temperature and
+  the reach plane;
 - ``verdict``: ``TrialAttribution`` and the one undetermined rule;
 - ``inputs``: what the attribution reads of a session, the checks of its inputs, ``SessionAttribution``.
 

@@ -50,6 +50,7 @@ import math
 import numpy as np
 
 from app.analysis.attribution.model import (
+    DOF,
     TUNING_RANK,
     Covariance,
     Scatter,
@@ -58,6 +59,15 @@ from app.analysis.attribution.model import (
     select_rank,
 )
 from app.analysis.attribution.runs import RunsFilter, posterior_evidence, smoothed_lapses
+from app.analysis.attribution.scores import (
+    TEMPERATURES,
+    Posterior,
+    Rates,
+    _label_scores,
+    _normalize,
+    label_scores,
+    plane_label_scores,
+)
 from app.analysis.attribution.variance import CountVariance, fit_count_variance, variance_statistics
 from app.analysis.attribution.verdict import TrialAttribution, verdict
 
@@ -78,9 +88,6 @@ EM_TOLERANCE = 1e-3
 """EM stops once no class posterior moved more than this in a pass (after the rank's re-selection)."""
 RANK_ITERATIONS = (0, 1)
 """The EM passes at which the covariance's rank is (re-)chosen; between them its basis is updated."""
-DOF = 10.0
-"""Degrees of freedom of the Student t emissions (Poisson counts, gain fluctuations and a moving target make far
-states commoner than a Gaussian says)."""
 MEAN_PRIOR_STATES = 0.5
 """Pseudo-states at the session's mean state in every class mean (a class with no state yet has a mean)."""
 LAMBDA_PRIOR = (8.0, 2.0)
@@ -104,47 +111,8 @@ MIN_BLOCK_TRIALS = 1
 LEADING_BLOCK_MAX_TRIALS = 256
 """Causal form: the trials before the first one with enough data are one block, of at most this many (a session
 that never has enough data, e.g. a single target, then costs a bounded amount per trial, live and in batch)."""
-TEMPERATURES = np.array([1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0])
-"""The temperatures p_user may be reported at (log-likelihoods divided by T; the fit itself uses T = 1): the one
-whose predictive log-score of the successes' assigned targets (``label_scores``) is best, over the whole session
-(hindsight) or over the trials before t (causal, prequential)."""
 CAUSAL_BOUND = 0.1
 """Tested bound on |p_user(online) - p_user(batch EM of the trials before t)| (most failures; the verdicts agree)."""
-
-
-class Posterior:
-    """Per trial: the class posterior (n, K + 2; columns K and K + 1: no target, at baseline and elsewhere) and what
-    the verdict reports."""
-
-    def __init__(
-        self,
-        post: np.ndarray,
-        log_likelihood: np.ndarray,
-        log_prior: np.ndarray,
-        targets: np.ndarray,
-        enough: np.ndarray,
-        *,
-        temperature: float | np.ndarray = 1.0,
-    ) -> None:
-        n, k2 = post.shape
-        k = k2 - 2
-        rows = np.arange(n)
-        self.post = post
-        self.log_likelihood, self.log_prior, self.targets = log_likelihood, log_prior, targets
-        self.temperature = np.broadcast_to(np.asarray(temperature, dtype=np.float64), (n,))
-        reported = _normalize(log_likelihood / self.temperature[:, None] + log_prior)
-        self.p_user = 1.0 - reported[rows, targets]
-        others = np.where(np.arange(k)[None, :] == targets[:, None], -np.inf, post[:, :k])
-        self.competitor = others.argmax(axis=1)
-        other = log_likelihood.copy()
-        other[rows, targets] = -np.inf
-        # pointing: the log-likelihood ratio (nats) of its own target against the likeliest other class
-        self.pointing = log_likelihood[rows, targets] - other.max(axis=1)
-        likeliest = log_likelihood.argmax(axis=1)
-        self.evidence = np.where(
-            likeliest == targets, "own_target", np.where(likeliest >= k, "no_target", "other_target")
-        )
-        self.enough = enough
 
 
 def _two_sided(
@@ -206,11 +174,6 @@ def class_time_constant(tau: float, n_targets: int) -> float:
     return tau * max(n_targets, 2) / 2.0
 
 
-Rates = tuple[np.ndarray, float, float]
-"""(eps by outcome [failure, success], omega: the wrong-target share of lapses, rho: the baseline share of the
-disengaged)."""
-
-
 def _rates(post: np.ndarray, targets: np.ndarray, success: np.ndarray) -> Rates:
     """The label-noise rates from the posteriors (M-step with the Beta priors)."""
     k = post.shape[1] - 2
@@ -238,38 +201,6 @@ def _log_prior(targets: np.ndarray, success: np.ndarray, k: int, rates: Rates) -
     return np.log(prior)
 
 
-def _normalize(log_joint: np.ndarray) -> np.ndarray:
-    post = np.exp(log_joint - log_joint.max(axis=1, keepdims=True))
-    return post / post.sum(axis=1, keepdims=True)
-
-
-def label_scores(log_likelihood: np.ndarray, targets: np.ndarray, success: np.ndarray, rates: Rates) -> np.ndarray:
-    """(n, len(TEMPERATURES)): log P_T(y_t | x_t, s_t), the model's predictive probability of each trial's assigned
-    target with the log-likelihoods divided by T: P(y = j | x, s) is prop. to sum_c P(c | y = j, s) p(x | c)^(1/T)
-    (the label-noise prior of the model docstring; targets assigned uniformly). The temperature is chosen by this
-    score of the labels themselves, never by a lapse's ground truth (``TEMPERATURES``)."""
-    eps_by_outcome, omega, rho = rates
-    return _label_scores(log_likelihood, targets, eps_by_outcome[success.astype(np.int64)], omega, rho)
-
-
-def _label_scores(
-    log_likelihood: np.ndarray, targets: np.ndarray, eps: np.ndarray, omega: np.ndarray | float,
-    rho: np.ndarray | float, temperatures: np.ndarray = TEMPERATURES,
-) -> np.ndarray:  # fmt: skip
-    """``label_scores`` with each row's own rates (eps of its outcome, omega, rho: (n,) or scalars), at
-    ``temperatures`` (one column each)."""
-    k = log_likelihood.shape[1] - 2
-    eps, omega, rho = (np.asarray(v, dtype=np.float64)[..., None, None] for v in (eps, omega, rho))
-    scaled = log_likelihood[:, None, :] / temperatures[None, :, None]
-    like = np.exp(scaled - scaled.max(axis=2, keepdims=True))  # (n, T, K + 2), a common factor per (n, T)
-    own = like[:, :, :k]
-    none = rho * like[:, :, k : k + 1] + (1.0 - rho) * like[:, :, k + 1 :]
-    per_label = (1.0 - eps) * own + eps * omega / max(k - 1, 1) * (own.sum(axis=2, keepdims=True) - own)
-    per_label += eps * (1.0 - omega) * none
-    chosen = per_label[np.arange(len(targets)), :, targets]
-    return np.log(chosen) - np.log(per_label.sum(axis=2))
-
-
 PLANE_PRIOR_NATS = math.log(100.0)
 """The plane's prior log-odds against free class means: the free means replace it once the successes' labels favour
 them by a Bayes factor of 100 (Jeffreys' "decisive"; ``plane_label_scores``)."""
@@ -279,33 +210,6 @@ PLANE_SCORE_EVERY = 4
 """The causal form scores the plane on the judged successes of every 4th block it learns: a quarter of the cost of
 the free means' log-likelihoods (numpy's per-call overhead bounds it, not the rows), the Bayes factor of those
 successes."""
-
-
-def plane_label_scores(
-    x: np.ndarray, means: tuple[np.ndarray | None, np.ndarray | None], inflation: np.ndarray, none: np.ndarray,
-    targets: np.ndarray, covariance: Covariance, count_variance: CountVariance, rates: tuple,
-    known: tuple[int, np.ndarray] | None = None,
-) -> np.ndarray:  # fmt: skip
-    """(2,): the successes' label score (``label_scores`` at T = 1: log P(y_t | x_t, s_t), the model's predictive
-    probability of each success's assigned target) with the class means free and on the plane, ``means`` (the
-    two (m, K, d) arrays: the trials before each state, or every other trial: never the state itself, so this is a
-    held-out score) of the successes ``x`` (m, d), their inflation (m, K), the disengaged columns' log-likelihoods
-    ``none`` (m, 2), the same covariance and count variance for both; ``rates``: (eps, omega, rho) per row. The
-    plane is an assumption (more than 3 targets that are directions on a circle, cosine tuning); the fits keep it
-    unless the free means' score is above it by more than ``PLANE_PRIOR_NATS``: the data's say, from the labels the
-    reward vouches for (a prequential Bayes factor in the causal form, over the successes before the block).
-    ``known``: (which of the two, its (m, K) target columns' log-likelihoods) when the caller has them."""
-    out = np.zeros(2)
-    for i, chosen in enumerate(means):
-        if known is not None and known[0] == i:
-            own = known[1]
-        else:
-            assert chosen is not None, "the means of the variant not known"
-            residuals, log_scale = count_variance.standardize(x[:, None, :] - chosen, count_variance.of(chosen))
-            own = component_logpdf(covariance, residuals, inflation, DOF)[0] - log_scale
-        joint = np.concatenate([own, none], axis=1)
-        out[i] = float(_label_scores(joint, targets, *rates, temperatures=np.ones(1))[:, 0].sum())
-    return out
 
 
 def _lambda(weighted_maha: float, weight: float, d: int) -> float:
@@ -376,32 +280,67 @@ def hindsight_posteriors(
             rank = select_rank(scatter)
         warm = None if covariance is None or iteration in RANK_ITERATIONS else covariance.basis
         covariance = scatter.fit(rank, start=warm)
-        r0, wide = learnt[:, k:].sum(axis=1), learnt[:, k + 1]
-        none_mean = ((r0 @ x) - r0[:, None] * x + weight * prior) / (r0.sum() - r0 + weight)[:, None]
-        away, away_scale = count_variance.standardize(x - none_mean, count_variance.of(none_mean))
-        lam = _lambda(float(wide @ covariance.mahalanobis(away)), float(wide.sum()), d)
         log_likelihood = np.empty((n, k + 2))
         log_likelihood[:, :k], robust[:, :k] = component_logpdf(covariance, residuals, inflation, DOF)
-        none_inflation = 1.0 + 1.0 / (r0.sum() - r0 + weight)  # its mean's uncertainty, as a target's
-        log_likelihood[:, k:], robust[:, k:] = component_logpdf(
-            covariance, away[:, None, :], none_inflation[:, None] * np.array([[1.0, lam]]), DOF
-        )
         log_likelihood[:, :k] -= log_scale
-        log_likelihood[:, k:] -= away_scale[:, None]
+        log_likelihood[:, k:], robust[:, k:] = _disengaged_columns(
+            x, learnt[:, k:], (prior, weight), covariance, count_variance
+        )
         log_prior = _log_prior(targets, success, k, rates)
         if free is not None:  # the plane decided once, at the end of the second pass (its E-step's likelihoods)
-            eps, omega, rho = rates
-            scores = plane_label_scores(
-                x32[rows], (free, None), inflation[rows], log_likelihood[rows, k:], targets[rows], covariance,
-                count_variance, (eps[1], omega, rho), known=(1, log_likelihood[rows, :k]),
-            )  # fmt: skip
-            plane = bool(scores[1] + PLANE_PRIOR_NATS >= scores[0])
+            plane = _keeps_plane(x32[rows], free, inflation[rows], log_likelihood[rows], targets[rows], covariance,
+                                 count_variance, rates)  # fmt: skip
             if not plane:
                 continue  # the next pass takes the free means (its E-step, not this one's, gives the posteriors)
         previous, post = post, _normalize(log_likelihood + log_prior)
         rates = _rates(post, targets, success)
         if iteration >= max(RANK_ITERATIONS) and np.abs(post - previous).max() < EM_TOLERANCE:
             break
+    return _hindsight_posterior(post, log_likelihood, log_prior, targets, success, rates, min_states)
+
+
+def _disengaged_columns(
+    x: np.ndarray, learnt: np.ndarray, prior: tuple[np.ndarray, float], covariance: Covariance,
+    count_variance: CountVariance,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(log-likelihood, t precision) (n, 2) of each state in the two disengaged classes (at baseline, elsewhere:
+    lam times as wide), about the disengaged mean of every other state (``learnt`` (n, 2): the states' weights in
+    them; ``prior``: the mean's prior and its weight in states), with its own predictive inflation."""
+    mean, weight = prior
+    r0, wide = learnt.sum(axis=1), learnt[:, 1]
+    none_mean = ((r0 @ x) - r0[:, None] * x + weight * mean) / (r0.sum() - r0 + weight)[:, None]
+    away, away_scale = count_variance.standardize(x - none_mean, count_variance.of(none_mean))
+    lam = _lambda(float(wide @ covariance.mahalanobis(away)), float(wide.sum()), x.shape[1])
+    none_inflation = 1.0 + 1.0 / (r0.sum() - r0 + weight)  # its mean's uncertainty, as a target's
+    log_likelihood, robust = component_logpdf(
+        covariance, away[:, None, :], none_inflation[:, None] * np.array([[1.0, lam]]), DOF
+    )
+    return log_likelihood - away_scale[:, None], robust
+
+
+def _keeps_plane(
+    states: np.ndarray, free: np.ndarray, inflation: np.ndarray, log_likelihood: np.ndarray, targets: np.ndarray,
+    covariance: Covariance, count_variance: CountVariance, rates: Rates,
+) -> bool:  # fmt: skip
+    """Whether the successes ``states`` keep the plane (``plane_label_scores`` with the planar means' target columns
+    of ``log_likelihood`` (m, K + 2) known, the free means ``free`` (m, K, d) scored): unless the free means' label
+    score beats the plane's by more than ``PLANE_PRIOR_NATS``."""
+    k = free.shape[1]
+    eps, omega, rho = rates
+    scores = plane_label_scores(
+        states, (free, None), inflation, log_likelihood[:, k:], targets, covariance, count_variance,
+        (eps[1], omega, rho), known=(1, log_likelihood[:, :k]),
+    )  # fmt: skip
+    return bool(scores[1] + PLANE_PRIOR_NATS >= scores[0])
+
+
+def _hindsight_posterior(
+    post: np.ndarray, log_likelihood: np.ndarray, log_prior: np.ndarray, targets: np.ndarray, success: np.ndarray,
+    rates: Rates, min_states: int,
+) -> Posterior:  # fmt: skip
+    """The EM's last posteriors, reported at the temperature whose label score of the judgeable successes over the
+    whole session is best (``label_scores``)."""
+    k = post.shape[1] - 2
     labels = np.bincount(targets, minlength=k)
     enough = (labels[targets] - 1 >= min_states) & ((labels >= min_states).sum() - (labels[targets] >= min_states) >= 1)
     scored = enough & success  # the labels the reward vouches for

@@ -61,8 +61,11 @@ import numpy as np
 
 from app.analysis.attribution.inputs import DENSE_MAX_UNITS
 
-__all__ = ["TUNING_RANK", "Covariance", "Scatter", "component_logpdf", "planar_means", "select_rank"]
+__all__ = ["DOF", "TUNING_RANK", "Covariance", "Scatter", "component_logpdf", "planar_means", "select_rank"]
 
+DOF = 10.0
+"""Degrees of freedom of the Student t emissions (Poisson counts, gain fluctuations and a moving target make far
+states commoner than a Gaussian says)."""
 _LOG_2PI = math.log(2.0 * math.pi)
 _VARIANCE_FLOOR = 1e-6
 """Per-unit variance floor, relative to the mean variance (a silent unit has none)."""
