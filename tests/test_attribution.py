@@ -232,6 +232,11 @@ def test_a_live_sessions_hindsight_starts_from_its_own_causal_pass(monkeypatch: 
     assert got == expected and len(got) > 50 and not passes
     shorter = dataclasses.replace(session, trials=session.trials[:-10])
     assert live.session_attribution(shorter).hindsight == attribute_session(shorter).hindsight and passes
+    flipped = next(i for i, r in enumerate(session.trials) if r.success)  # the same targets, one outcome other
+    other = [dataclasses.replace(r, success=False) if i == flipped else r for i, r in enumerate(session.trials)]
+    changed = dataclasses.replace(session, trials=other)
+    passes.clear()
+    assert live.session_attribution(changed).hindsight == attribute_session(changed).hindsight and passes
 
 
 def _eight_target_session(planar: bool, seed: int = 0) -> tuple[np.ndarray, ...]:

@@ -716,6 +716,7 @@ class CausalMixtureAttributor:
         self._waiting: list[bool] = []  # per state not yet through the runs filter: whether it failed
         self.tau, self.min_states = tau, min_states
         self._targets: list[int] = []
+        self._failed: list[bool] = []  # the states observed: their targets and outcomes, in order
         self._judged: dict[int, np.ndarray] = {}  # per judged failure (state index): its causal posterior row
         self.n_states = 0
         """States observed so far."""
@@ -739,6 +740,7 @@ class CausalMixtureAttributor:
             p_user = self._runs.observe(0.0 if result is None else float(posterior_evidence(result)[0]), failed)
         del self._waiting[: len(resolved)]
         self._targets.append(int(target))
+        self._failed.append(not success)
         if success:
             return None
         result = resolved[-1]  # a failure always resolves itself, last
@@ -746,15 +748,17 @@ class CausalMixtureAttributor:
             self._judged[before] = result.post[0]
         return causal_verdict(result, number, int(target), before, p_user)
 
-    def hindsight(self, states: np.ndarray, targets: np.ndarray, success: np.ndarray, numbers: np.ndarray) -> list:
+    def hindsight(
+        self, states: np.ndarray, targets: np.ndarray, success: np.ndarray, numbers: np.ndarray
+    ) -> list[TrialAttribution]:
         """The hindsight verdicts of a session (checked arrays, ``mixture_forms``); when it is the session observed
         (the same targets and outcomes, in order), its EM starts from the causal posteriors its failures were judged
         with (the causal pass ``mixture_forms`` would repeat otherwise: the same rows, bit for bit)."""
         k, start = int(targets.max()) + 1, None
         failed = np.zeros(len(targets), dtype=bool)
-        if len(targets) == self.n_states and np.array_equal(targets, self._targets):
+        if np.array_equal(targets, self._targets) and np.array_equal(~success, self._failed):
             failed[list(self._judged)] = True
-        if failed.any() and not (failed & success).any() and all(row.size == k + 2 for row in self._judged.values()):
+        if failed.any() and all(row.size == k + 2 for row in self._judged.values()):
             post = np.zeros((len(targets), k + 2))
             post[failed] = np.array([self._judged[i] for i in np.flatnonzero(failed)]).reshape(-1, k + 2)
             zeros = np.zeros_like(post)
