@@ -20,6 +20,7 @@ from app.analysis.attribution import (
     causal_attributor,
     session_arrays,
 )
+from app.analysis.attribution.scores import Posterior
 from app.analysis.attribution.verdict import DECODER, USER
 from app.analysis.separability import (
     ledoit_wolf_covariance,
@@ -217,7 +218,7 @@ def test_a_live_sessions_hindsight_starts_from_its_own_causal_pass(monkeypatch: 
     """At the end of a run the hindsight EM starts from the causal posteriors the run judged its failures with
     (``LiveAttribution.session_attribution``): the hindsight verdicts are ``attribute_session``'s bit for bit, and no
     second causal pass is made; a session other than the one observed gets a causal pass of its own."""
-    from app.analysis.attribution import fits
+    from app.analysis.attribution import fits, forms
     from app.experiment.live_attribution import LiveAttribution
 
     session = run_session(SCENARIOS["cortex-center-out"], seed=1)
@@ -227,7 +228,8 @@ def test_a_live_sessions_hindsight_starts_from_its_own_causal_pass(monkeypatch: 
         live.observe(record)
     passes = []
     original = fits.causal_posteriors
-    monkeypatch.setattr(fits, "causal_posteriors", lambda *a, **k: passes.append(1) or original(*a, **k))
+    for module in (fits, forms):  # wherever a causal pass may be asked for
+        monkeypatch.setattr(module, "causal_posteriors", lambda *a, **k: passes.append(1) or original(*a, **k))
     got = live.session_attribution(session).hindsight
     assert got == expected and len(got) > 50 and not passes
     shorter = dataclasses.replace(session, trials=session.trials[:-10])
@@ -514,6 +516,14 @@ def test_every_ranks_held_out_score_is_the_dense_fits() -> None:
             assert value == pytest.approx(expected, rel=1e-9)
 
 
+def observed_one_by_one(live, states, targets, success) -> Posterior:
+    """Every state's posterior from ``CausalMixture.observe``, one trial at a time (a waiting success's with a later
+    call, the last ones by ``waiting``), as one ``Posterior`` in trial order."""
+    parts = [live.observe(states[i], int(targets[i]), bool(success[i])) for i in range(len(states))]
+    parts.append(live.waiting())
+    return Posterior.concatenate([part for part in parts if part is not None])
+
+
 def simulated_session(n: int = 400, d: int = 10, *, seed: int = 0):
     """A session drawn from the mixture itself: two targets, 15% lapses (half toward the other target, half toward
     a third mean), a lapse fails, an engaged trial fails 20% of the time. (states, targets, success, lapse)."""
@@ -562,11 +572,10 @@ def test_the_causal_mixture_is_a_fit_of_the_trials_before_t_within_its_bound() -
     differences, agree = [], []
     for i in range(len(states)):
         resolved = live.observe(states[i], int(targets[i]), bool(success[i]))
-        if success[i] or resolved[-1] is None:  # a failure is resolved at once, last
+        if success[i] or not resolved.enough[-1]:  # a failure is resolved at once, last
             continue
-        online = resolved[-1]
         batch = hindsight_posteriors(states[: i + 1], targets[: i + 1], success[: i + 1], tau=30.0, min_states=3)
-        p_online, p_batch = 1.0 - online.post[0, targets[i]], 1.0 - batch.post[i, targets[i]]
+        p_online, p_batch = 1.0 - resolved.post[-1, targets[i]], 1.0 - batch.post[i, targets[i]]
         differences.append(abs(p_online - p_batch))
         agree.append((p_online > 0.5) == (p_batch > 0.5))
     assert len(differences) > 20
@@ -658,26 +667,40 @@ def test_a_warm_started_covariance_update_is_the_eigendecomposition() -> None:
     np.testing.assert_allclose(warm.mahalanobis(points), fresh.mahalanobis(points), rtol=1e-4)
 
 
-def test_the_causal_pass_in_blocks_is_the_trial_by_trial_fit() -> None:
+def test_the_causal_pass_in_blocks_is_the_trial_by_trial_fit(monkeypatch: pytest.MonkeyPatch) -> None:
     """``causal_posteriors`` takes the states in blocks (the covariance and rates of the trials before the block);
     ``CausalMixture.observe``, one trial at a time, judges its pending block the same way: the same posterior of
     every state, bit for bit, and the same temperature."""
+    from app.analysis.attribution import fits
     from app.analysis.attribution.fits import CausalMixture, causal_posteriors
+    from app.analysis.attribution.model import planar_means
 
     states, targets, success, _ = simulated_session(600, seed=6)
     blocks = causal_posteriors(states, targets, success, tau=30.0, min_states=3, n_targets=2)
     live = CausalMixture(tau=30.0, min_states=3, n_targets=2)
-    single = []  # one posterior per state: ``observe`` hands them out in order, a waiting success with a later call
-    for i in range(len(states)):
-        single += live.observe(states[i], int(targets[i]), bool(success[i]))
-    single += live.waiting()
-    judged = [i for i in range(len(states)) if single[i] is not None]
-    assert len(single) == len(states) and len(judged) > 500
-    assert [bool(blocks.enough[i]) for i in range(len(states))] == [single[i] is not None for i in range(len(states))]
-    np.testing.assert_array_equal(np.concatenate([single[i].post for i in judged]), blocks.post[judged])
-    np.testing.assert_array_equal([single[i].p_user[0] for i in judged], blocks.p_user[judged])
-    np.testing.assert_array_equal([single[i].temperature[0] for i in judged], blocks.temperature[judged])
+    single = observed_one_by_one(live, states, targets, success)
+    judged = np.flatnonzero(single.enough)
+    assert len(single.enough) == len(states) and len(judged) > 500
+    np.testing.assert_array_equal(single.enough, blocks.enough)
+    np.testing.assert_array_equal(single.post[judged], blocks.post[judged])
+    np.testing.assert_array_equal(single.p_user[judged], blocks.p_user[judged])
+    np.testing.assert_array_equal(single.temperature[judged], blocks.temperature[judged])
     assert live.block_size() > 1  # the blocks were longer than one trial: the pending block was judged unlearnt
+
+    # 8 targets: the class means on the plane, its projection kept for the block's re-judgings (the batch pass
+    # here computes it afresh at every call), 30 units
+    def fresh_plane(means, scale, plane, *, out=None, projection=None):
+        return planar_means(means, scale, plane, out=out)
+
+    for planar in (True, False):
+        states8, targets8, success8, _ = _eight_target_session(planar, seed=3)
+        with monkeypatch.context() as patch:
+            patch.setattr(fits, "planar_means", fresh_plane)
+            blocks8 = causal_posteriors(states8, targets8, success8, tau=30.0, min_states=3, n_targets=8)
+        single8 = observed_one_by_one(CausalMixture(tau=30.0, min_states=3, n_targets=8), states8, targets8, success8)
+        np.testing.assert_array_equal(single8.enough, blocks8.enough)
+        np.testing.assert_array_equal(single8.post, blocks8.post)
+        np.testing.assert_array_equal(single8.temperature, blocks8.temperature)
     # the trials before the first judged one form one block: exactly the blocks of one there
     first = judged[0]
     assert blocks.enough[first] and not blocks.enough[:first].any() and first > 1
@@ -691,7 +714,8 @@ def test_the_causal_pass_in_blocks_is_the_trial_by_trial_fit() -> None:
     # live, the leading block stays pending (nothing learnt) until the first judgeable trial, then is learnt whole
     leading = CausalMixture(tau=30.0, min_states=3, n_targets=2)
     for i in range(first):
-        assert all(result is None for result in leading.observe(states[i], int(targets[i]), bool(success[i])))
+        resolved = leading.observe(states[i], int(targets[i]), bool(success[i]))
+        assert resolved is None or not resolved.enough.any()
     assert leading.n == 0 and not leading.label_scores.any()
     assert merged.block_size() == 1  # so the first judged trial is then a block of its own, learnt at once
     merged.observe_block(states[first : first + 1], targets[first : first + 1], success[first : first + 1])
@@ -751,16 +775,17 @@ def test_a_long_leading_block_is_capped_live_and_in_batch_alike() -> None:
     blocks = causal_posteriors(states, targets, success, tau=30.0, min_states=3, n_targets=2)
     live = CausalMixture(tau=30.0, min_states=3, n_targets=2)
     longest = 0
-    single = []
+    parts = []
     for i in range(len(states)):
-        single += live.observe(states[i], int(targets[i]), bool(success[i]))
+        parts.append(live.observe(states[i], int(targets[i]), bool(success[i])))
         longest = max(longest, len(live._pending))
-    single += live.waiting()
-    assert longest <= LEADING_BLOCK_MAX_TRIALS and len(single) == len(states)
-    judged = [i for i in range(len(states)) if single[i] is not None]
-    assert judged and [bool(blocks.enough[i]) for i in range(len(states))] == [r is not None for r in single]
-    np.testing.assert_array_equal([single[i].p_user[0] for i in judged], blocks.p_user[judged])
-    np.testing.assert_array_equal([single[i].temperature[0] for i in judged], blocks.temperature[judged])
+    parts.append(live.waiting())
+    single = Posterior.concatenate([part for part in parts if part is not None])
+    assert longest <= LEADING_BLOCK_MAX_TRIALS and len(single.enough) == len(states)
+    judged = np.flatnonzero(single.enough)
+    assert judged.size and (single.enough == blocks.enough).all()
+    np.testing.assert_array_equal(single.p_user[judged], blocks.p_user[judged])
+    np.testing.assert_array_equal(single.temperature[judged], blocks.temperature[judged])
 
 
 def test_the_folds_added_at_once_are_the_folds_added_one_by_one() -> None:

@@ -26,7 +26,7 @@ from __future__ import annotations
 from typing import Any
 
 # Re-exported (``import X as X``) besides the entry points below: the names every consumer of the package reads.
-from app.analysis.attribution.fits import CausalMixtureAttributor, mixture_forms
+from app.analysis.attribution.forms import CausalMixtureAttributor, mixture_forms
 from app.analysis.attribution.inputs import (
     TIME_CONSTANT_TRIALS,
     Session,

@@ -56,9 +56,9 @@ from app.analysis.attribution.model import (
     Scatter,
     component_logpdf,
     planar_means,
+    plane_projection,
     select_rank,
 )
-from app.analysis.attribution.runs import RunsFilter, posterior_evidence, smoothed_lapses
 from app.analysis.attribution.scores import (
     TEMPERATURES,
     Posterior,
@@ -69,17 +69,14 @@ from app.analysis.attribution.scores import (
     plane_label_scores,
 )
 from app.analysis.attribution.variance import CountVariance, fit_count_variance, variance_statistics
-from app.analysis.attribution.verdict import TrialAttribution, verdict
 
 __all__ = [
     "CAUSAL_BOUND",
     "EM_ITERATIONS",
     "CausalMixture",
-    "CausalMixtureAttributor",
     "Posterior",
     "causal_posteriors",
     "hindsight_posteriors",
-    "mixture_forms",
 ]
 
 EM_ITERATIONS = 8
@@ -334,6 +331,10 @@ def _keeps_plane(
     return bool(scores[1] + PLANE_PRIOR_NATS >= scores[0])
 
 
+LABEL_SCORE_CHUNK_ROWS = 4096
+"""The hindsight's label scores are summed over at most this many rows at a time (bounded temporaries)."""
+
+
 def _hindsight_posterior(
     post: np.ndarray, log_likelihood: np.ndarray, log_prior: np.ndarray, targets: np.ndarray, success: np.ndarray,
     rates: Rates, min_states: int,
@@ -343,8 +344,11 @@ def _hindsight_posterior(
     k = post.shape[1] - 2
     labels = np.bincount(targets, minlength=k)
     enough = (labels[targets] - 1 >= min_states) & ((labels >= min_states).sum() - (labels[targets] >= min_states) >= 1)
-    scored = enough & success  # the labels the reward vouches for
-    scores = label_scores(log_likelihood[scored], targets[scored], success[scored], rates).sum(axis=0)
+    scored = np.flatnonzero(enough & success)  # the labels the reward vouches for
+    scores = sum(  # in chunks of rows: the (rows, temperatures, K + 2) temporaries stay a few MB in a long session
+        label_scores(log_likelihood[rows], targets[rows], success[rows], rates).sum(axis=0)
+        for rows in np.array_split(scored, max(1, -(-len(scored) // LABEL_SCORE_CHUNK_ROWS)))
+    )
     return Posterior(post, log_likelihood, log_prior, targets, enough, temperature=TEMPERATURES[scores.argmax()])
 
 
@@ -395,7 +399,9 @@ class CausalMixture:
         self.n = 0
         self.d: int | None = None
         self._lowers: dict[int, tuple[np.ndarray, ...]] = {}
-        self._pending: list[tuple[np.ndarray, int, bool]] = []  # ``observe``'s block so far, not learnt yet
+        self._pending: list[tuple[np.ndarray, int, bool, bool]] = []  # ``observe``'s block so far, not learnt yet:
+        # (state, target, success, judgeable)
+        self._seen: list[int] = []  # per target: the states before the next one, learnt and pending
         self._resolved = 0  # the pending states whose posteriors ``observe`` has handed out
 
     def _start(self, d: int) -> None:
@@ -412,7 +418,8 @@ class CausalMixture:
         self.label_scores = np.zeros(len(TEMPERATURES))
         self.plane_scores = np.zeros(2)  # the judged successes' label scores so far: free, planar class means
         self.blocks = 0  # blocks learnt
-        self.rank, self.refitted, self.reselect = 0, 0, False
+        self.rank, self.refitted, self.reselect, self.refits = 0, 0, False, 0
+        self._plane: tuple[tuple[int, int], tuple[np.ndarray, np.ndarray]] | None = None  # the block's plane
         self.covariance: Covariance | None = None
         self._grow(self.n_targets)
 
@@ -428,56 +435,68 @@ class CausalMixture:
         """Trials until the covariance's next refit: ``REFIT_SHARE`` of the scatter's memory, min(n, 300)."""
         return max(MIN_BLOCK_TRIALS, int(REFIT_SHARE * min(self.n, COVARIANCE_TIME_CONSTANT_TRIALS)))
 
-    def observe(self, x: np.ndarray, target: int, success: bool) -> list[Posterior | None]:
-        """The posteriors (None: the model cannot judge it yet) of the states this call resolves, in order, each from
-        the trials before it, as ``causal_posteriors`` gives them: the state joins the pending block; a failure (or a
-        state that fills the block) has the pending states judged with the block so far, learnt once the block is
-        as long as ``block_size`` (a row of ``observe_block`` depends only on the rows before it, so each state's
-        posterior is the one the whole block gives it). A success that leaves the block short waits (nothing is
-        computed: no verdict needs it before the next failure), and is resolved with the next call that judges.
-        The leading block (nothing learnt yet) grows until the first state with enough data, which starts the next
-        block, or to ``LEADING_BLOCK_MAX_TRIALS``."""
-        resolved = []
-        leading = self.n == 0 and len(self._pending) >= self.block_size()
-        if leading and (
-            len(self._pending) >= LEADING_BLOCK_MAX_TRIALS
-            or self._judgeable(np.array([*(t for _, t, _ in self._pending), int(target)]))[-1]
+    def observe(self, x: np.ndarray, target: int, success: bool) -> Posterior | None:
+        """The posterior of each state this call resolves (None: none), in order, each from the trials before it, as
+        ``causal_posteriors`` gives them (a row's ``enough`` False: the model cannot judge it yet): the state joins
+        the pending block; a failure (or a state that fills the block) has the pending states judged with the block
+        so far, learnt once the block is as long as ``block_size`` (a row of ``observe_block`` depends only on the
+        rows before it, so each state's posterior is the one the whole block gives it). A success that leaves the
+        block short waits (nothing is computed: no verdict needs it before the next failure), and is resolved with
+        the next call that judges. The leading block (nothing learnt yet) grows until the first state with enough
+        data, which starts the next block, or to ``LEADING_BLOCK_MAX_TRIALS``."""
+        leading, enough = None, self._judgeable_next(int(target))
+        if (
+            self.n == 0
+            and len(self._pending) >= self.block_size()
+            and (len(self._pending) >= LEADING_BLOCK_MAX_TRIALS or enough)
         ):
-            resolved = self._resolve(learn=True)  # the trials before the first judgeable one (at most the cap)
-        self._pending.append((np.asarray(x, dtype=np.float64), int(target), bool(success)))
+            leading = self._resolve(learn=True)  # the trials before the first judgeable one (at most the cap)
+        self._pending.append((np.asarray(x, dtype=np.float64), int(target), bool(success), enough))
         full = len(self._pending) >= self.block_size()
         if full and self.n == 0:  # the leading block ends only once a state in it can be judged
-            full = bool(self._judgeable(np.array([t for _, t, _ in self._pending])).any())
+            full = any(judgeable for *_, judgeable in self._pending)
         if success and not full:
-            return resolved
-        return resolved + self._resolve(learn=full)
+            return leading
+        resolved = self._resolve(learn=full)
+        return resolved if leading is None else Posterior.concatenate([leading, resolved])
 
-    def waiting(self) -> list[Posterior | None]:
+    def waiting(self) -> Posterior | None:
         """The posteriors of the successes still waiting (``observe``), judged with the pending block, which stays
-        unlearnt: with every ``observe`` call's, one per state observed."""
-        return self._resolve(learn=False) if self._resolved < len(self._pending) else []
+        unlearnt: with every ``observe`` call's, one row per state observed (None: none waits)."""
+        return self._resolve(learn=False) if self._resolved < len(self._pending) else None
 
-    def _resolve(self, *, learn: bool) -> list[Posterior | None]:
-        """The posteriors of the pending states not handed out yet (None: too little data), judged with the whole
-        pending block (``_judge_pending``; learnt when ``learn``)."""
-        first, targets = self._resolved, np.array([t for _, t, _ in self._pending])
+    def _resolve(self, *, learn: bool) -> Posterior:
+        """The posteriors of the pending states not handed out yet, judged with the whole pending block
+        (``_judge_pending``; learnt when ``learn``): one ``Posterior`` of those rows."""
+        first, targets = self._resolved, np.array([t for _, t, _, _ in self._pending])
         post, log_likelihood, log_prior, enough, temperature = self._judge_pending(learn=learn)
         self._resolved = 0 if learn else len(targets)
-        return [
-            Posterior(post[i : i + 1], log_likelihood[i : i + 1], log_prior[i : i + 1], targets[i : i + 1],
-                      enough[i : i + 1], temperature=temperature[i : i + 1]) if enough[i] else None
-            for i in range(first, len(targets))
-        ]  # fmt: skip
+        rows = slice(first, None)
+        return Posterior(post[rows], log_likelihood[rows], log_prior[rows], targets[rows], enough[rows],
+                         temperature=temperature[rows])  # fmt: skip
 
     def _judge_pending(self, *, learn: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(posterior, log-likelihood, log prior, enough, temperature) of each pending state (``observe_block`` and
         ``temperatures``); learnt and emptied when ``learn``, otherwise nothing of the model changes."""
-        states, targets, outcomes = (np.array(column) for column in zip(*self._pending, strict=True))
-        post, log_likelihood, log_prior, enough, rate_rows = self.observe_block(states, targets, outcomes, learn=learn)
+        states, targets, outcomes, judgeable = (np.array(column) for column in zip(*self._pending, strict=True))
+        post, log_likelihood, log_prior, enough, rate_rows = self.observe_block(
+            states, targets, outcomes, learn=learn, enough=judgeable
+        )
         temperature = self.temperatures(log_likelihood, targets, outcomes, enough, rate_rows, learn=learn)
         if learn:
             self._pending = []
         return post, log_likelihood, log_prior, enough, temperature
+
+    def _judgeable_next(self, target: int) -> bool:
+        """``_judgeable`` of a state about to join the pending block, from the label counts of every state before it
+        (learnt and pending; kept up to date state by state: no array work per trial)."""
+        if not self._pending:  # the counts restart from the learnt labels
+            self._seen = [] if self.d is None else [int(c) for c in self.labels]
+        seen, m = self._seen, self.min_states
+        seen.extend([0] * (max(target + 1, self.n_targets) - len(seen)))
+        judgeable = self.n + len(self._pending) > 0 and seen[target] >= m and sum(c >= m for c in seen) >= 2
+        seen[target] += 1
+        return judgeable
 
     def _judgeable(self, targets: np.ndarray) -> np.ndarray:
         """Per state of a block that follows the trials learnt so far: whether the trials before it hold
@@ -520,7 +539,9 @@ class CausalMixture:
         planar, plane = free, False
         if k > TUNING_RANK + 1:  # the plane of the trials before the block, while the successes' labels keep it
             scale = None if self.covariance is None else self.covariance.scale
-            planar = planar_means(free, scale, free[0])
+            if self._plane is None or self._plane[0] != (self.n, self.refits):  # once per block and refit
+                self._plane = ((self.n, self.refits), plane_projection(free[0], scale, free.dtype))
+            planar = planar_means(free, scale, free[0], projection=self._plane[1])
             plane = bool(self.plane_scores[1] + PLANE_PRIOR_NATS >= self.plane_scores[0])
         means = planar if plane else free
         raw = x[:, None, :] - means
@@ -646,7 +667,7 @@ class CausalMixture:
         else:  # no residual yet: unit variances
             self.covariance = Covariance(np.ones(self.d), np.zeros((self.d, 0)), np.zeros(0), 1.0, 0.0)
         self.count_variance = CountVariance.fit(self.variance_statistics)
-        self.refitted = self.n
+        self.refitted, self.refits = self.n, self.refits + 1
 
     def _learn(
         self, x: np.ndarray, targets: np.ndarray, success: np.ndarray, post: np.ndarray, learnt: np.ndarray
@@ -675,126 +696,3 @@ class CausalMixture:
         due = [m for m in range(first + 1, self.n + 1) if m >= 16 and (m & (m - 1) == 0 or m % 256 == 0)]
         if due:
             self.reselect = True  # a rank re-selection is due at the next refit
-
-
-def _verdict_of(
-    posterior: Posterior, row: int, trial: int, target: int, form: str, n_refs: int, p_user: float
-) -> TrialAttribution:
-    """The verdict of a trial the model judged: ``p_user`` its posterior with the runs (``runs``), the rest from
-    the mixture's ``posterior``."""
-    return verdict(
-        trial,
-        target,
-        form,
-        p_user,
-        enough_data=bool(posterior.enough[row]),
-        evidence=str(posterior.evidence[row]),
-        pointing=float(posterior.pointing[row]),
-        competitor=int(posterior.competitor[row]),
-        n_references=n_refs,
-    )
-
-
-def causal_verdict(
-    result: Posterior | None, trial: int, target: int, n_refs: int, p_user: float = 0.5
-) -> TrialAttribution:
-    """The causal verdict of ``CausalMixture.observe``'s result (None: too few states), ``p_user`` the runs'
-    filtered posterior (``runs.RunsFilter``)."""
-    if result is None:
-        return verdict(trial, target, "causal", 0.5, enough_data=False, n_references=n_refs)
-    return _verdict_of(result, 0, trial, target, "causal", n_refs, p_user)
-
-
-class CausalMixtureAttributor:
-    """The mixture's causal form, live: fed one trial at a time (``CausalMixture.observe``), the verdict on a failed
-    trial from the trials before it (``causal_verdict``), the one ``mixture_forms`` gives it in the causal form
-    when ``n_targets`` is the session's number of targets (0: those assigned so far)."""
-
-    def __init__(self, *, tau: float, min_states: int, n_targets: int = 0) -> None:
-        self._mixture = CausalMixture(tau=tau, min_states=min_states, n_targets=n_targets)
-        self._runs = RunsFilter()
-        self._waiting: list[bool] = []  # per state not yet through the runs filter: whether it failed
-        self.tau, self.min_states = tau, min_states
-        self._targets: list[int] = []
-        self._failed: list[bool] = []  # the states observed: their targets and outcomes, in order
-        self._judged: dict[int, np.ndarray] = {}  # per judged failure (state index): its causal posterior row
-        self.n_states = 0
-        """States observed so far."""
-
-    def observe(
-        self, state: np.ndarray, *, target: int, success: bool, trial: int | None = None
-    ) -> TrialAttribution | None:
-        """This trial's causal verdict (None when it succeeded); then its state is learnt."""
-        x = np.asarray(state, dtype=np.float64).ravel()
-        if x.size == 0 or not np.isfinite(x).all():
-            raise ValueError("state must have at least one unit and only finite values")
-        if self._mixture.d is not None and x.size != self._mixture.d:
-            raise ValueError(f"state has dimension {x.size}, earlier states have {self._mixture.d}")
-        if isinstance(target, bool) or not isinstance(target, (int, np.integer)) or target < 0:
-            raise ValueError(f"target must be a target index >= 0, got {target!r}")
-        before, self.n_states = self.n_states, self.n_states + 1
-        number = before + 1 if trial is None else int(trial)
-        self._waiting.append(not success)
-        resolved = self._mixture.observe(x, int(target), bool(success))
-        for result, failed in zip(resolved, self._waiting, strict=False):  # the runs filter, in trial order
-            p_user = self._runs.observe(0.0 if result is None else float(posterior_evidence(result)[0]), failed)
-        del self._waiting[: len(resolved)]
-        self._targets.append(int(target))
-        self._failed.append(not success)
-        if success:
-            return None
-        result = resolved[-1]  # a failure always resolves itself, last
-        if result is not None:
-            self._judged[before] = result.post[0]
-        return causal_verdict(result, number, int(target), before, p_user)
-
-    def hindsight(
-        self, states: np.ndarray, targets: np.ndarray, success: np.ndarray, numbers: np.ndarray
-    ) -> list[TrialAttribution]:
-        """The hindsight verdicts of a session (checked arrays, ``mixture_forms``); when it is the session observed
-        (the same targets and outcomes, in order), its EM starts from the causal posteriors its failures were judged
-        with (the causal pass ``mixture_forms`` would repeat otherwise: the same rows, bit for bit)."""
-        k, start = int(targets.max()) + 1, None
-        failed = np.zeros(len(targets), dtype=bool)
-        if np.array_equal(targets, self._targets) and np.array_equal(~success, self._failed):
-            failed[list(self._judged)] = True
-        if failed.any() and all(row.size == k + 2 for row in self._judged.values()):
-            post = np.zeros((len(targets), k + 2))
-            post[failed] = np.array([self._judged[i] for i in np.flatnonzero(failed)]).reshape(-1, k + 2)
-            zeros = np.zeros_like(post)
-            start = Posterior(post, zeros, zeros, targets, failed)
-        forms = mixture_forms(
-            states, targets, success, numbers, forms=("hindsight",), tau=self.tau, min_states=self.min_states,
-            causal=start,
-        )  # fmt: skip
-        return forms["hindsight"]
-
-
-def mixture_forms(
-    states: np.ndarray, targets: np.ndarray, success: np.ndarray, numbers: np.ndarray, *, forms: tuple[str, ...],
-    tau: float, min_states: int, causal: Posterior | None = None,
-) -> dict[str, list[TrialAttribution]]:  # fmt: skip
-    """The verdict on every failed trial of a session in each of ``forms`` (checked arrays; trial numbers
-    ``numbers``): one causal pass serves the causal form and starts the hindsight EM. ``causal``: that pass's
-    posteriors when the caller has them (``CausalMixtureAttributor.hindsight``: a live session's failures)."""
-    k = int(targets.max()) + 1
-    if causal is None:
-        causal = causal_posteriors(states, targets, success, tau=tau, min_states=min_states, n_targets=k)
-    failed = np.flatnonzero(~success).tolist()
-    out = {}
-    if "causal" in forms:
-        runs = RunsFilter()  # the lapses' runs, filtered trial by trial as the live form does
-        p_user = [runs.observe(float(e), not ok) for e, ok in zip(posterior_evidence(causal), success, strict=True)]
-        out["causal"] = [
-            _verdict_of(causal, i, int(numbers[i]), int(targets[i]), "causal", i, p_user[i]) if causal.enough[i]
-            else causal_verdict(None, int(numbers[i]), int(targets[i]), i)
-            for i in failed
-        ]  # fmt: skip
-    if "hindsight" in forms:
-        posterior = hindsight_posteriors(states, targets, success, tau=tau, min_states=min_states, start=causal)
-        smoothed = smoothed_lapses(posterior_evidence(posterior), ~success)
-        out["hindsight"] = [
-            _verdict_of(posterior, i, int(numbers[i]), int(targets[i]), "hindsight", len(states) - 1, smoothed[i])
-            for i in failed
-        ]
-    return out

@@ -61,7 +61,16 @@ import numpy as np
 
 from app.analysis.attribution.inputs import DENSE_MAX_UNITS
 
-__all__ = ["DOF", "TUNING_RANK", "Covariance", "Scatter", "component_logpdf", "planar_means", "select_rank"]
+__all__ = [
+    "DOF",
+    "TUNING_RANK",
+    "Covariance",
+    "Scatter",
+    "component_logpdf",
+    "planar_means",
+    "plane_projection",
+    "select_rank",
+]
 
 DOF = 10.0
 """Degrees of freedom of the Student t emissions (Poisson counts, gain fluctuations and a moving target make far
@@ -293,9 +302,22 @@ TUNING_RANK = 2
 """The dimension of the plane the targets' means lie in: the reach directions' plane (``planar_means``)."""
 
 
+def plane_projection(plane: np.ndarray, scale: np.ndarray | None, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
+    """(into (d, q), back (q, d)) of ``planar_means``: the projection P = into @ back on the plane of ``plane``'s
+    class means (K, d), in units of ``scale`` (None: 1), in ``dtype``: what a caller that projects several arrays on
+    one plane computes once."""
+    unit = (np.ones(plane.shape[-1]) if scale is None else scale).astype(dtype, copy=False)
+    deviations = (plane - plane.mean(axis=0)) / unit
+    values, vectors = np.linalg.eigh(deviations @ deviations.T)  # right singular vectors from the K x K Gram
+    top = vectors[:, ::-1][:, :TUNING_RANK] / np.sqrt(np.maximum(values[::-1][:TUNING_RANK], 1e-300))
+    basis = (deviations.T @ top).astype(dtype)  # (d, q) orthonormal
+    return basis / unit[:, None], (basis * unit[:, None]).T  # the projection in the states' units
+
+
 def planar_means(
-    means: np.ndarray, scale: np.ndarray | None, plane: np.ndarray, *, out: np.ndarray | None = None
-) -> np.ndarray:
+    means: np.ndarray, scale: np.ndarray | None, plane: np.ndarray, *, out: np.ndarray | None = None,
+    projection: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:  # fmt: skip
     """The class means (..., K, d) projected on a plane: their mean over the classes plus their deviations'
     projection on the ``TUNING_RANK`` leading right singular vectors of ``plane``'s deviations from its mean over
     the classes ((K, d): the class means whose plane is taken), in units of ``scale`` (the per-unit standard
@@ -307,7 +329,7 @@ def planar_means(
     estimation noise in K - 1 = 7 dimensions, of which the projection keeps 2. The rectification of rates at 0
     bends the plane a little (the residual of that bend is left in the covariance). ``out``: where the projected
     means go (``means`` itself allowed: the projection is formed from (..., K, 2) coordinates, no copy of the
-    means)."""
+    means); ``projection``: ``plane_projection(plane, scale, means.dtype)`` when the caller has it."""
     k, d = means.shape[-2:]
     if out is not None and not out.flags.c_contiguous:
         raise ValueError("planar_means: out must be C-contiguous")
@@ -316,12 +338,7 @@ def planar_means(
             return means
         out[...] = means
         return out
-    unit = (np.ones(d) if scale is None else scale).astype(means.dtype, copy=False)
-    deviations = (plane - plane.mean(axis=0)) / unit
-    values, vectors = np.linalg.eigh(deviations @ deviations.T)  # right singular vectors from the K x K Gram
-    top = vectors[:, ::-1][:, :TUNING_RANK] / np.sqrt(np.maximum(values[::-1][:TUNING_RANK], 1e-300))
-    basis = (deviations.T @ top).astype(means.dtype)  # (d, q) orthonormal
-    into, back = basis / unit[:, None], (basis * unit[:, None]).T  # the projection in the states' units
+    into, back = plane_projection(plane, scale, means.dtype) if projection is None else projection
     # centre + (means - centre) P = means P + (centre - centre P), P = into @ back, in one product over the rows
     centre = means.mean(axis=-2, keepdims=True)
     offset = centre - (centre @ into) @ back

@@ -65,6 +65,16 @@ class Posterior:
         )
         self.enough = enough
 
+    @classmethod
+    def concatenate(cls, parts: list[Posterior]) -> Posterior:
+        """The rows of ``parts``, in order, as one ``Posterior`` (each row's figures are its own: the same rows)."""
+
+        def stack(name: str) -> np.ndarray:
+            return np.concatenate([getattr(part, name) for part in parts])
+
+        return cls(stack("post"), stack("log_likelihood"), stack("log_prior"), stack("targets"), stack("enough"),
+                   temperature=stack("temperature"))  # fmt: skip
+
 
 def label_scores(log_likelihood: np.ndarray, targets: np.ndarray, success: np.ndarray, rates: Rates) -> np.ndarray:
     """(n, len(TEMPERATURES)): log P_T(y_t | x_t, s_t), the model's predictive probability of each trial's assigned
