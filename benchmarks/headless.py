@@ -132,8 +132,9 @@ def replay_in_process(path: Path, table: Path) -> tuple[float, float]:
 def attribution_beside_floor(path: Path) -> None:
     """The attribution of the recording's states against the decoder-only floor on the same states, with ~15% and
     ~50% of the trials failed (drawn, seeded): both forms at once by each method (``attribute_forms``), and the
-    app's as a run does it (``live``: the causal form one trial at a time, ``causal_attributor``, then the hindsight
-    at the end from that causal pass). Wall and CPU (process) time, each the best of three (on a shared machine the
+    app's as a run does it (``live``: the causal form one trial at a time, ``causal_attributor``, each failure judged
+    at its trial as a recording shows it or, without a viewer, with its block; then the hindsight at the end from
+    that causal pass). Wall and CPU (process) time, each the best of three (on a shared machine the
     CPU time is the steadier figure). Issue 22's target: the attribution (both forms) at most 2x the decoder-only
     run; the floor plus the attribution is printed beside it."""
     recording = load_recording(path)
@@ -153,6 +154,9 @@ def attribution_beside_floor(path: Path) -> None:
             for method, attribute in METHODS.items()
         }
         runs["mixture, live"] = lambda ok=success: live_attribution(states, targets, ok, n_actions)
+        runs["mixture, run without a viewer"] = lambda ok=success: live_attribution(
+            states, targets, ok, n_actions, defer=True
+        )
         for name, run in runs.items():
             wall, cpu = best_of(3, run)
             ratio, cpu_ratio = wall / floor[0], cpu / floor[1]
@@ -164,11 +168,15 @@ def attribution_beside_floor(path: Path) -> None:
             )
 
 
-def live_attribution(states: np.ndarray, targets: np.ndarray, success: np.ndarray, n_targets: int) -> None:
-    """Both forms as a run makes them: each trial's causal verdict as it comes, the hindsight ones at the end."""
+def live_attribution(
+    states: np.ndarray, targets: np.ndarray, success: np.ndarray, n_targets: int, *, defer: bool = False
+) -> None:
+    """Both forms as a run makes them: each trial's causal verdict as it comes (a recording, a live table), or with
+    its block (``defer``: a run whose verdicts nobody reads before the end), the hindsight ones at the end."""
     live = causal_attributor(n_targets=n_targets)
     for i, (state, target, ok) in enumerate(zip(states, targets, success, strict=True)):
-        live.observe(state, target=int(target), success=bool(ok), trial=i + 1)
+        live.observe(state, target=int(target), success=bool(ok), trial=i + 1, defer=defer)
+    live.flush()
     live.hindsight(states, targets, success, np.arange(1, len(states) + 1))
 
 

@@ -107,19 +107,34 @@ def test_the_live_snapshot_labels_every_trial_as_the_causal_attribution_does() -
     assert 0.0 <= snapshot.separability <= 1.0
 
 
-def test_a_runs_causal_verdicts_are_the_sessions_causal_form() -> None:
+def test_a_runs_causal_verdicts_are_the_sessions_causal_form(monkeypatch: pytest.MonkeyPatch) -> None:
     """What a run shows as it goes (the ``AttributionObserver`` every command uses, one trial at a time) is the causal
-    form ``attribute_session`` gives the whole session, verdict for verdict (eight
-    targets: the mixture's classes are the task's from the first trial)."""
+    form ``attribute_session`` gives the whole session, verdict for verdict (eight targets: the mixture's classes
+    are the task's from the first trial): each failure judged at its trial when an observer reads it then
+    (``judge_each_trial``), else with its block, the same verdicts at the end for fewer judgements."""
+    from app.analysis.attribution.fits import CausalMixture
+
     session = run_session(get_scenario("cortex-center-out").with_overrides(n_trials=150), seed=2)
-    who = AttributionObserver()
-    for record in session.trials:
-        who.observe(Step(record, session.decoder, session))
     expected = attribute_session(session)
-    assert who.who.causal == expected.causal
     assert sum(a.determined for a in expected.causal.values()) >= 40  # judged verdicts, not the undetermined start
-    final = who.final(session)
-    assert final.causal == expected.causal and final.hindsight == expected.hindsight
+    judgements = {}
+    original = CausalMixture.observe_block
+    for immediate in (True, False):
+        calls = []
+        monkeypatch.setattr(CausalMixture, "observe_block", lambda *a, **k: calls.append(1) or original(*a, **k))
+        who = AttributionObserver()
+        if immediate:
+            who.judge_each_trial()
+        for record in session.trials:
+            who.observe(Step(record, session.decoder, session))
+            # a success has none; a failure has its verdict now, or (deferred) when its block is learnt
+            assert who.causal is None if record.success else (who.causal is not None or not immediate)
+        if immediate:
+            assert who.who.causal == expected.causal
+        final = who.final(session)
+        assert final.causal == expected.causal and final.hindsight == expected.hindsight
+        judgements[immediate] = len(calls)
+    assert judgements[False] < judgements[True]
 
 
 def test_recorder_messages_cross_the_process_boundary_whole() -> None:

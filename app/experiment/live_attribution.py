@@ -26,38 +26,57 @@ class LiveAttribution:
     """Who failed, as the run goes: the causal attribution of each failed trial and the performance series.
 
     The causal verdicts made as it goes are those ``attribute_forms`` gives the whole session in the causal form
-    (``n_targets``: the session's number of targets); the hindsight ones are made at the end."""
+    (``n_targets``: the session's number of targets); the hindsight ones are made at the end. ``immediate``: each
+    failure is judged at its trial (what a recording or a live table shows); otherwise with its block (the same
+    verdicts, several failures judged at once), and the series and forms asked for judge what still waits."""
 
-    def __init__(self, *, n_targets: int = 0) -> None:
+    def __init__(self, *, n_targets: int = 0, immediate: bool = True) -> None:
         self._attributor = causal_attributor(n_targets=n_targets)
+        self.immediate = immediate
         self.causal: dict[int, TrialAttribution] = {}
         self._labels: list[TrialLabel] = []
         self._confidence: list[float] = []  # per trial: the verdict's confidence (1 on success, 0 undetermined)
+        self._index: dict[int, int] = {}  # per failure not judged yet (deferred): its trial's index in the series
         self._states: list[np.ndarray] = []
         self._targets: list[int] = []
         self._successes = 0
         self._separability = math.nan
 
     def observe(self, record: TrialRecord) -> TrialAttribution | None:
-        """The trial's causal attribution, or None when it succeeded."""
-        result = self._attributor.observe(
-            record.state, target=record.target, success=record.success, trial=record.trial
-        )
+        """The trial's causal attribution, or None when it succeeded (or, not ``immediate``, is not judged yet)."""
         self._states.append(record.state)
         self._targets.append(record.target)
         self._successes += int(record.success)
-        if result is None:
-            self._labels.append(TrialLabel.SUCCESS)
-            self._confidence.append(1.0)
-            return None
-        self.causal[record.trial] = result
-        self._labels.append(label_of(result))
-        confidence = verdict_of(result).confidence
-        self._confidence.append(0.0 if math.isnan(confidence) else confidence)
+        self._labels.append(TrialLabel.SUCCESS if record.success else TrialLabel.UNDETERMINED)
+        self._confidence.append(1.0 if record.success else 0.0)
+        if not record.success:
+            self._index[record.trial] = len(self._labels) - 1
+        made = len(self._attributor.verdicts)
+        result = self._attributor.observe(
+            record.state, target=record.target, success=record.success, trial=record.trial, defer=not self.immediate
+        )
+        self._take(made)
         return result
+
+    def _take(self, made: int) -> None:
+        """The verdicts made since the first ``made``: into ``causal`` and the series."""
+        for result in self._attributor.verdicts[made:]:
+            self.causal[result.trial] = result
+            at = self._index.pop(result.trial)
+            self._labels[at] = label_of(result)
+            confidence = verdict_of(result).confidence
+            self._confidence[at] = 0.0 if math.isnan(confidence) else confidence
+
+    def _judge_waiting(self) -> None:
+        """The failures not judged yet (not ``immediate``) judged now, from the trials before each."""
+        if self._index:
+            made = len(self._attributor.verdicts)
+            self._attributor.flush()
+            self._take(made)
 
     def live(self, *, with_separability: bool) -> AttributionSnapshot:
         """What the recording shows at this trial: labels of every trial so far and the series' values."""
+        self._judge_waiting()
         if with_separability:
             window = slice(-SEPARABILITY_WINDOW_TRIALS, None)
             self._separability = separability(np.stack(self._states[window]), np.asarray(self._targets[window]))
@@ -79,6 +98,7 @@ class LiveAttribution:
 
     def session_attribution(self, session: Session) -> SessionAttribution:
         """Both forms for the whole session: the causal ones kept from the run, the hindsight ones now."""
+        self._judge_waiting()
         states, targets, success, trials = session_arrays(session)
         x, y, ok, _, numbers = session_inputs(states, targets, success, "hindsight", trials)
         hindsight = self._attributor.hindsight(x, y, ok, numbers)  # its EM started from the run's causal pass
@@ -86,6 +106,7 @@ class LiveAttribution:
 
     def causal_only(self, session: Session) -> SessionAttribution:
         """The causal form alone (the hindsight one skipped): the table's hindsight cells stay empty."""
+        self._judge_waiting()
         _, _, _, numbers = session_arrays(session)
         return SessionAttribution(trials=numbers, hindsight={}, causal=dict(self.causal))
 

@@ -97,22 +97,31 @@ class AttributionObserver(Observer):
     """Who failed, as the session goes (``LiveAttribution``: the causal form of each failed trial), then both forms.
 
     ``causal`` is the current trial's causal attribution (None on a success), for a table that is written as the
-    session goes."""
+    session goes. Each failure is judged at its trial only when an observer reads the verdicts as they come (it
+    says so: ``judge_each_trial``); otherwise with its block (``LiveAttribution``'s ``immediate``: the same verdicts,
+    at a fraction of the cost when failures are many)."""
 
     def __init__(self) -> None:
         self._who: LiveAttribution | None = None  # made at the first trial (the mixture: one class per target)
         self.causal: TrialAttribution | None = None
+        self.immediate = False
+
+    def judge_each_trial(self) -> None:
+        """An observer reads each trial's verdict (``causal``, ``snapshot``) at that trial: said before the first."""
+        if self._who is not None:
+            raise RuntimeError("judge_each_trial must be asked for before the session's first trial")
+        self.immediate = True
 
     @property
     def who(self) -> LiveAttribution:
         """The session's ``LiveAttribution`` (asked before any trial: one whose classes grow as targets come)."""
         if self._who is None:
-            self._who = LiveAttribution()
+            self._who = LiveAttribution(immediate=self.immediate)
         return self._who
 
     def observe(self, step: Step) -> None:
         if self._who is None:
-            self._who = LiveAttribution(n_targets=len(step.session.target_labels))
+            self._who = LiveAttribution(n_targets=len(step.session.target_labels), immediate=self.immediate)
         self.causal = self._who.observe(step.record)
 
     def snapshot(self, *, with_separability: bool) -> Any:
@@ -197,6 +206,7 @@ class RecorderObserver(Observer):
     ) -> None:
         self.plan, self.options, self.description = plan, options, description
         self.frames, self.attribution, self.arm = frames, attribution, arm
+        attribution.judge_each_trial()  # the recording shows every trial's verdict at that trial
         self.recorder: RecorderProcess | None = None
         self.started = False
         """Whether the recorder process has been started (a trial was sent)."""
@@ -281,6 +291,7 @@ class GrowingTableObserver(Observer):
 
     def __init__(self, path: Path, action_names: tuple[str, ...], attribution: AttributionObserver) -> None:
         self.path, self.action_names, self.attribution = path, action_names, attribution
+        attribution.judge_each_trial()  # each row has its trial's causal verdict as it is written
         self.records: list[TrialRecord] = []
         self._file = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115 (closed in finish / abort)
         self._writer = csv.writer(self._file, lineterminator="\n")

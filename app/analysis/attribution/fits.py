@@ -435,15 +435,16 @@ class CausalMixture:
         """Trials until the covariance's next refit: ``REFIT_SHARE`` of the scatter's memory, min(n, 300)."""
         return max(MIN_BLOCK_TRIALS, int(REFIT_SHARE * min(self.n, COVARIANCE_TIME_CONSTANT_TRIALS)))
 
-    def observe(self, x: np.ndarray, target: int, success: bool) -> Posterior | None:
+    def observe(self, x: np.ndarray, target: int, success: bool, *, judge: bool = True) -> Posterior | None:
         """The posterior of each state this call resolves (None: none), in order, each from the trials before it, as
         ``causal_posteriors`` gives them (a row's ``enough`` False: the model cannot judge it yet): the state joins
         the pending block; a failure (or a state that fills the block) has the pending states judged with the block
         so far, learnt once the block is as long as ``block_size`` (a row of ``observe_block`` depends only on the
         rows before it, so each state's posterior is the one the whole block gives it). A success that leaves the
         block short waits (nothing is computed: no verdict needs it before the next failure), and is resolved with
-        the next call that judges. The leading block (nothing learnt yet) grows until the first state with enough
-        data, which starts the next block, or to ``LEADING_BLOCK_MAX_TRIALS``."""
+        the next call that judges; so does a failure when not ``judge`` (its verdict is not needed yet: the block is
+        then judged once, when it is learnt, or by ``waiting``). The leading block (nothing learnt yet) grows until
+        the first state with enough data, which starts the next block, or to ``LEADING_BLOCK_MAX_TRIALS``."""
         leading, enough = None, self._judgeable_next(int(target))
         if (
             self.n == 0
@@ -455,7 +456,7 @@ class CausalMixture:
         full = len(self._pending) >= self.block_size()
         if full and self.n == 0:  # the leading block ends only once a state in it can be judged
             full = any(judgeable for *_, judgeable in self._pending)
-        if success and not full:
+        if (success or not judge) and not full:
             return leading
         resolved = self._resolve(learn=full)
         return resolved if leading is None else Posterior.concatenate([leading, resolved])

@@ -40,24 +40,29 @@ def _too_few_states(trial: int, target: int, n_refs: int) -> TrialAttribution:
 
 class CausalMixtureAttributor:
     """The mixture's causal form, live: fed one trial at a time (``CausalMixture.observe``), the verdict on a failed
-    trial from the trials before it, the one ``mixture_forms`` gives it in the causal form
-    when ``n_targets`` is the session's number of targets (0: those assigned so far)."""
+    trial from the trials before it, the one ``mixture_forms`` gives it in the causal form when ``n_targets`` is the
+    session's number of targets (0: those assigned so far). A failure's verdict may be asked for at its trial or
+    later (``defer``): the same verdict; a deferred one is made with its block, or by ``flush``."""
 
     def __init__(self, *, tau: float, min_states: int, n_targets: int = 0) -> None:
         self._mixture = CausalMixture(tau=tau, min_states=min_states, n_targets=n_targets)
         self._runs = RunsFilter()
-        self._waiting: list[bool] = []  # per state not yet through the runs filter: whether it failed
+        self._waiting: list[tuple[int, int, int]] = []  # per state not yet through the runs filter: index, number,
+        # target (index -1 - i for a success)
         self.tau, self.min_states = tau, min_states
         self._targets: list[int] = []
         self._failed: list[bool] = []  # the states observed: their targets and outcomes, in order
         self._judged: dict[int, np.ndarray] = {}  # per judged failure (state index): its causal posterior row
+        self.verdicts: list[TrialAttribution] = []
+        """The verdict of every failure judged so far, in trial order."""
         self.n_states = 0
         """States observed so far."""
 
     def observe(
-        self, state: np.ndarray, *, target: int, success: bool, trial: int | None = None
+        self, state: np.ndarray, *, target: int, success: bool, trial: int | None = None, defer: bool = False
     ) -> TrialAttribution | None:
-        """This trial's causal verdict (None when it succeeded); then its state is learnt."""
+        """This trial's causal verdict (None when it succeeded, or when ``defer``red and not made yet: it is then in
+        ``verdicts`` once its block is learnt or ``flush`` is called); then its state is learnt."""
         x = np.asarray(state, dtype=np.float64).ravel()
         if x.size == 0 or not np.isfinite(x).all():
             raise ValueError("state must have at least one unit and only finite values")
@@ -67,22 +72,34 @@ class CausalMixtureAttributor:
             raise ValueError(f"target must be a target index >= 0, got {target!r}")
         before, self.n_states = self.n_states, self.n_states + 1
         number = before + 1 if trial is None else int(trial)
-        self._waiting.append(not success)
-        resolved = self._mixture.observe(x, int(target), bool(success))
-        if resolved is not None:  # the runs filter, in trial order, over the states this trial resolved
-            evidence = posterior_evidence(resolved).tolist()
-            for value, failed in zip(evidence, self._waiting, strict=False):
-                p_user = self._runs.observe(value, failed)
-            del self._waiting[: len(evidence)]
+        self._waiting.append((-1 - before if success else before, number, int(target)))
         self._targets.append(int(target))
         self._failed.append(not success)
-        if success:
+        self._take(self._mixture.observe(x, int(target), bool(success), judge=not defer))
+        if success or (self._waiting and self._waiting[-1][0] == before):  # a success, or a failure still waiting
             return None
-        row = len(resolved.enough) - 1  # a failure always resolves itself, last
-        if not resolved.enough[row]:
-            return _too_few_states(number, int(target), before)
-        self._judged[before] = resolved.post[row]
-        return _verdict_of(resolved, row, number, int(target), "causal", before, p_user)
+        return self.verdicts[-1]  # the last state resolved: this one
+
+    def flush(self) -> None:
+        """Make the verdicts of the failures still waiting (``defer``): the pending block judged, not learnt."""
+        self._take(self._mixture.waiting())
+
+    def _take(self, resolved: Posterior | None) -> None:
+        """The resolved states through the runs filter, in trial order; a failure's verdict into ``verdicts``."""
+        if resolved is None:
+            return
+        evidence = posterior_evidence(resolved).tolist()
+        for row, value in enumerate(evidence):
+            index, number, target = self._waiting[row]
+            p_user = self._runs.observe(value, index >= 0)
+            if index < 0:
+                continue
+            if resolved.enough[row]:
+                self._judged[index] = resolved.post[row]
+                self.verdicts.append(_verdict_of(resolved, row, number, target, "causal", index, p_user))
+            else:
+                self.verdicts.append(_too_few_states(number, target, index))
+        del self._waiting[: len(evidence)]
 
     def hindsight(
         self, states: np.ndarray, targets: np.ndarray, success: np.ndarray, numbers: np.ndarray
