@@ -375,14 +375,20 @@ def causal_posteriors(
     return Posterior(post, log_likelihood, log_prior, targets, enough, temperature=temperature)
 
 
-def _enough(targets: np.ndarray, min_states: int, n_targets: int) -> np.ndarray:
+def _enough(
+    targets: np.ndarray, min_states: int, n_targets: int, *, learnt: np.ndarray | None = None, before: int = 0
+) -> np.ndarray:
     """Per trial: whether the trials before it hold ``min_states`` states of its target and of another (what the
-    causal form needs to judge it; ``CausalMixture.observe_block`` computes the same per block)."""
-    onehot = np.zeros((len(targets), max(n_targets, int(targets.max()) + 1)))
-    onehot[np.arange(len(targets)), targets] = 1.0
+    causal form needs to judge it), after ``before`` earlier trials whose label counts are ``learnt`` (a block of
+    ``CausalMixture``; ``_judgeable_next`` is the same rule one state at a time)."""
+    k = max(n_targets, int(targets.max()) + 1, 0 if learnt is None else len(learnt))
+    onehot = np.zeros((len(targets), k), dtype=np.int64)
+    onehot[np.arange(len(targets)), targets] = 1
     labels = np.cumsum(onehot, axis=0) - onehot
+    if learnt is not None:
+        labels += np.pad(learnt, (0, k - len(learnt)))
     own = labels[np.arange(len(targets)), targets] >= min_states
-    return (np.arange(len(targets)) > 0) & own & ((labels >= min_states).sum(axis=1) >= 2)
+    return (before + np.arange(len(targets)) > 0) & own & ((labels >= min_states).sum(axis=1) >= 2)
 
 
 class CausalMixture:
@@ -489,7 +495,7 @@ class CausalMixture:
         return post, log_likelihood, log_prior, enough, temperature
 
     def _judgeable_next(self, target: int) -> bool:
-        """``_judgeable`` of a state about to join the pending block, from the label counts of every state before it
+        """``_enough`` of a state about to join the pending block, from the label counts of every state before it
         (learnt and pending; kept up to date state by state: no array work per trial)."""
         if not self._pending:  # the counts restart from the learnt labels
             self._seen = [] if self.d is None else [int(c) for c in self.labels]
@@ -498,17 +504,6 @@ class CausalMixture:
         judgeable = self.n + len(self._pending) > 0 and seen[target] >= m and sum(c >= m for c in seen) >= 2
         seen[target] += 1
         return judgeable
-
-    def _judgeable(self, targets: np.ndarray) -> np.ndarray:
-        """Per state of a block that follows the trials learnt so far: whether the trials before it hold
-        ``min_states`` states of its target and of another (``_enough``, from the running label counts)."""
-        k = max(self.n_targets, int(targets.max()) + 1, 0 if self.d is None else len(self.labels))
-        learnt = np.zeros(k, dtype=np.int64) if self.d is None else np.pad(self.labels, (0, k - len(self.labels)))
-        onehot = np.zeros((len(targets), k), dtype=np.int64)
-        onehot[np.arange(len(targets)), targets] = 1
-        labels = learnt + np.cumsum(onehot, axis=0) - onehot
-        own = labels[np.arange(len(targets)), targets] >= self.min_states
-        return (self.n + np.arange(len(targets)) > 0) & own & ((labels >= self.min_states).sum(axis=1) >= 2)
 
     def observe_block(
         self, x: np.ndarray, targets: np.ndarray, success: np.ndarray, *, learn: bool = True,
@@ -520,7 +515,7 @@ class CausalMixture:
         makes when learnt); rates (b, 3): the eps of its outcome, omega and rho it was judged with (what
         ``temperatures`` needs). Within the block, the class means of a state hold the block's earlier successes,
         not its earlier judged failures (weighted by their posteriors once the block is learnt). ``enough``: the
-        block's ``_judgeable`` when the caller has it (``causal_posteriors``: ``_enough`` of the whole session)."""
+        block's ``_enough`` when the caller has it (``causal_posteriors``: that of the whole session)."""
         if self.d is None:
             self._start(x.shape[1])
         self._grow(int(targets.max()) + 1)
@@ -529,7 +524,8 @@ class CausalMixture:
         onehot = np.zeros((b, k + 2))
         onehot[rows, targets] = 1.0
         before = self.n + rows
-        enough = self._judgeable(targets) if enough is None else enough
+        if enough is None:  # the trials before each: those learnt, then the block's own
+            enough = _enough(targets, self.min_states, self.n_targets, learnt=self.labels, before=self.n)
         grand = (self.grand_sum + np.cumsum(x, axis=0) - x) / np.maximum(before, 1)[:, None]
         judged = ~success & enough
         learnt = np.where(judged[:, None], 0.0, onehot)  # the block's judged failures: not yet in its means
