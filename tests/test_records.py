@@ -118,10 +118,10 @@ def test_a_runs_causal_verdicts_are_the_sessions_causal_form(monkeypatch: pytest
     expected = attribute_session(session)
     assert sum(a.determined for a in expected.causal.values()) >= 40  # judged verdicts, not the undetermined start
     judgements = {}
-    original = CausalMixture.observe_block
+    original, calls = CausalMixture.observe_block, []
+    monkeypatch.setattr(CausalMixture, "observe_block", lambda *a, **k: calls.append(1) or original(*a, **k))
     for immediate in (True, False):
-        calls = []
-        monkeypatch.setattr(CausalMixture, "observe_block", lambda *a, **k: calls.append(1) or original(*a, **k))
+        calls.clear()
         who = AttributionObserver()
         if immediate:
             who.judge_each_trial()

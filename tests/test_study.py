@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -585,6 +586,39 @@ def test_finding_18_a_query_that_fails_as_it_runs_is_one_line(tmp_path: Path, ca
     assert code == 2 and "query: Conversion Error" in err
 
 
+_STUCK_QUERY = """
+import atexit, sys, time
+import app.study.query as query
+atexit.register(lambda: print("finalized", file=sys.stderr, flush=True))
+if sys.argv[1] == "stuck":  # DuckDB busy in a load that an interrupt does not stop
+    query._execute = lambda tables, sql, state: time.sleep(60)
+sys.argv = ["rlbmi", "study", "query", sys.argv[2], "select count(*) from range(1000000000000)"]
+from app.cli.main import console
+sys.exit(console())
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["stuck", "stops"])
+def test_a_query_thread_a_signal_cannot_stop_does_not_see_the_interpreter_finalized(tmp_path: Path, case: str) -> None:
+    """SIGTERM while the query's thread is in native work an interrupt does not end within ``INTERRUPT_SECS``: the
+    command still says one line and exits 143 at once, without finalizing the interpreter under that thread (no
+    atexit handler runs: DuckDB's destructors would abort the process, exit -6); a query that stops is finalized
+    as usual."""
+    folder = _finished_study(tmp_path)
+    process = subprocess.Popen(
+        [sys.executable, "-c", _STUCK_QUERY, case, str(folder.path)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+    )  # fmt: skip
+    time.sleep(6.0)  # past start-up: the query (or the stuck load) runs
+    assert process.poll() is None
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=30)
+    assert process.returncode == 143, err
+    assert "SIGTERM: stopped" in err and "Traceback" not in err
+    assert ("finalized" in err) == (case == "stops"), err
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("signum", ["SIGINT", "SIGTERM"])
 @pytest.mark.parametrize("delay_secs", [3.0, 8.0])  # at start-up or while the tables load; while the query runs
@@ -602,7 +636,7 @@ def test_finding_18_ctrl_c_during_a_query_is_one_line(tmp_path: Path, signum: st
     start = time.monotonic()
     _, err = process.communicate(timeout=30)
     assert time.monotonic() - start < 3, err  # about 0.3 s; slack for a loaded 2-core machine
-    assert process.returncode == 128 + getattr(signal, signum)
+    assert process.returncode == 128 + getattr(signal, signum), err
     assert err.strip().splitlines() == [f"{signum}: stopped; no new output written (old files untouched)"]
 
 

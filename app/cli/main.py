@@ -16,7 +16,7 @@ from app.cli import commands, recover
 from app.cli.errors import EXIT_FAILED, EXIT_USAGE, RunFailed, UsageError
 from app.cli.parser import build_parser
 from app.experiment.outputs import OutputError
-from app.runs.signals import StopNow, install_startup_handlers
+from app.runs.signals import StopNow, exit_now_if_left_running, install_startup_handlers
 
 __all__ = ["build_parser", "console", "main"]
 
@@ -59,10 +59,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def console() -> int:
     """The ``rlbmi`` console script: ``main``, then signals ignored while the interpreter shuts down (a Ctrl-C
-    in the atexit handlers of torch would print a traceback after the run has ended cleanly) and the heap frozen."""
+    in the atexit handlers of torch would print a traceback after the run has ended cleanly) and the heap frozen;
+    the process ends at once when a native thread a signal could not stop still runs (``leave_running``)."""
     code = main()
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    exit_now_if_left_running(code)  # a DuckDB thread a signal could not stop: no finalization under it
     gc.freeze()  # the interpreter's last collection at exit would scan every object (~0.06 s) of a process ending
     return code
 

@@ -38,6 +38,26 @@ class Skipped(Exception):
     """A signal arrived during a phase that may be skipped (``StopOnSignal.skippable``)."""
 
 
+_LEFT_RUNNING: list[threading.Thread] = []
+
+
+def leave_running(thread: threading.Thread) -> None:
+    """``thread`` is still inside native code (a DuckDB query or load) that a signal could not stop in time: the
+    command then exits without finalizing the interpreter under it (``exit_now_if_left_running``), whose C++
+    destructors would abort the process (exit -6 instead of 128 + the signal's number)."""
+    _LEFT_RUNNING.append(thread)
+
+
+def exit_now_if_left_running(code: int) -> None:
+    """End the process with ``code`` at once (streams flushed, no interpreter finalization) when a thread left
+    running (``leave_running``) still runs; otherwise return."""
+    if any(thread.is_alive() for thread in _LEFT_RUNNING):
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        os._exit(code)
+
+
 _IMPORT_MACHINERY = frozenset({"<frozen importlib._bootstrap>", "<frozen importlib._bootstrap_external>"})
 
 REDELIVER_POLL_SECS = 0.01

@@ -19,6 +19,7 @@ from typing import Any
 import duckdb
 import pyarrow as pa
 
+from app.runs.signals import leave_running
 from app.study.spec import SpecError
 
 READ_ONLY_STATEMENTS = frozenset({duckdb.StatementType.SELECT, duckdb.StatementType.EXPLAIN})
@@ -100,7 +101,8 @@ def query_tables(tables: dict[str, pa.Table], sql: str) -> tuple[list[str], list
         finally:
             done.set()
 
-    threading.Thread(target=work, name="study-query", daemon=True).start()
+    thread = threading.Thread(target=work, name="study-query", daemon=True)
+    thread.start()
     try:
         while not done.wait(JOIN_SECS):
             pass
@@ -110,7 +112,8 @@ def query_tables(tables: dict[str, pa.Table], sql: str) -> tuple[list[str], list
             if handle is not None:
                 with contextlib.suppress(duckdb.Error):
                     handle.interrupt()
-        done.wait(INTERRUPT_SECS)  # the query stops within milliseconds; the connection is closed by then
+        if not done.wait(INTERRUPT_SECS):  # the query stops within milliseconds; a load may not (a loaded machine)
+            leave_running(thread)  # the command exits without finalizing the interpreter under it
         raise
     error = state.get("error")
     if isinstance(error, duckdb.Error):
