@@ -92,9 +92,10 @@ def causal_attributor(
     time_constant_trials: float = TIME_CONSTANT_TRIALS,
 ) -> CausalMixtureAttributor:
     """The causal form, live: ``observe(state, target=, success=, trial=)`` gives a failed trial's verdict from the
-    trials before it, the one ``attribute_forms`` gives it in the causal form. ``n_targets``: the session's number
-    of targets (the mixture's classes from the start; 0: those assigned so far, as the batch form does when the
-    last target is assigned at least once)."""
+    trials before it, the one ``attribute_forms`` gives it in the causal form (with ``defer=True`` it may come later,
+    with its block: then in ``verdicts``, or after ``flush()``). ``n_targets``: the session's number of targets (the
+    mixture's classes from the start; 0: those assigned so far, as the batch form does when the last target is
+    assigned at least once)."""
     min_states = check_min_states(min_states_per_target)
     tau = check_positive("time_constant_trials", time_constant_trials)
     return CausalMixtureAttributor(tau=tau, min_states=min_states, n_targets=n_targets)
