@@ -789,7 +789,8 @@ def test_a_long_leading_block_is_capped_live_and_in_batch_alike() -> None:
 
 
 def test_the_folds_added_at_once_are_the_folds_added_one_by_one() -> None:
-    """``Scatter.add_folds`` (one batched product) against ``add_scaled`` per fold, dense and diagonal."""
+    """``Scatter.add_folds`` (one batched product of rows already scaled by their weights' roots) against
+    ``add_rows`` per fold (the weights applied there), dense and diagonal."""
     from app.analysis.attribution.model import Scatter
 
     rng = np.random.default_rng(8)
@@ -800,7 +801,8 @@ def test_the_folds_added_at_once_are_the_folds_added_one_by_one() -> None:
             at_once, by_fold = (Scatter(np.zeros((2, 6)), np.zeros(2)) for _ in range(2))
         at_once.add_folds(rows, weights, folds)
         for f in (0, 1):
-            by_fold.add_scaled(rows[folds == f], float(weights[folds == f].sum()), f)
+            w = weights[folds == f]
+            by_fold.add_rows(rows[folds == f] / np.sqrt(w)[:, None], w, f)
         np.testing.assert_allclose(at_once.scatter, by_fold.scatter, rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(at_once.weight, by_fold.weight, rtol=1e-12)
 

@@ -110,12 +110,6 @@ class Covariance:
         p = residuals @ (self.basis / self.scale[:, None]).astype(residuals.dtype)
         return (squares - (p * p).astype(np.float64) @ self.shrink) / self.noise
 
-    def trace_with(self, scatter: np.ndarray) -> float:
-        """tr(Sigma^-1 M) of a scatter matrix M (d, d): the quadratic form summed over the rows behind M."""
-        z = scatter / np.outer(self.scale, self.scale)
-        projected = ((z @ self.basis) * self.basis).sum(axis=0)  # u_i' Z u_i
-        return float((np.trace(z) - projected @ self.shrink) / self.noise)
-
 
 def fit_covariance(scatter: np.ndarray, weight: float, rank: int, *, start: np.ndarray | None = None) -> Covariance:
     """The rank-``rank`` structured covariance of a weighted scatter matrix (sum of w r r', total weight ``weight``).
@@ -229,14 +223,9 @@ class Scatter:
         self.scatter[fold] += weighted.T @ residuals if self.dense else (weighted * residuals).sum(axis=0)
         self.weight[fold] += weights.sum()
 
-    def add_scaled(self, rows: np.ndarray, weight: float, fold: int) -> None:
-        """Add sum of s s' over rows s = sqrt(w) r (n, d), already scaled by their weights' roots (``weight``: the
-        weights' sum), to ``fold``: one product, the diagonal alone when not ``dense``."""
-        self.scatter[fold] += rows.T @ rows if self.dense else np.einsum("ij,ij->j", rows, rows)
-        self.weight[fold] += weight
-
     def add_folds(self, rows: np.ndarray, weights: np.ndarray, folds: np.ndarray) -> None:
-        """``add_scaled`` of each fold's rows (n, d) at once (``folds`` (n,) 0 or 1, ``weights`` their weights):
+        """Add sum of s s' over each fold's rows s = sqrt(w) r (n, d), already scaled by their weights' roots
+        (``folds`` (n,) 0 or 1, ``weights`` their weights), at once:
         one batched product, each fold's rows beside zeros in the other's."""
         n, d = rows.shape
         stacked = np.zeros((2, n, d))
