@@ -468,8 +468,9 @@ class CausalMixture:
         return resolved if leading is None else Posterior.concatenate([leading, resolved])
 
     def waiting(self) -> Posterior | None:
-        """The posteriors of the successes still waiting (``observe``), judged with the pending block, which stays
-        unlearnt: with every ``observe`` call's, one row per state observed (None: none waits)."""
+        """The posteriors of the states still waiting (``observe``'s successes, and its failures not to be judged
+        yet), judged with the pending block, which stays unlearnt: with every ``observe`` call's, one row per state
+        observed (None: none waits)."""
         return self._resolve(learn=False) if self._resolved < len(self._pending) else None
 
     def _resolve(self, *, learn: bool) -> Posterior:

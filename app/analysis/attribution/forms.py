@@ -47,8 +47,8 @@ class CausalMixtureAttributor:
     def __init__(self, *, tau: float, min_states: int, n_targets: int = 0) -> None:
         self._mixture = CausalMixture(tau=tau, min_states=min_states, n_targets=n_targets)
         self._runs = RunsFilter()
-        self._waiting: list[tuple[int, int, int]] = []  # per state not yet through the runs filter: index, number,
-        # target (index -1 - i for a success)
+        self._waiting: list[tuple[int, int, int, bool]] = []  # per state not yet through the runs filter: its index,
+        # trial number, target and whether it failed
         self.tau, self.min_states = tau, min_states
         self._targets: list[int] = []
         self._failed: list[bool] = []  # the states observed: their targets and outcomes, in order
@@ -72,7 +72,7 @@ class CausalMixtureAttributor:
             raise ValueError(f"target must be a target index >= 0, got {target!r}")
         before, self.n_states = self.n_states, self.n_states + 1
         number = before + 1 if trial is None else int(trial)
-        self._waiting.append((-1 - before if success else before, number, int(target)))
+        self._waiting.append((before, number, int(target), not success))
         self._targets.append(int(target))
         self._failed.append(not success)
         self._take(self._mixture.observe(x, int(target), bool(success), judge=not defer))
@@ -90,9 +90,9 @@ class CausalMixtureAttributor:
             return
         evidence = posterior_evidence(resolved).tolist()
         for row, value in enumerate(evidence):
-            index, number, target = self._waiting[row]
-            p_user = self._runs.observe(value, index >= 0)
-            if index < 0:
+            index, number, target, failed = self._waiting[row]
+            p_user = self._runs.observe(value, failed)
+            if not failed:
                 continue
             if resolved.enough[row]:
                 self._judged[index] = resolved.post[row]
