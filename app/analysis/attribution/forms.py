@@ -18,8 +18,8 @@ __all__ = ["CausalMixtureAttributor", "mixture_forms"]
 def _verdict_of(
     posterior: Posterior, row: int, trial: int, target: int, form: str, n_refs: int, p_user: float
 ) -> TrialAttribution:
-    """The verdict of a trial the model judged: ``p_user`` its posterior with the runs (``runs``), the rest from
-    the mixture's ``posterior``."""
+    """The verdict of a failure: ``p_user`` its posterior with the runs (``runs``), the rest from the mixture's
+    ``posterior`` (a row without enough data: too few states, undetermined at ``verdict.PRIOR_P_USER``)."""
     return verdict(
         trial,
         target,
@@ -31,11 +31,6 @@ def _verdict_of(
         competitor=int(posterior.competitor[row]),
         n_references=n_refs,
     )
-
-
-def _too_few_states(trial: int, target: int, n_refs: int) -> TrialAttribution:
-    """The causal verdict of a failure the model cannot judge yet (too few states): undetermined."""
-    return verdict(trial, target, "causal", 0.5, enough_data=False, n_references=n_refs)
 
 
 class CausalMixtureAttributor:
@@ -94,11 +89,9 @@ class CausalMixtureAttributor:
             p_user = self._runs.observe(value, failed)
             if not failed:
                 continue
-            if resolved.enough[row]:
+            if resolved.enough[row]:  # (a row the model cannot judge yet: no posterior to start the hindsight from)
                 self._judged[index] = resolved.post[row]
-                self.verdicts.append(_verdict_of(resolved, row, number, target, "causal", index, p_user))
-            else:
-                self.verdicts.append(_too_few_states(number, target, index))
+            self.verdicts.append(_verdict_of(resolved, row, number, target, "causal", index, p_user))
         del self._waiting[: len(evidence)]
 
     def hindsight(
@@ -139,9 +132,7 @@ def mixture_forms(
         runs = RunsFilter()  # the lapses' runs, filtered trial by trial as the live form does
         p_user = [runs.observe(float(e), not ok) for e, ok in zip(posterior_evidence(causal), success, strict=True)]
         out["causal"] = [
-            _verdict_of(causal, i, int(numbers[i]), int(targets[i]), "causal", i, p_user[i]) if causal.enough[i]
-            else _too_few_states(int(numbers[i]), int(targets[i]), i)
-            for i in failed
+            _verdict_of(causal, i, int(numbers[i]), int(targets[i]), "causal", i, p_user[i]) for i in failed
         ]  # fmt: skip
     if "hindsight" in forms:
         posterior = hindsight_posteriors(states, targets, success, tau=tau, min_states=min_states, start=causal)
